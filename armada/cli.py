@@ -1,0 +1,58 @@
+"""The ``armada`` console script: one subcommand per program.
+
+Each program has a light ``cli`` module with ``add_arguments(parser)`` and
+``run(args) -> int``; ``run`` imports the program's runtime, so building the parser
+never imports Zenoh or opens anything.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import sys
+from collections.abc import Sequence
+
+from armada import __version__
+
+#: subcommand -> (module with add_arguments/run, one-line help)
+SUBCOMMANDS: dict[str, tuple[str, str]] = {
+    "sim": ("simulator.cli", "simulate one or more RealMan arm controllers on 127.0.0.1"),
+    "gateway": ("gateway.cli", "own each arm's realtime push and republish it on Zenoh"),
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="armada",
+        description="Telemetry gateway and fleet monitor for RealMan robot arms.",
+    )
+    parser.add_argument("--version", action="version", version=f"armada {__version__}")
+    parser.add_argument(
+        "--log-level",
+        default="INFO",
+        choices=["DEBUG", "INFO", "WARNING", "ERROR"],
+        help="logging threshold (default: %(default)s)",
+    )
+    commands = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    for name, (module_name, summary) in SUBCOMMANDS.items():
+        sub = commands.add_parser(name, help=summary, description=summary)
+        sub.set_defaults(_module=module_name)
+        importlib.import_module(module_name).add_arguments(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(
+        level=args.log_level,
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+        stream=sys.stderr,
+    )
+    code: int = importlib.import_module(args._module).run(args)
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,18 @@
+"""The RealMan controller's wire protocol: models, framing, decoding. No I/O here.
+
+Read top to bottom: ``units`` (scale factors) -> ``wire`` (what crosses the wire)
+-> ``framing`` (TCP line framing) -> ``decode`` (datagram bytes to engineering
+units) -> ``codes`` (the vendor's error tables).
+"""
+
+from armada.protocol.decode import ArmState, decode_datagram
+from armada.protocol.errors import DecodeError, DecodeReason, FrameTooLongError, ProtocolError
+
+__all__ = [
+    "ArmState",
+    "DecodeError",
+    "DecodeReason",
+    "FrameTooLongError",
+    "ProtocolError",
+    "decode_datagram",
+]

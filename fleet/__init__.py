@@ -1,0 +1,1 @@
+"""Fleet service: watches every arm over Zenoh, raises and clears alarms."""

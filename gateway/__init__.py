@@ -1,0 +1,1 @@
+"""Armada gateway: owns each arm's realtime push and republishes it on Zenoh."""
