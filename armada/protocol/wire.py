@@ -108,7 +108,11 @@ class HandWire(TypedDict):
 
 
 #: ``rm_plus_state`` / ``rm_plus_base``: the device's data, or why there is none.
-PlusWire = dict[str, Any] | Literal["disable", "offline"]
+#: ``left_to_right``: pydantic's default "smart" union validates an object twice (the
+#: two sections cost ~2x their parse time); the branches cannot both match anyway.
+PlusWire = Annotated[
+    dict[str, Any] | Literal["disable", "offline"], Field(union_mode="left_to_right")
+]
 
 
 class DatagramWire(TypedDict):
