@@ -262,17 +262,19 @@ class ArmState:
 
     @_lazy
     def system_codes(self) -> list[tuple[Literal["arm", "system"], int]]:
-        """Non-zero arm/system codes, in the order the datagram gives them."""
+        """Non-zero arm/system codes: ``err`` entries, then ``arm_err``, then ``sys_err``.
+
+        A datagram carrying both generations' fields loses none of its codes.
+        """
         raw = self.raw
         found: list[tuple[Literal["arm", "system"], int]] = []
-        if "err" in raw:
-            err = raw["err"]
+        err = raw.get("err")
+        if err is not None:
             found.extend(("system", c) for c in (err if isinstance(err, list) else [err]) if c)
-        else:
-            if raw.get("arm_err"):
-                found.append(("arm", raw["arm_err"]))
-            if raw.get("sys_err"):
-                found.append(("system", raw["sys_err"]))
+        if raw.get("arm_err"):
+            found.append(("arm", raw["arm_err"]))
+        if raw.get("sys_err"):
+            found.append(("system", raw["sys_err"]))
         return found
 
     @_lazy
