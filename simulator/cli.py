@@ -1,13 +1,147 @@
-"""``armada sim``: arguments; the runtime is imported by ``run``."""
+"""``armada sim``: arguments; the runtime is imported by ``run``.
+
+armada sim --arms 3 --base-port 8080 --model RM75-6F --sections lift,hand --print
+"""
 
 from __future__ import annotations
 
 import argparse
 
+_SECTIONS = ("lift", "expand", "hand", "aloha", "plus")
+
+
+def _positive(text: str) -> int:
+    value = _integer(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, not {value}")
+    return value
+
+
+def _integer(text: str) -> int:
+    try:
+        return int(text, 0)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+
+
+def _port(text: str) -> int:
+    value = _integer(text)
+    if not 0 <= value <= 65535:
+        raise argparse.ArgumentTypeError(f"port must be 0..65535, not {value}")
+    return value
+
+
+def _sections(text: str) -> frozenset[str]:
+    names = {part.strip().lower() for part in text.split(",") if part.strip()}
+    if names == {"all"}:
+        return frozenset(_SECTIONS)
+    if names == {"none"}:
+        return frozenset()
+    unknown = names - set(_SECTIONS)
+    if unknown:
+        raise argparse.ArgumentTypeError(
+            f"unknown section(s) {', '.join(sorted(unknown))}; choose from "
+            f"{', '.join(_SECTIONS)}, 'all' or 'none'"
+        )
+    return frozenset(names)
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--arms", type=int, default=1, help="number of controllers")
+    parser.epilog = (
+        "Controller i answers TCP JSON commands on HOST:BASE_PORT+i and pushes nothing "
+        'until a set_realtime_push names a target (ip "" = the connected client). '
+        "Faults: --scenario file or the control channel, e.g. "
+        '{"arm":0,"fault":"arm_err","code":4109} -> {"ok":true}.'
+    )
+    parser.add_argument(
+        "--arms",
+        type=_positive,
+        default=1,
+        metavar="N",
+        help="number of simulated controllers (default: %(default)s)",
+    )
+    parser.add_argument(
+        "--host",
+        default="127.0.0.1",
+        help="address the TCP command ports listen on (default: %(default)s)",
+    )
+    parser.add_argument(
+        "--base-port",
+        type=_port,
+        default=8080,
+        metavar="P",
+        help="TCP port of arm 0; arm i uses P+i; 0 = an ephemeral port each (default: %(default)s)",
+    )
+    parser.add_argument(
+        "--model",
+        metavar="MODEL",
+        help="product model, e.g. RM65-B, RM75-ZF, GEN72-6F: the family gives "
+        "the DOF (RM65 6, RM75 7, GEN72 7), the suffix the force sensor "
+        "(-B none, -ZF one-axis, -6F six-axis) (default: from --dof/--force)",
+    )
+    parser.add_argument(
+        "--dof",
+        type=int,
+        choices=(6, 7),
+        help="number of joints; must agree with --model (default: 6)",
+    )
+    parser.add_argument(
+        "--force",
+        choices=("six_axis", "one_axis", "none"),
+        help="force sensor; must agree with --model (default: six_axis)",
+    )
+    parser.add_argument(
+        "--firmware",
+        choices=("current", "legacy"),
+        default="current",
+        help='datagram format: current ("err":[codes], rm_plus_*; what the '
+        "official SDK needs) or legacy (arm_err/sys_err) (default: %(default)s)",
+    )
+    parser.add_argument(
+        "--sections",
+        type=_sections,
+        default=frozenset(),
+        metavar="LIST",
+        help="optional devices the arms have, comma-separated from "
+        f"{','.join(_SECTIONS)}, or 'all' / 'none'; each is pushed only when "
+        "custom enables it (default: none)",
+    )
+    parser.add_argument(
+        "--static", action="store_true", help="constant signals (the home pose), no motion"
+    )
+    parser.add_argument(
+        "--scenario",
+        metavar="FILE",
+        help="TOML file of timed faults: [[event]] at = 2.0, arm = 0 or "
+        '"all", fault = "arm_err", code = 0x100D',
+    )
+    parser.add_argument(
+        "--control-port",
+        type=_port,
+        metavar="PORT",
+        help="serve the control channel (JSON lines) on 127.0.0.1:PORT (default: off)",
+    )
+    parser.add_argument(
+        "--allow-remote-push",
+        action="store_true",
+        help="accept set_realtime_push to non-loopback addresses (default: loopback only)",
+    )
+    parser.add_argument(
+        "--print",
+        dest="print_status",
+        action="store_true",
+        help="print one line per arm per second: push target, datagrams "
+        "sent, status, active faults",
+    )
+    parser.add_argument(
+        "--duration",
+        type=float,
+        metavar="S",
+        help="stop after S seconds (default: run until interrupted)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
-    raise SystemExit("armada sim: not implemented yet")
+    from simulator.app import run_cli  # noqa: PLC0415 - the runtime loads only when run
+
+    return run_cli(args)

@@ -1,0 +1,24 @@
+"""The simulator's errors: one base class, leaves that carry the facts."""
+
+from __future__ import annotations
+
+
+class SimulatorError(Exception):
+    """Base of everything the simulator refuses."""
+
+
+class SpecError(SimulatorError, ValueError):
+    """An ArmSpec (or the CLI options it came from) that contradicts itself."""
+
+
+class FaultError(SimulatorError, ValueError):
+    """A fault request that names an unknown fault, arm or parameter."""
+
+
+class ScenarioError(SimulatorError, ValueError):
+    """A scenario file that cannot be read or whose events are invalid."""
+
+    def __init__(self, path: str, detail: str) -> None:
+        super().__init__(f"scenario {path}: {detail}")
+        self.path = path
+        self.detail = detail
