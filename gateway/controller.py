@@ -1,0 +1,136 @@
+"""The TCP command link to one controller, read-only by construction.
+
+    gateway -> controller   {"command":"get_realtime_push"}\\r\\n
+    controller -> gateway   {"command":"get_realtime_push","cycle":1,...}\\r\\n
+
+Only the commands in ``ALLOWED_COMMANDS`` can be sent: the push configuration and
+read-only queries. Nothing else in the gateway can move an arm, because nothing else
+writes to this socket.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+from typing import Any
+
+import orjson
+
+from armada.protocol.errors import FrameTooLongError
+from armada.protocol.framing import LineFramer, encode_line
+from gateway.errors import GatewayError
+
+_logger = logging.getLogger(__name__)
+
+#: Every command this gateway may send. All are read-only except set_realtime_push,
+#: which only tells the controller where to send its state.
+ALLOWED_COMMANDS = frozenset(
+    {
+        "set_realtime_push",
+        "get_realtime_push",
+        "get_arm_software_info",
+    }
+)
+_READ_SIZE = 65536
+
+
+class ControllerError(GatewayError):
+    """The controller link failed: refused, timed out, closed, or answered nonsense."""
+
+    def __init__(self, arm_id: str, reason: str) -> None:
+        super().__init__(f"arm {arm_id}: {reason}")
+        self.arm_id = arm_id
+        self.reason = reason
+
+
+class CommandNotAllowedError(GatewayError):
+    """A command outside the read-only allow-list was about to be sent."""
+
+    def __init__(self, command: str) -> None:
+        super().__init__(f"command {command!r} is not in the gateway's read-only allow-list")
+        self.command = command
+
+
+class ControllerLink:
+    """One open TCP connection; ``request`` sends a command and waits for its reply."""
+
+    def __init__(
+        self,
+        arm_id: str,
+        reader: asyncio.StreamReader,
+        writer: asyncio.StreamWriter,
+        *,
+        reply_timeout_s: float,
+    ) -> None:
+        self.arm_id = arm_id
+        self._reader = reader
+        self._writer = writer
+        self._reply_timeout_s = reply_timeout_s
+        self._framer = LineFramer()
+        self._pending: list[bytes] = []
+        self.local_ip: str = writer.get_extra_info("sockname")[0]
+        self.peer_ip: str = writer.get_extra_info("peername")[0]
+
+    @classmethod
+    async def open(
+        cls, arm_id: str, host: str, port: int, *, connect_timeout_s: float, reply_timeout_s: float
+    ) -> ControllerLink:
+        try:
+            reader, writer = await asyncio.wait_for(
+                asyncio.open_connection(host, port, limit=_READ_SIZE), connect_timeout_s
+            )
+        except (OSError, TimeoutError) as exc:
+            raise ControllerError(arm_id, f"cannot connect to {host}:{port}: {exc!r}") from exc
+        return cls(arm_id, reader, writer, reply_timeout_s=reply_timeout_s)
+
+    async def request(self, command: dict[str, Any]) -> dict[str, Any]:
+        """Send one allowed command; return the first reply that names it."""
+        name = command.get("command")
+        if not isinstance(name, str) or name not in ALLOWED_COMMANDS:
+            raise CommandNotAllowedError(str(name))
+        try:
+            self._writer.write(encode_line(orjson.dumps(command)))
+            await self._writer.drain()
+            return await asyncio.wait_for(self._reply_to(name), self._reply_timeout_s)
+        except TimeoutError as exc:
+            raise ControllerError(self.arm_id, f"no reply to {name}") from exc
+        except (OSError, EOFError) as exc:
+            raise ControllerError(self.arm_id, f"link lost during {name}: {exc!r}") from exc
+
+    async def _reply_to(self, name: str) -> dict[str, Any]:
+        state_name = name.removeprefix("get_")
+        while True:
+            line = await self._next_line()
+            try:
+                reply = orjson.loads(line)
+            except orjson.JSONDecodeError:
+                _logger.debug("arm %s: ignoring a non-JSON line", self.arm_id)
+                continue
+            if not isinstance(reply, dict):
+                continue
+            if reply.get("command") == name or reply.get("state") == state_name:
+                return reply
+            # Anything else (events, replies to other clients' commands) is not ours.
+
+    async def _next_line(self) -> bytes:
+        while not self._pending:
+            data = await self._reader.read(_READ_SIZE)
+            if not data:
+                raise EOFError("controller closed the connection")
+            self._pending.extend(self._framer.feed(data))  # may raise FrameTooLongError
+        return self._pending.pop(0)
+
+    async def close(self) -> None:
+        self._writer.close()
+        with contextlib.suppress(OSError, ConnectionError):
+            await self._writer.wait_closed()
+
+
+__all__ = [
+    "ALLOWED_COMMANDS",
+    "CommandNotAllowedError",
+    "ControllerError",
+    "ControllerLink",
+    "FrameTooLongError",
+]

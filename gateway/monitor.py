@@ -1,0 +1,194 @@
+"""Per-arm runtime state: the latest decoded datagram, link health and counters.
+
+One ``ArmMonitor`` per configured arm. The receiver writes it once per datagram
+(``accept``); the push owner writes the TCP link phase; the publisher and the metrics
+collector read it. Everything runs on the gateway's event loop except the metrics
+collector, which reads plain attributes (a consistent-enough snapshot for a scrape).
+
+Push states (``push_state``), derived from the link phase and the data flow::
+
+    connecting   opening the TCP link to the controller
+    configuring  sending set_realtime_push and verifying it with get_realtime_push
+    streaming    fresh datagrams arrive (within stale_after)
+    stale        the push is configured but no datagram for stale_after seconds
+    conflict     another tool keeps taking the push over; re-asserting slowly
+    down         no TCP link to the controller and no data
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Literal
+
+from armada.protocol import ArmState, DecodeError
+from armada.protocol.errors import DECODE_REASONS, DecodeReason
+
+_logger = logging.getLogger(__name__)
+
+PushState = Literal["connecting", "configuring", "streaming", "stale", "conflict", "down"]
+PUSH_STATES: tuple[PushState, ...] = (
+    "connecting",
+    "configuring",
+    "streaming",
+    "stale",
+    "conflict",
+    "down",
+)
+LinkPhase = Literal["connecting", "configuring", "asserted", "down"]
+ReassertReason = Literal["stale", "takeover", "reconnect", "wrong_config"]
+REASSERT_REASONS: tuple[ReassertReason, ...] = ("stale", "takeover", "reconnect", "wrong_config")
+
+#: How many refused datagrams each arm keeps for ``--debug`` dumps.
+BAD_DATAGRAM_RING = 8
+#: The receive rate is measured over this window (seconds).
+RATE_WINDOW_S = 10.0
+
+
+@dataclass(slots=True)
+class BadDatagram:
+    ts: float
+    reason: DecodeReason
+    detail: str
+    data: bytes
+
+
+@dataclass(slots=True)
+class ControllerInfo:
+    """What the read-only queries told us about the controller."""
+
+    model: str = ""
+    push_target: str = ""
+
+
+@dataclass(slots=True)
+class LinkCounters:
+    datagrams: int = 0
+    decode_errors: dict[DecodeReason, int] = field(
+        default_factory=lambda: dict.fromkeys(DECODE_REASONS, 0)
+    )
+    rejected: int = 0
+    relay_errors: int = 0
+    reassertions: dict[ReassertReason, int] = field(
+        default_factory=lambda: dict.fromkeys(REASSERT_REASONS, 0)
+    )
+    tcp_lines_too_long: int = 0
+    takeovers: int = 0
+
+
+class ArmMonitor:
+    """The gateway's view of one arm."""
+
+    def __init__(
+        self,
+        *,
+        arm_id: str,
+        host: str,
+        stale_after_s: float,
+        push_period_s: float,
+        clock: Callable[[], float] = time.monotonic,
+        wall_clock: Callable[[], float] = time.time,
+    ) -> None:
+        self.arm_id = arm_id
+        self.host = host
+        self.stale_after_s = stale_after_s
+        self.push_period_s = push_period_s
+        self._clock = clock
+        self._wall_clock = wall_clock
+        self.latest: ArmState | None = None
+        self.seq = 0
+        self.last_datagram_ts = 0.0  # wall clock, for payloads and metrics
+        self._last_datagram_mono = -1e18
+        self.counters = LinkCounters()
+        self.info = ControllerInfo()
+        self.controller_connected = False
+        self.in_conflict = False
+        self.phase: LinkPhase = "connecting"
+        self.push_state: PushState = "connecting"
+        self.bad_datagrams: collections.deque[BadDatagram] = collections.deque(
+            maxlen=BAD_DATAGRAM_RING
+        )
+        self._rate_marks: collections.deque[tuple[float, int]] = collections.deque()
+        self.rate_hz = 0.0
+        self._listeners: list[Callable[[ArmMonitor, PushState, str], None]] = []
+
+    # --- written by the receiver, once per datagram --------------------------------------
+
+    def accept(self, state: ArmState) -> float:
+        """Record one decoded datagram; return its receive time (wall clock)."""
+        now = self._wall_clock()
+        self.latest = state
+        self.seq += 1
+        self.counters.datagrams += 1
+        self.last_datagram_ts = now
+        self._last_datagram_mono = self._clock()
+        if self.push_state != "streaming" and not self.in_conflict:
+            self.refresh("datagrams arriving")
+        return now
+
+    def reject_undecodable(self, data: bytes, error: DecodeError) -> None:
+        self.counters.decode_errors[error.reason] += 1
+        self.bad_datagrams.append(
+            BadDatagram(self._wall_clock(), error.reason, error.detail, data[:2048])
+        )
+
+    # --- written by the push owner ---------------------------------------------------------
+
+    def set_phase(self, phase: LinkPhase, reason: str) -> None:
+        self.phase = phase
+        self.controller_connected = phase in ("configuring", "asserted")
+        self.refresh(reason)
+
+    def set_conflict(self, in_conflict: bool, reason: str) -> None:
+        self.in_conflict = in_conflict
+        self.refresh(reason)
+
+    # --- derived state --------------------------------------------------------------------
+
+    @property
+    def fresh(self) -> bool:
+        """A datagram arrived within ``stale_after_s``."""
+        return self._clock() - self._last_datagram_mono <= self.stale_after_s
+
+    @property
+    def silent_for_s(self) -> float:
+        return self._clock() - self._last_datagram_mono
+
+    def refresh(self, reason: str) -> PushState:
+        """Re-derive ``push_state``; log and notify a transition once."""
+        new = self._derive()
+        old = self.push_state
+        if new != old:
+            self.push_state = new
+            _logger.info("arm %s: push %s -> %s (%s)", self.arm_id, old, new, reason)
+            for listener in self._listeners:
+                listener(self, old, reason)
+        return new
+
+    def on_transition(self, listener: Callable[[ArmMonitor, PushState, str], None]) -> None:
+        """Call ``listener(monitor, old_state, reason)`` after each push-state change."""
+        self._listeners.append(listener)
+
+    def _derive(self) -> PushState:
+        if self.in_conflict:
+            return "conflict"
+        if self.fresh:
+            return "streaming"
+        if self.phase == "asserted":
+            return "stale"
+        return self.phase
+
+    def sample_rate(self) -> float:
+        """Update ``rate_hz`` from the datagram counter; call about once a second."""
+        now = self._clock()
+        marks = self._rate_marks
+        marks.append((now, self.counters.datagrams))
+        while len(marks) > 2 and now - marks[1][0] >= RATE_WINDOW_S:
+            marks.popleft()
+        first_t, first_n = marks[0]
+        elapsed = now - first_t
+        self.rate_hz = (self.counters.datagrams - first_n) / elapsed if elapsed > 0 else 0.0
+        return self.rate_hz

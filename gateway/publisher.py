@@ -1,0 +1,212 @@
+"""Republishing one arm on Zenoh.
+
+    <prefix>arm/<id>/state, joints, pose, force, lift, expand, hand, aloha, plus
+        every datagram; congestion control DROP, express (a late sample is worthless)
+    <prefix>arm/<id>/errors, status, link
+        on change and once a second; reliable, BLOCK, high priority (never dropped).
+        These puts run on one ``ReliableSender`` thread so that a blocked queue
+        can never stall the event loop that receives datagrams.
+    <prefix>arm/<id>/alive   liveliness token while the arm streams
+    <prefix>arm/<id>/**      queryable: the latest sample of every key
+
+Zenoh callbacks (the queryable) only hand the query to the event loop; all Zenoh
+calls happen on the loop or the sender thread, never inside a callback.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import queue
+import threading
+import time
+from typing import Any
+
+import orjson
+import zenoh
+
+from armada.protocol import ArmState
+from gateway import payloads
+from gateway.monitor import ArmMonitor
+
+_logger = logging.getLogger(__name__)
+
+TELEMETRY_KEYS = ("state", "joints", "pose", "force", "lift", "expand", "hand", "aloha", "plus")
+EVENT_KEYS = ("errors", "status", "link")
+_JSON = zenoh.Encoding.APPLICATION_JSON
+
+
+class ReliableSender:
+    """One thread that performs the reliable (BLOCK) puts, in order."""
+
+    def __init__(self) -> None:
+        self._queue: queue.SimpleQueue[tuple[zenoh.Publisher, bytes] | None] = queue.SimpleQueue()
+        self._thread = threading.Thread(target=self._run, name="armada-reliable-put", daemon=True)
+        self._thread.start()
+
+    def put(self, publisher: zenoh.Publisher, payload: bytes) -> None:
+        self._queue.put((publisher, payload))
+
+    def _run(self) -> None:
+        while (item := self._queue.get()) is not None:
+            publisher, payload = item
+            try:
+                publisher.put(payload)
+            except zenoh.ZError as exc:  # session closing, or a transport failure
+                _logger.warning("reliable put on %s failed: %s", publisher.key_expr, exc)
+
+    def close(self, timeout_s: float = 1.0) -> None:
+        """Send what is queued, then stop."""
+        self._queue.put(None)
+        self._thread.join(timeout_s)
+
+
+def _error_signature(raw: Any) -> tuple[Any, ...]:
+    """What must differ for the error list to differ (compared per datagram, cheaply)."""
+    lift = raw.get("lift_state")
+    expand = raw.get("expand_state")
+    return (
+        raw.get("arm_err"),
+        raw.get("sys_err"),
+        raw.get("err"),
+        raw["joint_status"]["joint_err_code"],
+        lift["err_flag"] if lift else None,
+        expand["err_flag"] if expand else None,
+    )
+
+
+class ArmPublisher:
+    """Zenoh publishers, liveliness and the latest-sample queryable of one arm."""
+
+    def __init__(
+        self,
+        *,
+        session: zenoh.Session,
+        key_prefix: str,
+        monitor: ArmMonitor,
+        sender: ReliableSender,
+        loop: asyncio.AbstractEventLoop,
+    ) -> None:
+        self._session = session
+        self._monitor = monitor
+        self._sender = sender
+        self._loop = loop
+        self._arm = monitor.arm_id
+        base = f"{key_prefix}/arm/{self._arm}" if key_prefix else f"arm/{self._arm}"
+        self.base_key = base
+        self.keys = {name: f"{base}/{name}" for name in TELEMETRY_KEYS + EVENT_KEYS}
+        self._publishers: dict[str, zenoh.Publisher] = {}
+        for name in TELEMETRY_KEYS:
+            self._publishers[name] = session.declare_publisher(
+                self.keys[name],
+                encoding=_JSON,
+                congestion_control=zenoh.CongestionControl.DROP,
+                express=True,
+            )
+        for name in EVENT_KEYS:
+            self._publishers[name] = session.declare_publisher(
+                self.keys[name],
+                encoding=_JSON,
+                congestion_control=zenoh.CongestionControl.BLOCK,
+                priority=zenoh.Priority.INTERACTIVE_HIGH,
+            )
+        self._key_exprs = {name: zenoh.KeyExpr(key) for name, key in self.keys.items()}
+        #: the latest payload of each key, answered to ``get``
+        self.latest: dict[str, bytes] = {}
+        self._error_signature: tuple[Any, ...] | None = None
+        self._status: str | None = None
+        self._token: zenoh.LivelinessToken | None = None
+        self._queryable = session.declare_queryable(f"{base}/**", self._on_query)
+
+    # --- per datagram (event loop) ------------------------------------------------------
+
+    def publish_datagram(self, monitor: ArmMonitor, state: ArmState, ts: float) -> None:
+        header = {"arm": self._arm, "ts": ts, "seq": monitor.seq}
+        joints = payloads.joints_body(state.joints)
+        pose = payloads.pose_body(state.pose)
+        whole: dict[str, Any] = {
+            **header,
+            "dof": state.dof,
+            "firmware_format": state.firmware_format,
+            "status": state.status,
+            "joints": joints,
+            "pose": pose,
+        }
+        self._put("joints", {**header, **joints})
+        self._put("pose", {**header, **pose})
+        if (force := state.force) is not None:
+            body = payloads.force_body(force)
+            whole["force"] = body
+            self._put("force", {**header, **body})
+        for name, body in payloads.optional_sections(state):
+            whole[name] = body
+            self._put(name, {**header, **body})
+        signature = _error_signature(state.raw)
+        if signature != self._error_signature:
+            self._error_signature = signature
+            self._put_event("errors", {**header, **payloads.errors_body(state)})
+        if state.status != self._status:
+            self._status = state.status
+            self._put_event("status", {**header, "status": state.status})
+        whole.update(payloads.errors_body(state))
+        self._put("state", whole)
+
+    def _put(self, name: str, body: dict[str, Any]) -> None:
+        payload = orjson.dumps(body)
+        self.latest[name] = payload
+        self._publishers[name].put(payload)
+
+    def _put_event(self, name: str, body: dict[str, Any]) -> None:
+        payload = orjson.dumps(body)
+        self.latest[name] = payload
+        self._sender.put(self._publishers[name], payload)
+
+    # --- once a second and on link changes (event loop) ---------------------------------
+
+    def publish_periodic(self) -> None:
+        """errors, status and link, whether they changed or not."""
+        monitor = self._monitor
+        state = monitor.latest
+        if state is not None and monitor.fresh:
+            header = {"arm": self._arm, "ts": monitor.last_datagram_ts, "seq": monitor.seq}
+            self._put_event("errors", {**header, **payloads.errors_body(state)})
+            self._put_event("status", {**header, "status": state.status})
+        self.publish_link()
+
+    def publish_link(self) -> None:
+        monitor = self._monitor
+        body = {"arm": self._arm, "ts": time.time(), "seq": monitor.seq}
+        body.update(payloads.link_body(monitor))
+        self._put_event("link", body)
+
+    def set_alive(self, alive: bool) -> None:
+        """Hold the liveliness token ``<base>/alive`` exactly while the arm streams."""
+        if alive and self._token is None:
+            self._token = self._session.liveliness().declare_token(f"{self.base_key}/alive")
+        elif not alive and self._token is not None:
+            self._token.undeclare()
+            self._token = None
+
+    # --- the queryable ------------------------------------------------------------------
+
+    def _on_query(self, query: zenoh.Query) -> None:
+        # Zenoh thread: hand over, never call Zenoh here.
+        self._loop.call_soon_threadsafe(self._answer, query)
+
+    def _answer(self, query: zenoh.Query) -> None:
+        wanted = query.key_expr
+        try:
+            for name, payload in list(self.latest.items()):
+                key = self._key_exprs[name]
+                if wanted.intersects(key):
+                    query.reply(key, payload, encoding=_JSON)
+        except zenoh.ZError as exc:
+            _logger.debug("arm %s: reply failed: %s", self._arm, exc)
+        finally:
+            query.drop()
+
+    def close(self) -> None:
+        self.set_alive(False)
+        self._queryable.undeclare()
+        for publisher in self._publishers.values():
+            publisher.undeclare()

@@ -1,0 +1,267 @@
+"""Owning one arm's realtime push: point it at this gateway and keep it there.
+
+    connect --> get_arm_software_info --> set_realtime_push --> get_realtime_push (verify)
+       ^                                                              |
+       |  link lost / refused / reply over 64 KiB                     v
+       +---- back-off (capped exponential, jitter) <---- watch: get_realtime_push every
+                                                         check_interval, at once when the
+                                                         data goes stale; re-assert when
+                                                         the target moved or data stopped
+
+Another tool taking the push back ``takeover_limit`` times within ``takeover_window_s``
+puts the arm in ``conflict``: the owner then re-asserts at most once per
+``conflict_reassert_interval_s`` instead of fighting in a loop, and leaves conflict when
+the push has stayed ours for a whole window.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import contextlib
+import logging
+import random
+import time
+from dataclasses import dataclass
+from typing import Any
+
+from armada.protocol.errors import FrameTooLongError
+from armada.protocol.wire import PushCustom, RealtimePushConfig, SetRealtimePush
+from gateway.controller import ControllerError, ControllerLink
+from gateway.monitor import ArmMonitor, PushState, ReassertReason
+
+_logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True, slots=True)
+class PushPolicy:
+    """Timing of the push owner. Defaults are the product's; tests shorten them."""
+
+    check_interval_s: float = 5.0
+    connect_timeout_s: float = 2.0
+    reply_timeout_s: float = 1.0
+    backoff_initial_s: float = 0.5
+    backoff_max_s: float = 10.0
+    takeover_limit: int = 3
+    takeover_window_s: float = 60.0
+    conflict_reassert_interval_s: float = 30.0
+    #: re-sending the same config because data stopped: at most this often
+    stale_reassert_interval_s: float = 2.0
+
+
+@dataclass(frozen=True, slots=True)
+class PushRequest:
+    """What this gateway asks one controller for."""
+
+    host: str
+    port: int
+    udp_port: int
+    cycle: int
+    report_ip: str  # "auto": the local address of the TCP link
+    force_coordinate: int | None
+    custom: dict[str, bool]
+
+
+class Backoff:
+    """Capped exponential back-off with full jitter in [delay/2, delay]."""
+
+    def __init__(self, initial_s: float, max_s: float) -> None:
+        self._initial_s = initial_s
+        self._max_s = max_s
+        self._delay_s = initial_s
+
+    def next_delay(self) -> float:
+        delay = self._delay_s
+        self._delay_s = min(self._delay_s * 2, self._max_s)
+        return random.uniform(delay / 2, delay)
+
+    def reset(self) -> None:
+        self._delay_s = self._initial_s
+
+
+class PushOwner:
+    """Runs forever (until cancelled): keeps one controller pushing to ``udp_port``."""
+
+    def __init__(self, *, monitor: ArmMonitor, request: PushRequest, policy: PushPolicy) -> None:
+        self._monitor = monitor
+        self._request = request
+        self._policy = policy
+        self._backoff = Backoff(policy.backoff_initial_s, policy.backoff_max_s)
+        self._takeovers: collections.deque[float] = collections.deque()
+        self._last_assert = -1e18
+        self._went_stale = asyncio.Event()
+        self._target = ""
+        self._ours = False  # the last config read from the controller named us
+        monitor.on_transition(self._on_transition)
+
+    def _on_transition(self, monitor: ArmMonitor, old: PushState, reason: str) -> None:
+        if monitor.push_state == "stale":
+            self._went_stale.set()
+
+    async def run(self) -> None:
+        first = True
+        while True:
+            self._monitor.set_phase("connecting", f"connecting to {self._address}")
+            reason = await self._session(reassert_reason=None if first else "reconnect")
+            first = False
+            self._monitor.set_phase("down", reason)
+            delay = self._backoff.next_delay()
+            _logger.debug("arm %s: reconnecting in %.2fs", self._monitor.arm_id, delay)
+            await asyncio.sleep(delay)
+
+    @property
+    def _address(self) -> str:
+        return f"{self._request.host}:{self._request.port}"
+
+    async def _session(self, reassert_reason: ReassertReason | None) -> str:
+        """One TCP session; returns why it ended."""
+        policy = self._policy
+        try:
+            link = await ControllerLink.open(
+                self._monitor.arm_id,
+                self._request.host,
+                self._request.port,
+                connect_timeout_s=policy.connect_timeout_s,
+                reply_timeout_s=policy.reply_timeout_s,
+            )
+        except ControllerError as exc:
+            return exc.reason
+        try:
+            await self._own(link, reassert_reason)
+        except FrameTooLongError as exc:
+            self._monitor.counters.tcp_lines_too_long += 1
+            return f"controller sent a line over {exc.limit} bytes; connection reset"
+        except ControllerError as exc:
+            return exc.reason
+        finally:
+            await link.close()
+        return "session ended"  # pragma: no cover - _own only returns by raising
+
+    async def _own(self, link: ControllerLink, reassert_reason: ReassertReason | None) -> None:
+        monitor = self._monitor
+        monitor.set_phase("configuring", f"connected to {self._address}")
+        await self._read_info(link)
+        self._target = self._request.report_ip
+        if self._target == "auto":
+            self._target = link.local_ip
+        await self._assert(link, reassert_reason)
+        self._backoff.reset()
+        while True:
+            await self._wait_for_check()
+            await self._check(link)
+
+    async def _read_info(self, link: ControllerLink) -> None:
+        try:
+            reply = await link.request({"command": "get_arm_software_info"})
+        except ControllerError as exc:
+            _logger.info("arm %s: no software info (%s)", self._monitor.arm_id, exc.reason)
+            return
+        model = reply.get("Product_version")
+        if isinstance(model, str):
+            self._monitor.info.model = model
+
+    def _set_command(self) -> dict[str, Any]:
+        req = self._request
+        return SetRealtimePush(
+            cycle=req.cycle,
+            enable=True,
+            port=req.udp_port,
+            ip=self._target,
+            force_coordinate=req.force_coordinate,
+            custom=PushCustom(**req.custom) if req.custom else None,
+        ).to_wire()
+
+    async def _assert(self, link: ControllerLink, reason: ReassertReason | None) -> None:
+        """set_realtime_push, then verify with get_realtime_push."""
+        arm_id = self._monitor.arm_id
+        self._last_assert = time.monotonic()
+        if reason is not None:
+            self._monitor.counters.reassertions[reason] += 1
+        reply = await link.request(self._set_command())
+        if reply.get("state") is not True:
+            raise ControllerError(arm_id, f"controller refused set_realtime_push: {reply}")
+        config = await self._get_config(link)
+        problem = self._mismatch(config)
+        if problem:
+            raise ControllerError(arm_id, f"push not taken: {problem}")
+        self._ours = True
+        self._monitor.set_phase("asserted", f"push verified at {self._target_text}")
+
+    @property
+    def _target_text(self) -> str:
+        return f"{self._target}:{self._request.udp_port}"
+
+    async def _get_config(self, link: ControllerLink) -> RealtimePushConfig:
+        reply = await link.request({"command": "get_realtime_push"})
+        try:
+            config = RealtimePushConfig.model_validate(reply)
+        except ValueError as exc:
+            raise ControllerError(
+                self._monitor.arm_id, f"bad get_realtime_push reply: {exc}"
+            ) from exc
+        self._monitor.info.push_target = f"{config.ip}:{config.port}" if config.enable else ""
+        return config
+
+    def _mismatch(self, config: RealtimePushConfig) -> str:
+        """Why the controller's config is not ours ('' when it is)."""
+        req = self._request
+        if not config.enable:
+            return "push disabled"
+        if (config.ip, config.port) != (self._target, req.udp_port):
+            return f"pushing to {config.ip}:{config.port}, not {self._target_text}"
+        if config.cycle != req.cycle:
+            return f"cycle {config.cycle}, not {req.cycle}"
+        return ""
+
+    async def _wait_for_check(self) -> None:
+        """Until the data goes stale, or check_interval; while stale, re-check less often."""
+        timeout = self._policy.check_interval_s
+        if self._monitor.push_state == "stale":
+            timeout = min(timeout, self._policy.stale_reassert_interval_s)
+        self._went_stale.clear()
+        with contextlib.suppress(TimeoutError):
+            await asyncio.wait_for(self._went_stale.wait(), timeout)
+
+    async def _check(self, link: ControllerLink) -> None:
+        config = await self._get_config(link)
+        problem = self._mismatch(config)
+        now = time.monotonic()
+        self._expire_conflict(now)
+        if problem and (config.ip, config.port) != (self._target, self._request.udp_port):
+            if self._ours:  # count each takeover once, not at every check while it lasts
+                self._record_takeover(now, problem)
+            self._ours = False
+            if self._may_reassert(now):
+                await self._assert(link, "takeover")
+        elif problem:
+            await self._assert(link, "wrong_config")
+        elif (
+            not self._monitor.fresh
+            and not self._monitor.in_conflict
+            and now - self._last_assert >= self._policy.stale_reassert_interval_s
+        ):
+            await self._assert(link, "stale")
+
+    def _record_takeover(self, now: float, problem: str) -> None:
+        monitor = self._monitor
+        monitor.counters.takeovers += 1
+        self._takeovers.append(now)
+        _logger.warning("arm %s: push taken over (%s)", monitor.arm_id, problem)
+        if not monitor.in_conflict and len(self._takeovers) >= self._policy.takeover_limit:
+            monitor.set_conflict(
+                True,
+                f"{len(self._takeovers)} takeovers within {self._policy.takeover_window_s:g}s; "
+                f"re-asserting at most every {self._policy.conflict_reassert_interval_s:g}s",
+            )
+
+    def _may_reassert(self, now: float) -> bool:
+        if not self._monitor.in_conflict:
+            return True
+        return now - self._last_assert >= self._policy.conflict_reassert_interval_s
+
+    def _expire_conflict(self, now: float) -> None:
+        window = self._policy.takeover_window_s
+        while self._takeovers and now - self._takeovers[0] > window:
+            self._takeovers.popleft()
+        if self._monitor.in_conflict and not self._takeovers:
+            self._monitor.set_conflict(False, f"no takeover for {window:g}s")

@@ -1,0 +1,57 @@
+"""Running the gateway as a process: signals, exit codes, ``--debug`` dumps."""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import signal
+
+from gateway.app import Gateway
+from gateway.config import GatewayConfig
+from gateway.errors import GatewayError
+
+_logger = logging.getLogger(__name__)
+
+DEBUG_DUMP_INTERVAL_S = 1.0
+
+
+def run_until_signalled(config: GatewayConfig, *, debug: bool = False) -> int:
+    """Run until SIGINT or SIGTERM; 0 on a clean stop, 1 when the gateway failed."""
+    try:
+        asyncio.run(_main(config, debug=debug))
+    except GatewayError as exc:
+        _logger.error("%s", exc)
+        return 1
+    return 0
+
+
+async def _main(config: GatewayConfig, *, debug: bool) -> None:
+    gateway = Gateway(config)
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, gateway.stop)
+    dumper = asyncio.create_task(_dump_bad_datagrams(gateway)) if debug else None
+    try:
+        await gateway.run()
+    finally:
+        if dumper is not None:
+            dumper.cancel()
+
+
+async def _dump_bad_datagrams(gateway: Gateway) -> None:
+    """Log each refused datagram once (at most a ring's worth a second), for diagnosis."""
+    seen: dict[str, float] = {}
+    while True:
+        await asyncio.sleep(DEBUG_DUMP_INTERVAL_S)
+        for arm_id, arm in gateway.arms.items():
+            last = seen.get(arm_id, 0.0)
+            for bad in arm.monitor.bad_datagrams:
+                if bad.ts > last:
+                    _logger.debug(
+                        "arm %s: refused datagram (%s: %s): %r",
+                        arm_id,
+                        bad.reason,
+                        bad.detail,
+                        bad.data[:512],
+                    )
+                    seen[arm_id] = bad.ts

@@ -1,0 +1,89 @@
+"""Shared pieces of the gateway tests: free ports, configs, Zenoh subscribers, waiting."""
+
+from __future__ import annotations
+
+import json
+import socket
+import threading
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from typing import Any
+
+import zenoh
+
+from gateway.config import GatewayConfig, parse_config
+
+
+def free_tcp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        port: int = sock.getsockname()[1]
+        return port
+
+
+def gateway_config(
+    arms: list[dict[str, Any]], *, zenoh_port: int, **sections: dict[str, Any]
+) -> GatewayConfig:
+    """A config whose Zenoh peer listens on 127.0.0.1:zenoh_port; arms get udp_port 0."""
+    raw: dict[str, Any] = {
+        "gateway": {"id": "gw-test", **sections.get("gateway", {})},
+        "zenoh": {"mode": "peer", "listen": [f"tcp/127.0.0.1:{zenoh_port}"]},
+        "metrics": {"listen": "127.0.0.1:0"},
+        "arms": [{"host": "127.0.0.1", "udp_port": 0, **arm} for arm in arms],
+    }
+    raw["zenoh"].update(sections.get("zenoh", {}))
+    return parse_config(raw, source="<test>")
+
+
+def client_config(zenoh_port: int) -> zenoh.Config:
+    """A peer that connects to the gateway by its endpoint; multicast scouting off."""
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{zenoh_port}"]))
+    conf.insert_json5("listen/endpoints", "[]")
+    return conf
+
+
+@contextmanager
+def zenoh_client(zenoh_port: int) -> Iterator[zenoh.Session]:
+    session = zenoh.open(client_config(zenoh_port))
+    try:
+        yield session
+    finally:
+        session.close()
+
+
+class Collector:
+    """Collects decoded JSON samples of a subscription (from Zenoh's thread)."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self.samples: list[tuple[str, dict[str, Any], float]] = []
+
+    def __call__(self, sample: zenoh.Sample) -> None:
+        body = json.loads(sample.payload.to_bytes())
+        with self._lock:
+            self.samples.append((str(sample.key_expr), body, time.monotonic()))
+
+    def bodies(self, key_suffix: str = "") -> list[dict[str, Any]]:
+        with self._lock:
+            return [b for k, b, _ in self.samples if k.endswith(key_suffix)]
+
+    def last(self, key_suffix: str) -> dict[str, Any] | None:
+        found = self.bodies(key_suffix)
+        return found[-1] if found else None
+
+    def clear(self) -> None:
+        with self._lock:
+            self.samples.clear()
+
+
+def wait_for(predicate: Callable[[], object], timeout_s: float = 10.0, what: str = "") -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return
+        time.sleep(0.02)
+    raise AssertionError(f"timed out after {timeout_s}s waiting for {what or predicate}")

@@ -1,0 +1,324 @@
+"""The gateway against the simulator: real sockets, real Zenoh sessions on 127.0.0.1."""
+
+from __future__ import annotations
+
+import socket
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from typing import Any
+
+import pytest
+import zenoh
+from gateway_support import Collector, free_tcp_port, gateway_config, wait_for, zenoh_client
+
+from armada.protocol import decode_datagram
+from gateway.app import Gateway, GatewayThread
+from gateway.controller import ALLOWED_COMMANDS
+from gateway.push import PushPolicy
+from simulator import ArmSpec, SimulatorThread
+
+FAST = PushPolicy(
+    check_interval_s=0.5,
+    backoff_initial_s=0.1,
+    backoff_max_s=0.5,
+    takeover_window_s=20.0,
+    conflict_reassert_interval_s=3.0,
+    stale_reassert_interval_s=0.5,
+)
+
+
+@contextmanager
+def stack(
+    specs: list[ArmSpec],
+    arm_options: list[dict[str, Any]] | None = None,
+    policy: PushPolicy = FAST,
+) -> Iterator[tuple[Any, Gateway, int]]:
+    """Simulator + gateway (in threads); yields (sim, gateway, zenoh_port)."""
+    zenoh_port = free_tcp_port()
+    with SimulatorThread(specs, host="127.0.0.1", base_port=0) as sim:
+        options = arm_options or [{} for _ in specs]
+        arms = [
+            {"id": f"a{i + 1}", "port": sim.arms[i].tcp_port, **options[i]}
+            for i in range(len(specs))
+        ]
+        config = gateway_config(arms, zenoh_port=zenoh_port)
+        with GatewayThread(config, policy=policy) as gateway:
+            yield sim, gateway, zenoh_port
+
+
+def streaming(gateway: Gateway, arm_id: str = "a1") -> bool:
+    return gateway.arms[arm_id].monitor.push_state == "streaming"
+
+
+def scaled(raw: list[int], divisor: float) -> list[float]:
+    return [v / divisor for v in raw]
+
+
+@pytest.mark.parametrize(
+    ("spec", "custom"),
+    [
+        (ArmSpec(model="RM75-6F", firmware="current", motion=False), {"joint_speed": True}),
+        (ArmSpec(model="RM65-B", firmware="legacy", motion=False), {}),
+        (ArmSpec(model="RM65-ZF", firmware="current", motion=False), {}),
+    ],
+    ids=["7dof-current-6F", "6dof-legacy-B", "6dof-current-ZF"],
+)
+def test_published_values_equal_what_the_simulator_sent(
+    spec: ArmSpec, custom: dict[str, bool]
+) -> None:
+    with (
+        stack([spec], [{"custom": custom}]) as (sim, _gateway, port),
+        zenoh_client(port) as session,
+    ):
+        got = Collector()
+        sub = session.declare_subscriber("arm/a1/**", got)
+        wait_for(
+            lambda: got.last("/joints") and got.last("/state") and got.last("/errors"),
+            what="joints, state and errors",
+        )
+        sent = sim.arms[0].last_datagram
+        assert sent is not None
+        raw = decode_datagram(sent).raw
+        js = raw["joint_status"]
+        joints = got.last("/joints")
+        assert joints is not None
+        assert joints["arm"] == "a1" and isinstance(joints["seq"], int)
+        assert abs(joints["ts"] - time.time()) < 5
+        assert len(joints["position_deg"]) == spec.dof
+        assert joints["position_deg"] == scaled(js["joint_position"], 1000)
+        assert joints["temperature_c"] == scaled(js["joint_temperature"], 1000)
+        assert joints["current_ma"] == scaled(js["joint_current"], 1000)
+        assert joints["voltage_v"] == scaled(js["joint_voltage"], 1000)
+        assert joints["enabled"] == [f == 1 for f in js["joint_en_flag"]]
+        if custom.get("joint_speed"):
+            assert joints["speed_rpm"] == scaled(js["joint_speed"], 100)
+        else:
+            assert "speed_rpm" not in joints
+        pose = got.last("/pose")
+        assert pose is not None
+        assert pose["position_m"] == scaled(raw["waypoint"]["position"], 1e6)
+        assert pose["quat_wxyz"] == scaled(raw["waypoint"]["quat"], 1e6)
+        assert pose["euler_rad"] == scaled(raw["waypoint"]["euler"], 1000)
+        force = got.last("/force")
+        if spec.force == "none":
+            assert force is None
+        else:
+            assert force is not None
+            sensor = raw.get("six_force_sensor") or raw["one_force_sensor"]
+            assert force["sensor"] == spec.force
+            values = scaled(sensor["force"], 1000)
+            assert force["force"]["force_n"] == values[:3]
+            assert force["force"]["torque_nm"] == values[3:]
+        state = got.last("/state")
+        assert state is not None
+        assert state["firmware_format"] == spec.firmware
+        assert state["joints"]["position_deg"] == joints["position_deg"]
+        errors = got.last("/errors")
+        assert errors is not None and errors["ok"] is True and errors["errors"] == []
+        sub.undeclare()
+
+
+def test_joints_arrive_at_200_per_second_at_cycle_1() -> None:
+    with stack([ArmSpec(model="RM75-6F")]) as (_sim, _gateway, port), zenoh_client(port) as session:
+        got = Collector()
+        sub = session.declare_subscriber("arm/a1/joints", got)
+        wait_for(got.bodies, what="first joints sample")
+        time.sleep(0.5)
+        got.clear()
+        time.sleep(3.0)
+        rate = len(got.bodies()) / 3.0
+        assert 190 <= rate <= 210, f"{rate:.1f} samples/s"
+        seqs = [b["seq"] for b in got.bodies()]
+        assert seqs == sorted(seqs)
+        sub.undeclare()
+
+
+def test_reboot_reestablishes_the_push() -> None:
+    with stack([ArmSpec(model="RM65-B")]) as (sim, gateway, _port):
+        wait_for(lambda: streaming(gateway), what="streaming")
+        monitor = gateway.arms["a1"].monitor
+        sim.inject(0, "reboot", down_s=1.0)
+        wait_for(lambda: monitor.push_state != "streaming", what="push lost")
+        wait_for(lambda: streaming(gateway), timeout_s=15, what="streaming again")
+        assert monitor.counters.reassertions["reconnect"] >= 1
+        before = monitor.counters.datagrams
+        time.sleep(0.3)
+        assert monitor.counters.datagrams > before
+
+
+def test_takeover_is_reasserted_then_conflict_backs_off() -> None:
+    with stack([ArmSpec(model="RM65-B")]) as (sim, gateway, _port):
+        wait_for(lambda: streaming(gateway), what="streaming")
+        monitor = gateway.arms["a1"].monitor
+        ours = sim.arms[0].push_target
+        other = ("127.0.0.1", free_tcp_port())
+        for n in range(1, 3):
+            sim.inject(0, "takeover", ip=other[0], port=other[1])
+
+            def reasserted(times: int = n) -> bool:
+                return monitor.counters.reassertions["takeover"] >= times
+
+            wait_for(reasserted, what="reassert")
+            wait_for(lambda: sim.arms[0].push_target == ours, what="push back to the gateway")
+        assert monitor.push_state != "conflict"
+        sim.inject(0, "takeover", ip=other[0], port=other[1])
+        wait_for(lambda: monitor.push_state == "conflict", what="conflict")
+        assert monitor.counters.takeovers == 3
+        # In conflict the gateway does not fight back at once ...
+        time.sleep(1.5)
+        assert sim.arms[0].push_target == other
+        # ... but re-asserts once per conflict_reassert_interval (3 s here).
+        wait_for(lambda: sim.arms[0].push_target == ours, timeout_s=5, what="slow reassert")
+        assert monitor.counters.reassertions["takeover"] == 3
+
+
+def test_datagrams_from_another_source_are_dropped_and_counted() -> None:
+    with stack([ArmSpec(model="RM65-B", motion=False)]) as (sim, gateway, port):
+        wait_for(lambda: streaming(gateway), what="streaming")
+        arm = gateway.arms["a1"]
+        sim.inject(0, "stop_push")
+        wait_for(lambda: arm.monitor.push_state == "stale", what="stale")
+        with zenoh_client(port) as session:
+            got = Collector()
+            sub = session.declare_subscriber("arm/a1/joints", got)
+            time.sleep(0.3)
+            sent = sim.arms[0].last_datagram
+            assert sent is not None
+            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as spoof:
+                spoof.bind(("127.0.0.2", 0))
+                for _ in range(20):
+                    spoof.sendto(sent, ("127.0.0.1", arm.udp_port))
+            wait_for(lambda: arm.monitor.counters.rejected >= 20, what="rejected count")
+            time.sleep(0.2)
+            assert got.bodies() == []
+            assert arm.monitor.push_state == "stale"
+            sub.undeclare()
+
+
+def test_relay_targets_get_identical_bytes() -> None:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as relay:
+        relay.bind(("127.0.0.1", 0))
+        relay.settimeout(3)
+        target = f"127.0.0.1:{relay.getsockname()[1]}"
+        with stack([ArmSpec(model="RM75-6F")], [{"relay": [target]}]) as (sim, gateway, _):
+            wait_for(lambda: streaming(gateway), what="streaming")
+            received = [relay.recv(65536) for _ in range(50)]
+            sent = sim.arms[0].last_datagram
+            assert sent is not None
+            decoded = [decode_datagram(d) for d in received]  # every relayed datagram is whole
+            assert all(d.dof == 7 for d in decoded)
+            sim.inject(0, "stop_push")
+            time.sleep(0.3)
+            relay.settimeout(0.2)
+            drained: list[bytes] = []
+            with pytest.raises(TimeoutError):
+                while True:
+                    drained.append(relay.recv(65536))
+            assert (received + drained)[-1] == sim.arms[0].last_datagram
+
+
+def test_late_client_gets_the_latest_state_by_get() -> None:
+    with stack([ArmSpec(model="RM75-6F", motion=False)]) as (_sim, gateway, port):
+        wait_for(lambda: streaming(gateway), what="streaming")
+        time.sleep(1.2)  # one periodic round: errors, status, link
+        with zenoh_client(port) as session:
+            replies = list(session.get("arm/a1/**", timeout=3.0))
+            keys = {str(r.ok.key_expr) for r in replies if r.ok is not None}
+            assert {"arm/a1/state", "arm/a1/joints", "arm/a1/pose", "arm/a1/force"} <= keys
+            assert {"arm/a1/errors", "arm/a1/status", "arm/a1/link"} <= keys
+            only = list(session.get("arm/a1/joints", timeout=3.0))
+            assert [str(r.ok.key_expr) for r in only if r.ok is not None] == ["arm/a1/joints"]
+
+
+def test_liveliness_token_follows_streaming() -> None:
+    with stack([ArmSpec(model="RM65-B")]) as (sim, gateway, port), zenoh_client(port) as session:
+        wait_for(lambda: streaming(gateway), what="streaming")
+
+        def alive() -> list[str]:
+            return [
+                str(r.ok.key_expr)
+                for r in session.liveliness().get("arm/*/alive", timeout=1.0)
+                if r.ok is not None
+            ]
+
+        wait_for(lambda: alive() == ["arm/a1/alive"], what="token")
+        sim.inject(0, "stop_push")
+        wait_for(lambda: alive() == [], what="token gone")
+
+
+def test_error_changes_are_published_at_once() -> None:
+    with (
+        stack([ArmSpec(model="RM65-B", firmware="legacy")]) as (sim, _gateway, port),
+        zenoh_client(port) as session,
+    ):
+        got = Collector()
+        sub = session.declare_subscriber("arm/a1/errors", got)
+        wait_for(lambda: got.last("errors"), what="first errors sample")
+        sim.inject(0, "joint_err", joint=3, bits=0x0008 | 0x0040)
+        sim.inject(0, "arm_err", code=0x100D)
+        wait_for(
+            lambda: (
+                (got.last("errors") or {}).get("ok") is False
+                and len((got.last("errors") or {})["errors"]) == 3
+            ),
+            timeout_s=3,
+            what="errors",
+        )
+        errors = got.last("errors")
+        assert errors is not None
+        entries = {(e["source"], e.get("joint"), e["code"]) for e in errors["errors"]}
+        assert entries == {("arm", None, 0x100D), ("joint", 3, 0x0008), ("joint", 3, 0x0040)}
+        texts = {e["text"] for e in errors["errors"]}
+        assert "collision detected" in texts and "over-temperature" in texts
+        sim.inject(0, "clear")
+        wait_for(lambda: (got.last("errors") or {}).get("ok") is True, what="cleared")
+        sub.undeclare()
+
+
+def test_gateway_sends_only_allowed_commands() -> None:
+    assert frozenset({"set_realtime_push", "get_realtime_push"}) <= ALLOWED_COMMANDS
+    assert all(c.startswith("get_") or c == "set_realtime_push" for c in ALLOWED_COMMANDS)
+    with stack([ArmSpec(model="RM65-B")]) as (sim, gateway, _port):
+        wait_for(lambda: streaming(gateway), what="streaming")
+        sim.inject(0, "takeover", port=free_tcp_port())
+        wait_for(lambda: gateway.arms["a1"].monitor.counters.takeovers >= 1, what="takeover")
+        time.sleep(1.0)
+        sent = set(sim.arms[0].commands_received)
+    assert sent <= ALLOWED_COMMANDS
+    assert {"set_realtime_push", "get_realtime_push"} <= sent
+
+
+def test_a_dead_arm_does_not_delay_a_live_one() -> None:
+    zenoh_port = free_tcp_port()
+    dead_port = free_tcp_port()  # nothing listens there
+    with SimulatorThread([ArmSpec(model="RM65-B")], host="127.0.0.1", base_port=0) as sim:
+        arms = [
+            {"id": "dead", "port": dead_port},
+            {"id": "live", "port": sim.arms[0].tcp_port},
+        ]
+        config = gateway_config(arms, zenoh_port=zenoh_port)
+        with GatewayThread(config, policy=FAST) as gateway, zenoh_client(zenoh_port) as session:
+            got = Collector()
+            sub = session.declare_subscriber("arm/live/joints", got)
+            wait_for(lambda: streaming(gateway, "live"), what="live arm streaming")
+            got.clear()
+            time.sleep(2.0)
+            assert len(got.bodies()) >= 380
+            assert gateway.arms["dead"].monitor.push_state in ("down", "connecting")
+            sub.undeclare()
+
+
+def test_zenoh_key_prefix() -> None:
+    zenoh_port = free_tcp_port()
+    with SimulatorThread([ArmSpec(model="RM65-B")], host="127.0.0.1", base_port=0) as sim:
+        config = gateway_config(
+            [{"id": "a1", "port": sim.arms[0].tcp_port}],
+            zenoh_port=zenoh_port,
+            zenoh={"key_prefix": "site-a"},
+        )
+        with GatewayThread(config, policy=FAST), zenoh_client(zenoh_port) as session:
+            got = Collector()
+            sub: zenoh.Subscriber[None] = session.declare_subscriber("site-a/arm/a1/pose", got)
+            wait_for(got.bodies, what="prefixed pose")
+            sub.undeclare()
