@@ -1,0 +1,500 @@
+"""Property-based tests of ``decode_datagram`` (hypothesis).
+
+The contract under test: for any input bytes, decoding either succeeds, and then every
+engineering value equals raw / divisor of the parsed JSON and every section reads without
+error, or raises ``DecodeError`` with a reason in ``DECODE_REASONS``. Nothing else escapes.
+Where the damage is known (a dropped key, a value of the wrong type) the reason is too.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+from pathlib import Path
+from typing import Any
+
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from armada.protocol import units
+from armada.protocol.codes import JOINT_FRAME_LOSS
+from armada.protocol.decode import AlohaReading, ArmState, decode_datagram
+from armada.protocol.errors import DECODE_REASONS, DecodeError, DecodeReason
+from armada.protocol.wire import INT32_MAX, INT32_MIN, MAX_JOINTS
+
+Doc = dict[str, Any]
+Path_ = tuple[str | int, ...]
+
+#: Modest on a 2-core CI machine: the whole file runs in a few seconds.
+PROPERTY = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+STATE = "realtime_arm_joint_state"
+DATA_DIR = Path(__file__).parent / "data"
+FIXTURES = [
+    json.loads((DATA_DIR / name).read_bytes())
+    for name in (
+        "legacy-6dof.json",
+        "legacy-7dof.json",
+        "current-7dof-plus.json",
+        "current-6dof-faults.json",
+        "current-7dof-err-int.json",
+    )
+]
+REQUIRED_JOINT_KEYS = (
+    "joint_position",
+    "joint_current",
+    "joint_temperature",
+    "joint_voltage",
+    "joint_en_flag",
+    "joint_err_code",
+)
+ERROR_KEYS = frozenset({"err", "arm_err", "sys_err"})
+REQUIRED_TOP = frozenset({"state", "joint_status", "waypoint"})
+FREE_FORM = frozenset({"rm_plus_state", "rm_plus_base"})
+#: Extra (unknown) keys the strategies add all start with this, so tests can tell them apart.
+EXTRA_PREFIX = "x_"
+KNOWN_STATUSES = ("idle", "move_J", "move_L", "stop", "pause", "current_drag", "movev_canfd")
+
+# --- strategies ---------------------------------------------------------------------------
+
+int32s = st.integers(INT32_MIN, INT32_MAX)
+edge_ints = st.sampled_from([0, 1, -1, INT32_MIN, INT32_MAX, INT32_MIN - 1, INT32_MAX + 1])
+json_scalars = (
+    st.none()
+    | st.booleans()
+    | int32s
+    | edge_ints
+    | st.integers()
+    | st.floats(allow_nan=False, allow_infinity=False)
+    | st.text(max_size=8)
+)
+json_values = st.recursive(
+    json_scalars,
+    lambda inner: (
+        st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=6), inner, max_size=4)
+    ),
+    max_leaves=12,
+)
+extra_keys = st.text(max_size=6).map(lambda s: EXTRA_PREFIX + s)
+flag_values = st.sampled_from([0, 1]) | int32s
+err_codes = st.sampled_from([0, 0x1001, 0x100D, 0x2003, 0x5009, 0x7777]) | int32s
+joint_flags = (
+    st.sampled_from([0, 0x0001, 0x0041, 0x8000, JOINT_FRAME_LOSS, JOINT_FRAME_LOSS | 2]) | int32s
+)
+
+
+def vec(n: int) -> st.SearchStrategy[list[int]]:
+    return st.lists(int32s, min_size=n, max_size=n)
+
+
+@st.composite
+def sections(draw: st.DrawFn) -> Doc:
+    """The optional top-level sections, each present or not."""
+    doc: Doc = {}
+    if draw(st.booleans()):
+        doc["arm_current_status"] = draw(st.sampled_from(KNOWN_STATUSES) | st.text(max_size=12))
+    force = draw(st.sampled_from(["none", "six", "one", "both"]))
+    if force in {"six", "both"}:
+        doc["six_force_sensor"] = {
+            "force": draw(vec(6)),
+            "zero_force": draw(vec(6)),
+            "coordinate": draw(int32s),
+        }
+    if force in {"one", "both"}:
+        doc["one_force_sensor"] = {
+            "force": draw(vec(1)),
+            "zero_force": draw(vec(1)),
+            "coordinate": draw(int32s),
+        }
+    if draw(st.booleans()):
+        doc["lift_state"] = {
+            "height": draw(int32s),
+            "pos": draw(int32s),
+            "current": draw(int32s),
+            "err_flag": draw(joint_flags),
+            "en_flag": draw(flag_values),
+        }
+    if draw(st.booleans()):
+        doc["expand_state"] = {
+            "pos": draw(int32s),
+            "current": draw(int32s),
+            "err_flag": draw(joint_flags),
+            "en_flag": draw(flag_values),
+            "mode": draw(st.integers(0, 4) | int32s),
+            "joint_id": draw(int32s),
+        }
+    if draw(st.booleans()):
+        doc["aloha_state"] = {"io1_state": draw(flag_values), "io2_state": draw(flag_values)}
+    if draw(st.booleans()):
+        hand_len = draw(st.integers(0, MAX_JOINTS))
+        doc["hand"] = {
+            key: draw(vec(hand_len))
+            for key in ("hand_pos", "hand_angle", "hand_force", "hand_state")
+        }
+        doc["hand"]["hand_err"] = draw(int32s)
+    plus = st.sampled_from(["disable", "offline"]) | st.dictionaries(
+        st.text(max_size=8), json_values, max_size=5
+    )
+    for key in ("rm_plus_state", "rm_plus_base"):
+        if draw(st.booleans()):
+            doc[key] = draw(plus)
+    return doc
+
+
+@st.composite
+def datagrams(draw: st.DrawFn) -> Doc:
+    """A valid datagram of either firmware generation, with unknown keys sprinkled in."""
+    dof = draw(st.integers(1, MAX_JOINTS))
+    joint_status: Doc = {key: draw(vec(dof)) for key in REQUIRED_JOINT_KEYS}
+    joint_status["joint_en_flag"] = draw(st.lists(flag_values, min_size=dof, max_size=dof))
+    joint_status["joint_err_code"] = draw(st.lists(joint_flags, min_size=dof, max_size=dof))
+    if draw(st.booleans()):
+        joint_status["joint_speed"] = draw(vec(dof))
+    doc: Doc = {
+        "state": STATE,
+        "joint_status": joint_status,
+        "waypoint": {"position": draw(vec(3)), "euler": draw(vec(3)), "quat": draw(vec(4))},
+    }
+    shape = draw(st.sampled_from(["legacy", "legacy_arm", "legacy_sys", "err_list", "err_int"]))
+    if shape in {"legacy", "legacy_arm"}:
+        doc["arm_err"] = draw(err_codes)
+    if shape in {"legacy", "legacy_sys"}:
+        doc["sys_err"] = draw(err_codes)
+    if shape == "err_list":
+        doc["err"] = draw(st.lists(err_codes, max_size=4))
+    if shape == "err_int":
+        doc["err"] = draw(err_codes)
+    doc.update(draw(sections()))
+    for target in (doc, doc["joint_status"], doc["waypoint"]):
+        target.update(draw(st.dictionaries(extra_keys, json_values, max_size=2)))
+    return doc
+
+
+any_datagram = datagrams() | st.sampled_from(FIXTURES)
+
+# --- helpers ------------------------------------------------------------------------------
+
+
+def encode(doc: Any) -> bytes:
+    return json.dumps(doc, separators=(",", ":")).encode()
+
+
+def paths(node: Any, prefix: Path_ = ()) -> list[Path_]:
+    """Every path to a value below ``node`` (dict keys and list indices)."""
+    found: list[Path_] = []
+    children: list[tuple[str | int, Any]] = (
+        list(node.items())
+        if isinstance(node, dict)
+        else list(enumerate(node))
+        if isinstance(node, list)
+        else []
+    )
+    for key, child in children:
+        found.append((*prefix, key))
+        found.extend(paths(child, (*prefix, key)))
+    return found
+
+
+def in_schema(path: Path_) -> bool:
+    """True when the path is in the typed part of the schema (not free-form, not extra)."""
+    return (
+        not any(isinstance(p, str) and p.startswith(EXTRA_PREFIX) for p in path)
+        and path[0] not in FREE_FORM
+    )
+
+
+def replaced(doc: Doc, path: Path_, value: Any) -> Doc:
+    out = copy.deepcopy(doc)
+    target: Any = out
+    for part in path[:-1]:
+        target = target[part]
+    target[path[-1]] = value
+    return out
+
+
+def dropped(doc: Doc, path: Path_) -> Doc:
+    out = copy.deepcopy(doc)
+    target: Any = out
+    for part in path[:-1]:
+        target = target[part]
+    del target[path[-1]]
+    return out
+
+
+def decoded_or_refused(data: bytes) -> ArmState | DecodeError:
+    """Decode ``data``; on success check the state against the JSON it came from."""
+    try:
+        state = decode_datagram(data)
+    except DecodeError as exc:
+        assert exc.reason in DECODE_REASONS
+        return exc
+    assert_consistent(state, json.loads(data))
+    return state
+
+
+def split_bits(flags: int) -> list[int]:
+    """Reference split of joint flags: frame loss as one fault, then one code per set bit."""
+    pattern = flags & 0xFFFFFFFF
+    found = []
+    if pattern & 0xF000 == 0xF000:
+        found.append(0xF000)
+        pattern &= ~0xF000
+    return found + [1 << i for i in range(32) if pattern >> i & 1]
+
+
+def expected_errors(doc: Doc) -> list[tuple[str, int, int | None]]:
+    found: list[tuple[str, int, int | None]] = []
+    err = doc.get("err")
+    if err is not None:
+        found += [("system", c, None) for c in (err if isinstance(err, list) else [err]) if c]
+    if doc.get("arm_err"):
+        found.append(("arm", doc["arm_err"], None))
+    if doc.get("sys_err"):
+        found.append(("system", doc["sys_err"], None))
+    for joint, flags in enumerate(doc["joint_status"]["joint_err_code"], start=1):
+        found += [("joint", bit, joint) for bit in split_bits(flags)]
+    for key, source in (("lift_state", "lift"), ("expand_state", "expand")):
+        if key in doc:
+            found += [(source, bit, None) for bit in split_bits(doc[key]["err_flag"])]
+    return found
+
+
+def by(values: list[int], divisor: float) -> list[float]:
+    return [v / divisor for v in values]
+
+
+def assert_int32s(values: list[Any]) -> None:
+    assert all(type(v) is int and INT32_MIN <= v <= INT32_MAX for v in values)
+
+
+def assert_consistent(state: ArmState, doc: Doc) -> None:
+    """Every value of ``state`` is what the README's units make of ``doc``'s raw integers."""
+    js, wp = doc["joint_status"], doc["waypoint"]
+    dof = len(js["joint_position"])
+    assert doc["state"] == STATE
+    assert state.dof == dof
+    assert 1 <= dof <= MAX_JOINTS
+    for key in (*REQUIRED_JOINT_KEYS, "joint_speed"):
+        if key in js:
+            assert len(js[key]) == dof
+            assert_int32s(js[key])
+    joints = state.joints
+    assert joints.position_deg == by(js["joint_position"], 1000)
+    assert joints.current_ma == by(js["joint_current"], 1000)
+    assert joints.temperature_c == by(js["joint_temperature"], 1000)
+    assert joints.voltage_v == by(js["joint_voltage"], 1000)
+    assert joints.enabled == [v == 1 for v in js["joint_en_flag"]]
+    assert joints.error_code == js["joint_err_code"]
+    speed = js.get("joint_speed")
+    assert joints.speed_raw == speed
+    assert joints.speed_rpm == (None if speed is None else by(speed, units.SPEED_RAW_PER_RPM))
+    pose = state.pose
+    assert pose.position_m == by(wp["position"], 1e6)
+    assert pose.euler_rad == by(wp["euler"], 1000)
+    assert pose.quat_wxyz == by(wp["quat"], 1e6)
+    assert_force(state, doc)
+    assert_joint_like(state, doc)
+    aloha = doc.get("aloha_state")
+    assert state.aloha == (
+        None if aloha is None else AlohaReading(aloha["io1_state"] == 1, aloha["io2_state"] == 1)
+    )
+    hand = doc.get("hand")
+    if hand is None:
+        assert state.hand is None
+    else:
+        assert state.hand is not None
+        assert (state.hand.position, state.hand.angle) == (hand["hand_pos"], hand["hand_angle"])
+        assert (state.hand.force_mn, state.hand.state) == (hand["hand_force"], hand["hand_state"])
+        assert state.hand.error == hand["hand_err"]
+    assert state.status == doc.get("arm_current_status")
+    assert state.plus_state == doc.get("rm_plus_state")
+    assert state.plus_base == doc.get("rm_plus_base")
+    assert state.firmware_format == ("current" if "err" in doc else "legacy")
+    assert [(e.source, e.code, e.joint) for e in state.errors] == expected_errors(doc)
+    assert all(e.text and e.hex.startswith("0x") for e in state.errors)
+
+
+def assert_force(state: ArmState, doc: Doc) -> None:
+    six, one = doc.get("six_force_sensor"), doc.get("one_force_sensor")
+    force = state.force
+    if six is None and one is None:
+        assert force is None
+        return
+    assert force is not None
+    if six is not None:
+        assert force.sensor == "six_axis"
+        assert force.force_n + force.torque_nm == by(six["force"], 1000)
+        assert force.external_force_n + force.external_torque_nm == by(six["zero_force"], 1000)
+        assert (len(force.force_n), force.frame) == (3, six["coordinate"])
+    else:
+        assert one is not None
+        assert force.sensor == "one_axis"
+        assert (force.force_n, force.torque_nm) == (by(one["force"], 1000), [])
+        assert force.external_force_n == by(one["zero_force"], 1000)
+        assert force.frame == one["coordinate"]
+    assert isinstance(force.frame_name, str)
+
+
+def assert_joint_like(state: ArmState, doc: Doc) -> None:
+    lift, expand = doc.get("lift_state"), doc.get("expand_state")
+    if lift is None:
+        assert state.lift is None
+    else:
+        assert state.lift is not None
+        assert state.lift.height_m == lift["height"] / 1000
+        assert state.lift.position_deg == lift["pos"] / 1000
+        assert state.lift.current_ma == lift["current"]
+        assert (state.lift.error_code, state.lift.enabled) == (
+            lift["err_flag"],
+            lift["en_flag"] == 1,
+        )
+    if expand is None:
+        assert state.expand is None
+    else:
+        assert state.expand is not None
+        assert state.expand.position_deg == expand["pos"] / 1000
+        assert state.expand.current_ma == expand["current"]
+        assert (state.expand.mode, state.expand.joint_id) == (expand["mode"], expand["joint_id"])
+        assert (state.expand.error_code, state.expand.enabled) == (
+            expand["err_flag"],
+            expand["en_flag"] == 1,
+        )
+        assert isinstance(state.expand.mode_name, str)
+
+
+# --- properties ---------------------------------------------------------------------------
+
+
+@PROPERTY
+@given(doc=datagrams())
+def test_generated_datagrams_round_trip(doc: Doc) -> None:
+    state = decode_datagram(encode(doc))
+    assert_consistent(state, doc)
+
+
+@PROPERTY
+@given(doc=any_datagram, data=st.data())
+def test_any_value_replaced_by_any_json(doc: Doc, data: st.DataObject) -> None:
+    path = data.draw(st.sampled_from(paths(doc)), label="path")
+    value = data.draw(json_values, label="value")
+    decoded_or_refused(encode(replaced(doc, path, value)))
+
+
+@PROPERTY
+@given(doc=any_datagram, data=st.data())
+def test_wrong_type_for_a_schema_integer_is_bad_type(doc: Doc, data: st.DataObject) -> None:
+    leaves = [p for p in paths(doc) if in_schema(p) and type(get(doc, p)) is int]
+    path = data.draw(st.sampled_from(leaves), label="path")
+    wrong = (
+        st.text(max_size=4)
+        | st.floats(allow_nan=False, allow_infinity=False)
+        | st.booleans()
+        | st.none()
+    )
+    value = data.draw(
+        wrong | st.dictionaries(st.text(max_size=3), int32s, max_size=2), label="value"
+    )
+    result = decoded_or_refused(encode(replaced(doc, path, value)))
+    assert isinstance(result, DecodeError)
+    assert result.reason == "bad_type", result
+
+
+@PROPERTY
+@given(doc=any_datagram, data=st.data())
+def test_schema_integer_beyond_int32_is_out_of_range(doc: Doc, data: st.DataObject) -> None:
+    leaves = [p for p in paths(doc) if in_schema(p) and type(get(doc, p)) is int]
+    path = data.draw(st.sampled_from(leaves), label="path")
+    value = data.draw(
+        st.integers(INT32_MAX + 1, 2**80) | st.integers(-(2**80), INT32_MIN - 1), label="value"
+    )
+    result = decoded_or_refused(encode(replaced(doc, path, value)))
+    assert isinstance(result, DecodeError)
+    assert result.reason == "out_of_range", result
+
+
+def get(doc: Doc, path: Path_) -> Any:
+    node: Any = doc
+    for part in path:
+        node = node[part]
+    return node
+
+
+def drop_expectation(doc: Doc, path: Path_) -> DecodeReason | None:
+    """The reason dropping ``path`` must give, None when the datagram stays valid."""
+    parent, key = path[:-1], path[-1]
+    if not in_schema(path):
+        return None
+    if isinstance(key, int):  # a list element
+        return None if parent[0] in {"hand", "err"} else "bad_length"
+    if parent == ():
+        if key in REQUIRED_TOP:
+            return "missing_field"
+        if key in ERROR_KEYS:
+            return None if ERROR_KEYS & (doc.keys() - {key}) else "missing_field"
+        return None
+    if parent == ("joint_status",) and key == "joint_speed":
+        return None
+    return "missing_field"
+
+
+@PROPERTY
+@given(doc=any_datagram, data=st.data())
+def test_dropping_a_key_or_element(doc: Doc, data: st.DataObject) -> None:
+    path = data.draw(st.sampled_from(paths(doc)), label="path")
+    result = decoded_or_refused(encode(dropped(doc, path)))
+    expected = drop_expectation(doc, path)
+    if expected is None:
+        assert isinstance(result, ArmState), result
+    else:
+        assert isinstance(result, DecodeError)
+        assert result.reason == expected, result
+
+
+@PROPERTY
+@given(doc=any_datagram, data=st.data())
+def test_truncated_anywhere_is_not_json(doc: Doc, data: st.DataObject) -> None:
+    raw = encode(doc)
+    end = data.draw(st.integers(0, len(raw) - 1), label="end")
+    result = decoded_or_refused(raw[:end])
+    assert isinstance(result, DecodeError)
+    assert result.reason == "not_json"
+
+
+@PROPERTY
+@given(first=any_datagram, second=any_datagram, data=st.data())
+def test_two_datagrams_spliced(first: Doc, second: Doc, data: st.DataObject) -> None:
+    a, b = encode(first), encode(second)
+    cut_a = data.draw(st.integers(0, len(a)), label="cut_a")
+    cut_b = data.draw(st.integers(0, len(b)), label="cut_b")
+    decoded_or_refused(a[:cut_a] + b[cut_b:])
+
+
+@PROPERTY
+@given(doc=any_datagram, junk=st.binary(min_size=1, max_size=8), data=st.data())
+def test_random_bytes_inserted(doc: Doc, junk: bytes, data: st.DataObject) -> None:
+    raw = encode(doc)
+    at = data.draw(st.integers(0, len(raw)), label="at")
+    decoded_or_refused(raw[:at] + junk + raw[at:])
+
+
+@PROPERTY
+@given(doc=any_datagram, data=st.data())
+def test_random_bytes_overwritten(doc: Doc, data: st.DataObject) -> None:
+    raw = bytearray(encode(doc))
+    at = data.draw(st.integers(0, len(raw) - 1), label="at")
+    raw[at] = data.draw(st.integers(0, 255), label="byte")
+    decoded_or_refused(bytes(raw))
+
+
+@PROPERTY
+@given(blob=st.binary(max_size=256))
+def test_arbitrary_bytes(blob: bytes) -> None:
+    decoded_or_refused(blob)
+
+
+@PROPERTY
+@given(value=json_values)
+def test_arbitrary_json(value: Any) -> None:
+    result = decoded_or_refused(encode(value))
+    assert isinstance(result, DecodeError)
+    if not isinstance(value, dict):
+        assert result.reason == "not_object"
