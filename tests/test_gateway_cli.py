@@ -1,0 +1,190 @@
+"""``armada gateway`` as a process: config errors, --check, clean shutdown on signals."""
+
+from __future__ import annotations
+
+import asyncio
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+from gateway_support import Collector, free_tcp_port, gateway_config, wait_for, zenoh_client
+
+from armada.protocol.framing import MAX_LINE_BYTES
+from gateway.app import GatewayThread
+from gateway.push import PushPolicy
+from simulator import ArmSpec, SimulatorThread
+
+ARMADA = [sys.executable, "-m", "armada.cli"]
+
+
+def write_config(path: Path, *, arm_port: int, zenoh_port: int, extra: str = "") -> Path:
+    path.write_text(
+        f"""
+[gateway]
+id = "gw-cli"
+[zenoh]
+mode = "peer"
+listen = ["tcp/127.0.0.1:{zenoh_port}"]
+[metrics]
+listen = "127.0.0.1:0"
+[[arms]]
+id = "a1"
+host = "127.0.0.1"
+port = {arm_port}
+udp_port = 0
+{extra}
+"""
+    )
+    return path
+
+
+def test_check_accepts_a_valid_config(tmp_path: Path) -> None:
+    config = write_config(tmp_path / "gw.toml", arm_port=18080, zenoh_port=17447)
+    done = subprocess.run(
+        [*ARMADA, "gateway", "--check", "--config", str(config)],
+        capture_output=True,
+        text=True,
+        timeout=30,
+        check=False,
+    )
+    assert done.returncode == 0, done.stderr
+    assert "valid" in done.stdout and "a1" in done.stdout
+
+
+@pytest.mark.parametrize(
+    ("extra", "key"),
+    [
+        ('[[arms]]\nid = "a1"\nhost = "127.0.0.1"\n', "arms[1].id"),
+        ("udpport = 1\n", "udpport"),
+        ('report_ip = "not an address"\n', "report_ip"),
+    ],
+    ids=["duplicate-id", "unknown-key", "bad-address"],
+)
+@pytest.mark.parametrize("check", [True, False], ids=["check", "run"])
+def test_a_bad_config_exits_2_naming_the_key(
+    tmp_path: Path, extra: str, key: str, check: bool
+) -> None:
+    config = write_config(tmp_path / "gw.toml", arm_port=18080, zenoh_port=17447, extra=extra)
+    args = [*ARMADA, "gateway", "--config", str(config)] + (["--check"] if check else [])
+    done = subprocess.run(args, capture_output=True, text=True, timeout=30, check=False)
+    assert done.returncode == 2
+    assert key in done.stderr
+    assert str(config) in done.stderr
+
+
+def test_a_missing_config_file_exits_2(tmp_path: Path) -> None:
+    done = subprocess.run(
+        [*ARMADA, "gateway", "--config", str(tmp_path / "nope.toml")],
+        capture_output=True,
+        text=True,
+        timeout=30,
+        check=False,
+    )
+    assert done.returncode == 2
+    assert "nope.toml" in done.stderr
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
+def test_signal_stops_the_gateway_cleanly_within_2s(tmp_path: Path, sig: signal.Signals) -> None:
+    zenoh_port = free_tcp_port()
+    with SimulatorThread([ArmSpec(model="RM65-B")], host="127.0.0.1", base_port=0) as sim:
+        config = write_config(
+            tmp_path / "gw.toml", arm_port=sim.arms[0].tcp_port, zenoh_port=zenoh_port
+        )
+        proc = subprocess.Popen(
+            [*ARMADA, "gateway", "--config", str(config)],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        try:
+            time.sleep(0.5)  # the gateway's peer must be listening before we connect
+            got = Collector()
+            with zenoh_client(zenoh_port) as session:
+                sub = session.declare_subscriber("arm/a1/**", got)
+                wait_for(lambda: got.last("/joints"), timeout_s=20, what="joints from the process")
+                alive = list(session.liveliness().get("arm/a1/alive", timeout=2.0))
+                assert [str(r.ok.key_expr) for r in alive if r.ok is not None] == ["arm/a1/alive"]
+                started = time.monotonic()
+                proc.send_signal(sig)
+                code = proc.wait(timeout=5)
+                elapsed = time.monotonic() - started
+                sub.undeclare()
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+            _, stderr = proc.communicate(timeout=5)
+    assert code == 0, stderr
+    assert elapsed < 2.0, f"stopped after {elapsed:.2f}s"
+    assert "push connecting -> configuring" in stderr
+    assert "-> streaming" in stderr
+    assert "gateway gw-cli stopped" in stderr
+
+
+class LongLineController:
+    """A controller that answers every command with a line over the 64 KiB limit.
+
+    The simulator never does this; it stands in for a misbehaving controller.
+    """
+
+    def __init__(self) -> None:
+        self.connections = 0
+        self.port = 0
+        self._ready = threading.Event()
+        self._loop = asyncio.new_event_loop()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self) -> None:
+        asyncio.set_event_loop(self._loop)
+        server = self._loop.run_until_complete(asyncio.start_server(self._serve, "127.0.0.1", 0))
+        self.port = server.sockets[0].getsockname()[1]
+        self._ready.set()
+        self._loop.run_forever()
+        server.close()
+        self._loop.run_until_complete(server.wait_closed())
+
+    async def _serve(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        self.connections += 1
+        try:
+            await reader.readuntil(b"\r\n")
+            writer.write(b'{"state":"arm_software_info","x":"' + b"x" * MAX_LINE_BYTES + b'"}\r\n')
+            await writer.drain()
+            await reader.read()  # until the gateway resets the connection
+        except (ConnectionError, asyncio.IncompleteReadError):
+            pass
+        finally:
+            writer.close()
+
+    def __enter__(self) -> LongLineController:
+        self._thread.start()
+        self._ready.wait(5)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._loop.call_soon_threadsafe(self._loop.stop)
+        self._thread.join(5)
+
+
+@pytest.fixture
+def long_line_controller() -> Iterator[LongLineController]:
+    with LongLineController() as controller:
+        yield controller
+
+
+def test_a_reply_line_over_64k_resets_the_connection_and_is_counted(
+    long_line_controller: LongLineController,
+) -> None:
+    config = gateway_config(
+        [{"id": "a1", "port": long_line_controller.port}], zenoh_port=free_tcp_port()
+    )
+    policy = PushPolicy(backoff_initial_s=0.05, backoff_max_s=0.1)
+    with GatewayThread(config, policy=policy) as gateway:
+        monitor = gateway.arms["a1"].monitor
+        wait_for(lambda: monitor.counters.tcp_lines_too_long >= 2, what="two resets")
+        assert long_line_controller.connections >= 2
+        assert monitor.push_state in ("down", "connecting", "configuring")
