@@ -222,6 +222,9 @@ class SimulatorThread:
         self.stop()
 
     def start(self, timeout_s: float = 10.0) -> None:
+        """Start the thread and wait until every port is bound (no-op when started)."""
+        if self._thread.ident is not None:
+            return
         self._thread.start()
         if not self._ready.wait(timeout_s):
             raise SimulatorError(f"simulator did not start within {timeout_s} s")

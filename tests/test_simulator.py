@@ -1,0 +1,503 @@
+"""The simulator's TCP command channel and UDP push, over real sockets on 127.0.0.1."""
+
+from __future__ import annotations
+
+import json
+import math
+import socket
+import time
+from collections.abc import Iterator
+from typing import Any
+
+import pytest
+
+from armada.protocol import decode_datagram
+from simulator import ArmSpec, SimulatorThread
+from simulator.faults import FaultState
+from simulator.signals import Layout, SignalModel
+
+ALL_CUSTOM = {
+    "joint_speed": True,
+    "lift_state": True,
+    "expand_state": True,
+    "arm_current_status": True,
+    "aloha_state": True,
+    "hand": True,
+    "rm_plus_base": True,
+    "rm_plus_state": True,
+}
+DEFAULT_CUSTOM = dict.fromkeys(ALL_CUSTOM, False)
+DEFAULT_PUSH: dict[str, Any] = {
+    "command": "get_realtime_push",
+    "cycle": 1,
+    "enable": False,
+    "port": 8089,
+    "ip": "",
+    "force_coordinate": 0,
+    "custom": DEFAULT_CUSTOM,
+}
+
+
+class Client:
+    """A TCP client speaking the controller's ``\\r\\n`` JSON lines."""
+
+    def __init__(self, port: int) -> None:
+        self.sock = socket.create_connection(("127.0.0.1", port), timeout=2.0)
+        self._buffer = b""
+
+    def send(self, message: dict[str, Any] | bytes) -> None:
+        data = message if isinstance(message, bytes) else json.dumps(message).encode()
+        self.sock.sendall(data + b"\r\n")
+
+    def line(self) -> bytes:
+        """One reply line, terminator checked and removed."""
+        while b"\n" not in self._buffer:
+            chunk = self.sock.recv(65536)
+            if not chunk:
+                raise ConnectionError("closed")
+            self._buffer += chunk
+        line, _, self._buffer = self._buffer.partition(b"\n")
+        assert line.endswith(b"\r"), line
+        return line[:-1]
+
+    def call(self, message: dict[str, Any] | bytes) -> Any:
+        self.send(message)
+        return json.loads(self.line())
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+class Receiver:
+    """A UDP socket on 127.0.0.1 that a push can be pointed at."""
+
+    def __init__(self) -> None:
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+        self.sock.bind(("127.0.0.1", 0))
+        self.port: int = self.sock.getsockname()[1]
+
+    def next(self, timeout_s: float = 2.0) -> bytes:
+        self.sock.settimeout(timeout_s)
+        return self.sock.recv(65536)
+
+    def collect(self, seconds: float) -> list[bytes]:
+        found: list[bytes] = []
+        end = time.monotonic() + seconds
+        while (left := end - time.monotonic()) > 0:
+            self.sock.settimeout(left)
+            try:
+                found.append(self.sock.recv(65536))
+            except TimeoutError:
+                break
+        return found
+
+    def drain(self) -> None:
+        self.sock.setblocking(False)
+        try:
+            while True:
+                self.sock.recv(65536)
+        except BlockingIOError:
+            pass
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+def push_request(port: int, **extra: Any) -> dict[str, Any]:
+    return {
+        "command": "set_realtime_push",
+        "cycle": 1,
+        "enable": True,
+        "port": port,
+        "ip": "127.0.0.1",
+        **extra,
+    }
+
+
+@pytest.fixture
+def receiver() -> Iterator[Receiver]:
+    rx = Receiver()
+    yield rx
+    rx.close()
+
+
+@pytest.fixture
+def sim7() -> Iterator[SimulatorThread]:
+    spec = ArmSpec(model="RM75-6F", motion=False, sections=frozenset({"lift", "hand"}))
+    with SimulatorThread([spec], base_port=0) as sim:
+        yield sim
+
+
+def test_sdk_connect_commands_get_the_accepted_replies(sim7: SimulatorThread) -> None:
+    client = Client(sim7.arms[0].tcp_port)
+    expected: dict[str, dict[str, Any]] = {
+        "get_arm_software_info": {"state": "arm_software_info", "Product_version": "RM75-6F"},
+        "get_arm_current_trajectory": {
+            "state": "arm_current_trajectory",
+            "type": "none",
+            "data": [0] * 7,
+        },
+        "get_realtime_push": DEFAULT_PUSH,
+        "get_current_work_frame": {
+            "state": "current_work_frame",
+            "frame_name": "World",
+            "pose": [0] * 6,
+        },
+        "get_current_tool_frame": {
+            "state": "current_tool_frame",
+            "tool_name": "Arm_Tip",
+            "pose": [0] * 6,
+            "payload": 0,
+            "position": [0, 0, 0],
+        },
+        "get_install_pose": {"state": "install_pose", "pose": [0, 0, 0]},
+    }
+    for command, reply in expected.items():
+        assert client.call({"command": command}) == reply
+    limits = {
+        "get_joint_min_pos": ("joint_min_pos", "min_pos"),
+        "get_joint_max_pos": ("joint_max_pos", "max_pos"),
+        "get_joint_max_acc": ("joint_max_acc", "joint_acc"),
+        "get_joint_max_speed": ("joint_max_speed", "joint_speed"),
+    }
+    for command, (state, key) in limits.items():
+        reply = client.call({"command": command})
+        assert reply["state"] == state
+        assert len(reply[key]) == 7
+        assert all(isinstance(v, int) for v in reply[key])
+    dh = client.call({"command": "get_DH_data"})
+    assert dh["command"] == "get_DH_data"
+    assert all(dh[f"joint_{j}"] == [0, 0, 0, 0] for j in range(1, 8))
+    assert sim7.arms[0].commands_received == [*expected, *limits, "get_DH_data"]
+    client.close()
+
+
+def test_six_dof_model_reports_six_joints() -> None:
+    with SimulatorThread([ArmSpec(model="RM65-B")], base_port=0) as sim:
+        client = Client(sim.arms[0].tcp_port)
+        assert client.call({"command": "get_arm_software_info"})["Product_version"] == "RM65-B"
+        assert len(client.call({"command": "get_arm_current_trajectory"})["data"]) == 6
+        assert len(client.call({"command": "get_joint_max_pos"})["max_pos"]) == 6
+        client.close()
+
+
+def test_set_get_round_trip_persists_across_connections(sim7: SimulatorThread) -> None:
+    first = Client(sim7.arms[0].tcp_port)
+    request = push_request(40001, cycle=4, force_coordinate=2, custom={"joint_speed": True})
+    assert first.call(request) == {"command": "set_realtime_push", "state": True}
+    first.close()
+    second = Client(sim7.arms[0].tcp_port)
+    reply = second.call({"command": "get_realtime_push"})
+    assert reply == {
+        **DEFAULT_PUSH,
+        "cycle": 4,
+        "enable": True,
+        "port": 40001,
+        "ip": "127.0.0.1",
+        "force_coordinate": 2,
+        "custom": {**DEFAULT_CUSTOM, "joint_speed": True},
+    }
+    assert sim7.arms[0].push_target == ("127.0.0.1", 40001)
+    second.close()
+
+
+def test_custom_keys_left_out_keep_their_value(sim7: SimulatorThread) -> None:
+    client = Client(sim7.arms[0].tcp_port)
+    client.call(push_request(40002, custom={"joint_speed": True, "hand": True}))
+    client.call(push_request(40002, custom={"hand": False, "lift_state": True}))
+    client.call(push_request(40002))  # no custom at all: nothing changes
+    custom = client.call({"command": "get_realtime_push"})["custom"]
+    assert custom == {**DEFAULT_CUSTOM, "joint_speed": True, "lift_state": True}
+    client.close()
+
+
+@pytest.mark.parametrize(
+    "change",
+    [
+        {"port": 0},
+        {"port": 70000},
+        {"cycle": 0},
+        {"enable": "yes"},
+        {"ip": "192.168.1.10"},
+        {"ip": "not-an-ip"},
+        {"custom": {"hand": "on"}},
+    ],
+)
+def test_bad_set_realtime_push_is_refused_and_changes_nothing(
+    sim7: SimulatorThread, change: dict[str, Any]
+) -> None:
+    client = Client(sim7.arms[0].tcp_port)
+    reply = client.call({**push_request(40003), **change})
+    assert reply == {"command": "set_realtime_push", "state": False}
+    assert client.call({"command": "get_realtime_push"}) == DEFAULT_PUSH
+    assert sim7.arms[0].push_target is None
+    client.close()
+
+
+def test_unknown_and_malformed_commands_get_errors_and_the_connection_survives(
+    sim7: SimulatorThread,
+) -> None:
+    client = Client(sim7.arms[0].tcp_port)
+    reply = client.call({"command": "set_joint_teach", "x": 1})
+    assert reply["command"] == "set_joint_teach"
+    assert reply["state"] is False
+    assert "unknown command" in reply["error"]
+    for bad in (b'{"command": "get_real', b"[1,2]", b'{"nocommand":1}', b"\xff\xfe"):
+        reply = client.call(bad)
+        assert reply["state"] is False
+        assert reply["error"]
+    assert client.call({"command": "get_install_pose"})["state"] == "install_pose"
+    assert "set_joint_teach" in sim7.arms[0].commands_received
+    client.close()
+
+
+def test_line_over_64_kib_closes_only_that_connection(sim7: SimulatorThread) -> None:
+    other = Client(sim7.arms[0].tcp_port)
+    client = Client(sim7.arms[0].tcp_port)
+    client.sock.sendall(b'{"command":"' + b"x" * (65 * 1024))
+    client.sock.settimeout(2.0)
+    with pytest.raises((ConnectionError, OSError)):
+        while client.sock.recv(65536):
+            pass
+        raise ConnectionError("closed")
+    assert other.call({"command": "get_install_pose"})["state"] == "install_pose"
+    other.close()
+    client.close()
+
+
+def test_several_clients_at_once_each_get_their_replies(sim7: SimulatorThread) -> None:
+    clients = [Client(sim7.arms[0].tcp_port) for _ in range(5)]
+    for client in clients:
+        client.send({"command": "get_install_pose"})
+        client.send({"command": "get_current_work_frame"})
+    for client in clients:
+        assert json.loads(client.line())["state"] == "install_pose"
+        assert json.loads(client.line())["state"] == "current_work_frame"
+        client.close()
+    assert sim7.arms[0].commands_received.count("get_install_pose") == 5
+
+
+def test_replies_are_split_correctly_when_commands_arrive_in_one_segment(
+    sim7: SimulatorThread,
+) -> None:
+    client = Client(sim7.arms[0].tcp_port)
+    client.sock.sendall(b'{"command":"get_install_pose"}\r\n{"command":"get_DH')
+    time.sleep(0.05)
+    client.sock.sendall(b'_data"}\r\n')
+    assert json.loads(client.line())["state"] == "install_pose"
+    assert json.loads(client.line())["command"] == "get_DH_data"
+    client.close()
+
+
+def test_nothing_is_pushed_until_a_target_is_named(
+    sim7: SimulatorThread, receiver: Receiver
+) -> None:
+    client = Client(sim7.arms[0].tcp_port)
+    time.sleep(0.2)
+    assert sim7.arms[0].datagrams_sent == 0
+    assert sim7.arms[0].push_target is None
+    client.call(push_request(receiver.port))
+    decode_datagram(receiver.next())
+    client.close()
+
+
+def test_empty_ip_pushes_to_the_connected_client(sim7: SimulatorThread, receiver: Receiver) -> None:
+    client = Client(sim7.arms[0].tcp_port)
+    assert client.call(push_request(receiver.port, ip=""))["state"] is True
+    assert sim7.arms[0].push_target == ("127.0.0.1", receiver.port)
+    decode_datagram(receiver.next())
+    client.close()
+    deadline = time.monotonic() + 2.0
+    while sim7.arms[0].push_target is not None and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert sim7.arms[0].push_target is None  # nobody connected: nowhere to push
+
+
+def test_push_rate_follows_the_cycle() -> None:
+    spec = ArmSpec(dof=6)
+    fast, slow = Receiver(), Receiver()
+    with SimulatorThread([spec, spec], base_port=0) as sim:
+        Client(sim.arms[0].tcp_port).call(push_request(fast.port, cycle=1))
+        Client(sim.arms[1].tcp_port).call(push_request(slow.port, cycle=2))
+        fast.collect(0.2)
+        slow.drain()
+        start = time.monotonic()
+        sent_fast = sim.arms[0].datagrams_sent
+        received = fast.collect(2.0)
+        elapsed = time.monotonic() - start
+        slow_received = slow.collect(0.01)
+        sent_fast = sim.arms[0].datagrams_sent - sent_fast
+    fast_rate = len(received) / elapsed
+    slow_rate = (len(slow_received)) / elapsed
+    assert fast_rate >= 190, f"{fast_rate:.0f}/s at cycle 1 (sent {sent_fast})"
+    assert fast_rate <= 210
+    assert 90 <= slow_rate <= 106, f"{slow_rate:.0f}/s at cycle 2"
+    fast.close()
+    slow.close()
+
+
+def test_send_errors_do_not_stop_the_push(receiver: Receiver) -> None:
+    with SimulatorThread([ArmSpec()], base_port=0) as sim:
+        client = Client(sim.arms[0].tcp_port)
+        dead = Receiver()
+        dead_port = dead.port
+        dead.close()  # nobody listens there now
+        client.call(push_request(dead_port))
+        time.sleep(0.2)
+        client.call(push_request(receiver.port))
+        decode_datagram(receiver.next())
+        client.close()
+
+
+SECTION_CASES = [
+    (
+        "RM75-6F",
+        frozenset({"lift", "expand", "hand", "aloha", "plus"}),
+        ALL_CUSTOM,
+        {
+            "joint_speed",
+            "six_force_sensor",
+            "lift_state",
+            "hand",
+            "aloha_state",
+            "arm_current_status",
+            "rm_plus_state",
+            "rm_plus_base",
+        },
+    ),
+    (
+        "RM75-6F",
+        frozenset({"expand"}),
+        ALL_CUSTOM,
+        {"joint_speed", "six_force_sensor", "expand_state", "arm_current_status"},
+    ),
+    ("RM65-ZF", frozenset(), ALL_CUSTOM, {"joint_speed", "one_force_sensor", "arm_current_status"}),
+    ("RM65-B", frozenset({"lift", "hand", "aloha", "plus"}), {"hand": True}, {"hand"}),
+    ("GEN72-B", frozenset({"lift", "plus"}), {}, set()),
+]
+OPTIONAL = {
+    "joint_speed",
+    "six_force_sensor",
+    "one_force_sensor",
+    "lift_state",
+    "expand_state",
+    "hand",
+    "aloha_state",
+    "arm_current_status",
+    "rm_plus_state",
+    "rm_plus_base",
+}
+
+
+@pytest.mark.parametrize(("model", "sections", "custom", "present"), SECTION_CASES)
+def test_sections_present_only_when_model_and_custom_enable_them(
+    receiver: Receiver,
+    model: str,
+    sections: frozenset[str],
+    custom: dict[str, bool],
+    present: set[str],
+) -> None:
+    with SimulatorThread([ArmSpec(model=model, sections=sections)], base_port=0) as sim:
+        Client(sim.arms[0].tcp_port).call(push_request(receiver.port, custom=custom))
+        raw = json.loads(receiver.next())
+    found = {k for k in OPTIONAL if k in raw or k in raw["joint_status"]}
+    assert found == present
+
+
+@pytest.mark.parametrize("firmware", ["current", "legacy"])
+@pytest.mark.parametrize("dof", [6, 7])
+def test_both_firmware_formats_decode(receiver: Receiver, firmware: str, dof: int) -> None:
+    spec = ArmSpec(dof=dof, firmware=firmware, motion=False)  # type: ignore[arg-type]
+    with SimulatorThread([spec], base_port=0) as sim:
+        Client(sim.arms[0].tcp_port).call(push_request(receiver.port, custom=ALL_CUSTOM))
+        data = receiver.next()
+    state = decode_datagram(data)
+    assert state.dof == dof
+    assert state.firmware_format == firmware
+    assert state.joints.position_deg == list(spec.home_deg)
+    assert state.errors == []
+    raw = json.loads(data)
+    if firmware == "current":
+        assert raw["err"] == [0]
+        assert "arm_err" not in raw
+    else:
+        assert raw["arm_err"] == 0
+        assert raw["sys_err"] == 0
+        assert "err" not in raw
+
+
+def test_motion_false_publishes_constant_values(receiver: Receiver) -> None:
+    with SimulatorThread([ArmSpec(model="RM75-B", motion=False)], base_port=0) as sim:
+        Client(sim.arms[0].tcp_port).call(push_request(receiver.port, custom=ALL_CUSTOM))
+        datagrams = receiver.collect(0.3)
+    assert len(datagrams) > 20
+    assert len(set(datagrams)) == 1
+    raw = json.loads(datagrams[0])
+    assert raw["arm_current_status"] == "idle"
+    assert raw["joint_status"]["joint_position"] == [0, 20000, 0, 70000, 0, 90000, 0]
+
+
+def _quat_from_euler(rx: float, ry: float, rz: float) -> list[float]:
+    cr, sr = math.cos(rx / 2), math.sin(rx / 2)
+    cp, sp = math.cos(ry / 2), math.sin(ry / 2)
+    cy, sy = math.cos(rz / 2), math.sin(rz / 2)
+    return [
+        cr * cp * cy + sr * sp * sy,
+        sr * cp * cy - cr * sp * sy,
+        cr * sp * cy + sr * cp * sy,
+        cr * cp * sy - sr * sp * cy,
+    ]
+
+
+@pytest.mark.parametrize("dof", [6, 7])
+def test_motion_is_smooth_within_limits_and_looks_real(dof: int) -> None:
+    spec = ArmSpec(dof=dof)
+    model = SignalModel(spec, index=3, start_s=0.0)
+    layout = Layout(joint_speed=True, arm_current_status=True)
+    faults = FaultState()
+    statuses: set[str] = set()
+    previous: list[int] | None = None
+    currents: list[list[int]] = []
+    for step in range(0, 30_000, 5):  # 30 s at 5 ms
+        raw = model.datagram(step / 1000.0, layout, faults)
+        state = decode_datagram(json.dumps(raw).encode())
+        joints = raw["joint_status"]
+        statuses.add(raw["arm_current_status"])
+        for value, (low, high) in zip(state.joints.position_deg, spec.limits_deg, strict=True):
+            assert low <= value <= high
+        if previous is not None:  # < 0.5 deg per 5 ms: no jumps
+            assert (
+                max(abs(a - b) for a, b in zip(joints["joint_position"], previous, strict=True))
+                < 500
+            )
+        previous = joints["joint_position"]
+        currents.append(joints["joint_current"])
+        assert all(28.0 <= t <= 42.0 for t in state.joints.temperature_c)
+        assert all(23.0 <= v <= 25.0 for v in state.joints.voltage_v)
+        quat = state.pose.quat_wxyz
+        assert math.isclose(math.sqrt(sum(q * q for q in quat)), 1.0, abs_tol=1e-5)
+        expected = _quat_from_euler(*state.pose.euler_rad)
+        same = max(abs(a - b) for a, b in zip(quat, expected, strict=True))
+        flipped = max(abs(a + b) for a, b in zip(quat, expected, strict=True))
+        assert min(same, flipped) < 2e-3
+    assert statuses == {"move_J", "idle"}
+    assert len({tuple(c) for c in currents}) > 100  # currents follow the motion
+
+
+def test_arms_of_one_spec_move_differently(receiver: Receiver) -> None:
+    first = SignalModel(ArmSpec(), index=0, start_s=0.0).datagram(7.0, Layout(), FaultState())
+    second = SignalModel(ArmSpec(), index=1, start_s=0.0).datagram(7.0, Layout(), FaultState())
+    assert first["joint_status"]["joint_position"] != second["joint_status"]["joint_position"]
+
+
+def test_simulator_thread_stops_quickly() -> None:
+    sim = SimulatorThread([ArmSpec()] * 3, base_port=0)
+    sim.start()
+    client = Client(sim.arms[0].tcp_port)
+    start = time.monotonic()
+    sim.stop()
+    assert time.monotonic() - start < 1.0
+    with pytest.raises(OSError):
+        Client(sim.arms[1].tcp_port)
+    client.close()
