@@ -117,5 +117,16 @@ def test_official_sdk_connects_sets_the_push_and_receives_states(model: str) -> 
     assert "set_realtime_push" in commands
 
 
+@pytest.mark.slow
+def test_sdk_reports_a_parse_error_for_the_legacy_format() -> None:
+    """Why ``current`` is the default: the SDK flags legacy datagrams (no ``err``) as bad."""
+    spec = ArmSpec(model="RM65-B", firmware="legacy", motion=False)
+    with SimulatorThread([spec], base_port=0) as sim:
+        result = _run_child(sim.arms[0].tcp_port)
+    assert result["set"] == 0
+    assert result["count"] >= 20
+    assert result["last"]["errCode"] == -3
+
+
 if __name__ == "__main__":
     _child(int(sys.argv[1]), int(sys.argv[2]))
