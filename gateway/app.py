@@ -21,6 +21,7 @@ from dataclasses import dataclass, field, replace
 import zenoh
 
 from gateway.config import ArmConfig, GatewayConfig
+from gateway.metrics import MetricsServer, start_metrics_server
 from gateway.monitor import ArmMonitor, PushState
 from gateway.publisher import ArmPublisher, ReliableSender
 from gateway.push import PushOwner, PushPolicy, PushRequest
@@ -73,6 +74,9 @@ class Gateway:
         self._stop: asyncio.Event | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._on_ready: list[Callable[[Gateway], None]] = []
+        self._metrics: MetricsServer | None = None
+        #: The bound Prometheus port (``[metrics] listen`` may ask for 0), once ready.
+        self.metrics_port: int | None = None
 
     def stop(self) -> None:
         """Thread-safe: ask ``run`` to finish."""
@@ -91,6 +95,8 @@ class Gateway:
         try:
             await self._serve(session, sender)
         finally:
+            if self._metrics is not None:
+                self._metrics.close()
             for arm in self.arms.values():
                 arm.transport.close()
                 with contextlib.suppress(zenoh.ZError):
@@ -103,6 +109,13 @@ class Gateway:
         assert self._loop is not None and self._stop is not None
         for arm_config in self.config.arms:
             self.arms[arm_config.id] = await self._start_arm(arm_config, session, sender)
+        metrics = self.config.metrics
+        self._metrics = start_metrics_server(
+            [arm.monitor for arm in self.arms.values()],
+            host=metrics.listen_host,
+            port=metrics.listen_port,
+        )
+        self.metrics_port = self._metrics.port
         _logger.info(
             "gateway %s serving %d arm(s): %s",
             self.config.gateway.id,

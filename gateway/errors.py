@@ -54,3 +54,13 @@ class ConfigError(GatewayError):
     def problem(self) -> str:
         """What is wrong with the first problem's setting."""
         return self.problems[0].problem
+
+
+class MetricsListenError(GatewayError):
+    """The Prometheus exporter cannot listen on ``[metrics] listen``."""
+
+    def __init__(self, host: str, port: int, reason: str) -> None:
+        super().__init__(f"cannot serve metrics on {host}:{port}: {reason} (see [metrics] listen)")
+        self.host = host
+        self.port = port
+        self.reason = reason

@@ -1,0 +1,382 @@
+"""The Prometheus exporter: every arm's latest state, read at scrape time.
+
+``GatewayCollector.collect`` builds fresh metric families from the monitors each time
+``/metrics`` is scraped; nothing is updated per datagram, so the receive path pays nothing
+for metrics. The collector runs on the HTTP server's thread while the event loop keeps
+writing the monitors: it reads each attribute into a local once, and an arm whose state
+cannot be read (half-updated, malformed) is skipped and counted, never failing the scrape.
+
+Value series (temperatures, positions, errors, status, force, lift, expand) exist only
+while the arm is fresh; when it goes stale they vanish instead of freezing, and
+``armada_arm_up`` drops to 0. Identity, link and counter series stay. Every metric is
+documented in docs/metrics.md: they are the product's interface.
+"""
+
+from __future__ import annotations
+
+import logging
+import socket
+import threading
+from collections.abc import Iterator, Sequence
+from wsgiref.simple_server import WSGIRequestHandler, make_server
+
+from prometheus_client import CollectorRegistry
+from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, Metric
+from prometheus_client.exposition import ThreadingWSGIServer, make_wsgi_app
+from prometheus_client.registry import Collector
+
+from armada.protocol import ArmState
+from armada.protocol.errors import DECODE_REASONS
+from gateway.errors import MetricsListenError
+from gateway.monitor import PUSH_STATES, REASSERT_REASONS, ArmMonitor
+
+_logger = logging.getLogger(__name__)
+
+#: Every ``arm_current_status`` the vendor documents (spelling included); each gets a series.
+KNOWN_STATUSES: tuple[str, ...] = (
+    "idle",
+    "move_L",
+    "move_J",
+    "move_C",
+    "move_S",
+    "move_through_joint",
+    "move_through_pose",
+    "move_through_force_pose",
+    "move_through_current",
+    "stop",
+    "slow_stop",
+    "pause",
+    "current_drag",
+    "sensor_drag",
+    "tech_demonstration",
+    "trajectory_reproducton",
+    "move_init_position",
+    "movev_canfd",
+)
+AXES: tuple[str, ...] = ("x", "y", "z")
+#: A one-axis force sensor's single value is exported on this axis.
+ONE_AXIS_AXIS = "z"
+MILLIAMPERE_PER_AMPERE = 1000.0
+#: How often the HTTP server checks for shutdown (bounds how long ``close`` waits).
+SHUTDOWN_POLL_S = 0.05
+
+Family = GaugeMetricFamily | CounterMetricFamily
+Row = tuple[Family, Sequence[str], float]
+
+
+class _Scrape:
+    """The metric families of one scrape, created empty and filled arm by arm."""
+
+    def __init__(self) -> None:
+        self.families: list[Metric] = []
+        arm = ["arm"]
+        joint = ["arm", "joint"]
+        g, c = self._gauge, self._counter
+        self.up = g("armada_arm_up", "1 while fresh datagrams arrive, 0 when stale or down", arm)
+        self.last_ts = g(
+            "armada_arm_last_datagram_timestamp_seconds",
+            "Gateway receive time (Unix) of the last accepted datagram",
+            arm,
+        )
+        self.info = g(
+            "armada_arm_info",
+            "Identity of the arm; always 1",
+            ["arm", "host", "model", "dof", "firmware_format"],
+        )
+        self.connected = g(
+            "armada_controller_connected", "1 while the TCP link to the controller is up", arm
+        )
+        self.push_state = g(
+            "armada_push_state", "1 for the current push state, 0 for the others", ["arm", "state"]
+        )
+        self.rate = g(
+            "armada_arm_receive_rate_hz", "Accepted datagrams per second over the last 10 s", arm
+        )
+        self.period = g(
+            "armada_arm_push_period_seconds", "Configured push period (cycle x 5 ms)", arm
+        )
+        self.datagrams = c("armada_udp_datagrams", "Datagrams decoded and accepted", arm)
+        self.decode_errors = c(
+            "armada_udp_decode_errors", "Datagrams refused by the decoder", ["arm", "reason"]
+        )
+        self.rejected = c(
+            "armada_udp_rejected", "Datagrams dropped before decoding (all arms)", ["reason"]
+        )
+        self.relay_errors = c(
+            "armada_udp_relay_errors", "Failed relays of a datagram to a relay target", arm
+        )
+        self.reassertions = c(
+            "armada_push_reassertions", "set_realtime_push sent again", ["arm", "reason"]
+        )
+        self.takeovers = c(
+            "armada_push_takeovers", "Times another tool redirected the arm's push", arm
+        )
+        self.lines_too_long = c(
+            "armada_controller_tcp_lines_too_long",
+            "Controller TCP connections reset for a line over the framing limit",
+            arm,
+        )
+        self.skipped = c(
+            "armada_metrics_collect_errors",
+            "Scrapes that skipped the arm because its state could not be read",
+            arm,
+        )
+        self.error_code = g(
+            "armada_arm_error_code", "First active non-zero arm/system code, 0 when healthy", arm
+        )
+        self.active_errors = g(
+            "armada_arm_active_errors",
+            "Active arm, system, joint, lift and expand faults (one per joint error bit)",
+            arm,
+        )
+        self.error_active = g(
+            "armada_arm_error_active",
+            "1 for each active fault; series exist only while active",
+            ["arm", "source", "code", "text", "joint"],
+        )
+        self.status = g(
+            "armada_arm_status",
+            "1 for the arm's current status, 0 for the others",
+            ["arm", "status"],
+        )
+        self.temperature = g("armada_joint_temperature_celsius", "Joint temperature", joint)
+        self.current = g("armada_joint_current_amperes", "Joint motor current", joint)
+        self.voltage = g("armada_joint_voltage_volts", "Joint supply voltage", joint)
+        self.position = g("armada_joint_position_degrees", "Joint angle", joint)
+        self.speed = g("armada_joint_speed_rpm", "Joint speed (only when pushed)", joint)
+        self.enabled = g("armada_joint_enabled", "1 when the joint is enabled", joint)
+        self.joint_error = g("armada_joint_error_code", "Joint error bit flags, raw", joint)
+        force = ["arm", "axis", "kind"]
+        self.force = g("armada_force_newtons", "Force sensor force (raw or external)", force)
+        self.torque = g(
+            "armada_torque_newton_meters", "Force sensor torque (raw or external)", force
+        )
+        self.force_info = g(
+            "armada_force_sensor_info",
+            "Force sensor type and frame; always 1",
+            ["arm", "sensor", "frame"],
+        )
+        self.lift_height = g("armada_lift_height_meters", "Lift height", arm)
+        self.lift_position = g("armada_lift_position_degrees", "Lift joint angle", arm)
+        self.lift_current = g("armada_lift_current_amperes", "Lift motor current", arm)
+        self.lift_enabled = g("armada_lift_enabled", "1 when the lift is enabled", arm)
+        self.lift_error = g("armada_lift_error_code", "Lift error bit flags, raw", arm)
+        self.expand_position = g("armada_expand_position_degrees", "Expansion joint angle", arm)
+        self.expand_current = g("armada_expand_current_amperes", "Expansion joint current", arm)
+        self.expand_enabled = g(
+            "armada_expand_enabled", "1 when the expansion joint is enabled", arm
+        )
+        self.expand_error = g(
+            "armada_expand_error_code", "Expansion joint error bit flags, raw", arm
+        )
+        self.expand_mode = g(
+            "armada_expand_mode", "1 for the expansion joint's current mode", ["arm", "mode"]
+        )
+
+    def _gauge(self, name: str, doc: str, labels: list[str]) -> GaugeMetricFamily:
+        family = GaugeMetricFamily(name, doc, labels=labels)
+        self.families.append(family)
+        return family
+
+    def _counter(self, name: str, doc: str, labels: list[str]) -> CounterMetricFamily:
+        family = CounterMetricFamily(name, doc, labels=labels)
+        self.families.append(family)
+        return family
+
+
+class GatewayCollector(Collector):
+    """Builds every ``armada_*`` metric from the monitors at each scrape."""
+
+    def __init__(self, monitors: Sequence[ArmMonitor]) -> None:
+        self._monitors = tuple(monitors)
+        self._skipped = dict.fromkeys((m.arm_id for m in self._monitors), 0)
+
+    def collect(self) -> Iterator[Metric]:
+        scrape = _Scrape()
+        rejected = 0
+        for monitor in self._monitors:
+            arm_id = monitor.arm_id
+            try:
+                rows = _arm_rows(scrape, monitor)
+                rejected += monitor.counters.rejected
+            except Exception:
+                self._skipped[arm_id] += 1
+                _logger.warning("metrics: arm %s skipped in this scrape", arm_id, exc_info=True)
+                rows = []
+            for family, labels, value in rows:
+                family.add_metric(labels, value)
+            scrape.skipped.add_metric([arm_id], self._skipped[arm_id])
+        scrape.rejected.add_metric(["unknown_source"], rejected)
+        yield from scrape.families
+
+
+def _arm_rows(s: _Scrape, monitor: ArmMonitor) -> list[Row]:
+    """Every sample of one arm, staged so that a failure leaves none half-written."""
+    arm = monitor.arm_id
+    state = monitor.latest
+    fresh = monitor.fresh and state is not None
+    rows = _link_rows(s, monitor, arm, state, fresh)
+    if fresh and state is not None:
+        _error_rows(s, rows, arm, state)
+        _status_rows(s, rows, arm, state.status)
+        _joint_rows(s, rows, arm, state)
+        _force_rows(s, rows, arm, state)
+        _lift_expand_rows(s, rows, arm, state)
+    return rows
+
+
+def _link_rows(
+    s: _Scrape, monitor: ArmMonitor, arm: str, state: ArmState | None, fresh: bool
+) -> list[Row]:
+    """The series that stay while the arm is stale: identity, link, rates, counters."""
+    counters = monitor.counters
+    push_state = monitor.push_state
+    last_ts = monitor.last_datagram_ts
+    dof = "" if state is None else str(state.dof)
+    firmware = "" if state is None else state.firmware_format
+    rows: list[Row] = [
+        (s.up, [arm], 1.0 if fresh else 0.0),
+        (s.info, [arm, monitor.host, monitor.info.model, dof, firmware], 1.0),
+        (s.connected, [arm], 1.0 if monitor.controller_connected else 0.0),
+        (s.rate, [arm], monitor.rate_hz),
+        (s.period, [arm], monitor.push_period_s),
+        (s.datagrams, [arm], counters.datagrams),
+        (s.relay_errors, [arm], counters.relay_errors),
+        (s.takeovers, [arm], counters.takeovers),
+        (s.lines_too_long, [arm], counters.tcp_lines_too_long),
+    ]
+    if last_ts > 0:
+        rows.append((s.last_ts, [arm], last_ts))
+    rows.extend((s.push_state, [arm, p], 1.0 if p == push_state else 0.0) for p in PUSH_STATES)
+    decode_errors = counters.decode_errors
+    rows.extend((s.decode_errors, [arm, r], decode_errors.get(r, 0)) for r in DECODE_REASONS)
+    reassertions = counters.reassertions
+    rows.extend((s.reassertions, [arm, r], reassertions.get(r, 0)) for r in REASSERT_REASONS)
+    return rows
+
+
+def _error_rows(s: _Scrape, rows: list[Row], arm: str, state: ArmState) -> None:
+    codes = state.system_codes
+    errors = state.errors
+    rows.append((s.error_code, [arm], codes[0][1] if codes else 0))
+    rows.append((s.active_errors, [arm], len(errors)))
+    seen: set[tuple[str, ...]] = set()
+    for error in errors:
+        labels = (arm, error.source, error.hex, error.text, str(error.joint or ""))
+        if labels not in seen:  # the err list may repeat a code
+            seen.add(labels)
+            rows.append((s.error_active, labels, 1.0))
+
+
+def _status_rows(s: _Scrape, rows: list[Row], arm: str, status: str | None) -> None:
+    rows.extend((s.status, [arm, k], 1.0 if k == status else 0.0) for k in KNOWN_STATUSES)
+    if status and status not in KNOWN_STATUSES:
+        rows.append((s.status, [arm, status], 1.0))
+
+
+def _joint_rows(s: _Scrape, rows: list[Row], arm: str, state: ArmState) -> None:
+    joints = state.joints
+    speed = joints.speed_rpm
+    for i in range(state.dof):
+        labels = [arm, str(i + 1)]
+        rows.append((s.temperature, labels, joints.temperature_c[i]))
+        rows.append((s.current, labels, joints.current_ma[i] / MILLIAMPERE_PER_AMPERE))
+        rows.append((s.voltage, labels, joints.voltage_v[i]))
+        rows.append((s.position, labels, joints.position_deg[i]))
+        rows.append((s.enabled, labels, 1.0 if joints.enabled[i] else 0.0))
+        rows.append((s.joint_error, labels, joints.error_code[i]))
+        if speed is not None:
+            rows.append((s.speed, labels, speed[i]))
+
+
+def _force_rows(s: _Scrape, rows: list[Row], arm: str, state: ArmState) -> None:
+    force = state.force
+    if force is None:
+        return
+    rows.append((s.force_info, [arm, force.sensor, force.frame_name], 1.0))
+    axes = AXES if force.sensor == "six_axis" else (ONE_AXIS_AXIS,)
+    for kind, forces, torques in (
+        ("raw", force.force_n, force.torque_nm),
+        ("external", force.external_force_n, force.external_torque_nm),
+    ):
+        rows.extend((s.force, [arm, a, kind], v) for a, v in zip(axes, forces, strict=True))
+        rows.extend((s.torque, [arm, a, kind], v) for a, v in zip(AXES, torques, strict=False))
+
+
+def _lift_expand_rows(s: _Scrape, rows: list[Row], arm: str, state: ArmState) -> None:
+    lift = state.lift
+    if lift is not None:
+        rows.append((s.lift_height, [arm], lift.height_m))
+        rows.append((s.lift_position, [arm], lift.position_deg))
+        rows.append((s.lift_current, [arm], lift.current_ma / MILLIAMPERE_PER_AMPERE))
+        rows.append((s.lift_enabled, [arm], 1.0 if lift.enabled else 0.0))
+        rows.append((s.lift_error, [arm], lift.error_code))
+    expand = state.expand
+    if expand is not None:
+        rows.append((s.expand_position, [arm], expand.position_deg))
+        rows.append((s.expand_current, [arm], expand.current_ma / MILLIAMPERE_PER_AMPERE))
+        rows.append((s.expand_enabled, [arm], 1.0 if expand.enabled else 0.0))
+        rows.append((s.expand_error, [arm], expand.error_code))
+        rows.append((s.expand_mode, [arm, expand.mode_name], 1.0))
+
+
+def build_registry(monitors: Sequence[ArmMonitor]) -> CollectorRegistry:
+    """A private registry holding only the gateway's collector."""
+    registry = CollectorRegistry(auto_describe=False)
+    registry.register(GatewayCollector(monitors))
+    return registry
+
+
+# --- the HTTP endpoint -------------------------------------------------------------------
+
+
+class _QuietHandler(WSGIRequestHandler):
+    """No access log line per scrape."""
+
+    def log_message(self, format: str, *args: object) -> None:
+        return
+
+
+class MetricsServer:
+    """``/metrics`` (any path, as prometheus_client serves it) on its own daemon thread."""
+
+    def __init__(self, registry: CollectorRegistry, *, host: str, port: int) -> None:
+        self.registry = registry
+        self.host = host
+        try:
+            family, address = _listen_address(host, port)
+
+            class _Server(ThreadingWSGIServer):
+                address_family = family
+
+            self._httpd = make_server(
+                address, port, make_wsgi_app(registry), _Server, handler_class=_QuietHandler
+            )
+        except OSError as exc:
+            raise MetricsListenError(host, port, exc.strerror or str(exc)) from exc
+        self.port: int = self._httpd.server_port
+        self._thread = threading.Thread(
+            target=self._httpd.serve_forever,
+            kwargs={"poll_interval": SHUTDOWN_POLL_S},
+            name="armada-metrics",
+            daemon=True,
+        )
+        self._thread.start()
+
+    def close(self) -> None:
+        """Stop serving and release the port."""
+        self._httpd.shutdown()
+        self._httpd.server_close()
+        self._thread.join(timeout=2.0)
+
+
+def _listen_address(host: str, port: int) -> tuple[socket.AddressFamily, str]:
+    info = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE)[0]
+    return info[0], str(info[4][0])
+
+
+def start_metrics_server(monitors: Sequence[ArmMonitor], *, host: str, port: int) -> MetricsServer:
+    """Serve the monitors' metrics on host:port (0 = a free port); ``MetricsListenError``."""
+    server = MetricsServer(build_registry(monitors), host=host, port=port)
+    _logger.info("metrics on http://%s:%d/metrics", host, server.port)
+    return server
