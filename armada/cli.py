@@ -19,6 +19,7 @@ from armada import __version__
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "sim": ("simulator.cli", "simulate one or more RealMan arm controllers on 127.0.0.1"),
     "gateway": ("gateway.cli", "own each arm's realtime push and republish it on Zenoh"),
+    "demo": ("armada.demo", "run simulated arms and a gateway on 127.0.0.1 with a live printout"),
 }
 
 

@@ -187,8 +187,7 @@ class Gateway:
         while True:
             await asyncio.sleep(FRESHNESS_TICK_S)
             for arm in self.arms.values():
-                if arm.monitor.push_state == "streaming":
-                    arm.monitor.refresh(f"no datagram for {arm.monitor.stale_after_s:g}s")
+                arm.monitor.refresh(f"no datagram for {arm.monitor.stale_after_s:g}s")
 
     async def _periodic_loop(self) -> None:
         while True:

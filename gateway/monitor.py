@@ -8,7 +8,8 @@ collector, which reads plain attributes (a consistent-enough snapshot for a scra
 Push states (``push_state``), derived from the link phase and the data flow::
 
     connecting   opening the TCP link to the controller
-    configuring  sending set_realtime_push and verifying it with get_realtime_push
+    configuring  sending set_realtime_push, verifying it with get_realtime_push, and
+                 waiting (up to stale_after) for the first datagram
     streaming    fresh datagrams arrive (within stale_after)
     stale        the push is configured but no datagram for stale_after seconds
     conflict     another tool keeps taking the push over; re-asserting slowly
@@ -102,6 +103,7 @@ class ArmMonitor:
         self.seq = 0
         self.last_datagram_ts = 0.0  # wall clock, for payloads and metrics
         self._last_datagram_mono = -1e18
+        self._asserted_mono = -1e18
         self.counters = LinkCounters()
         self.info = ControllerInfo()
         self.controller_connected = False
@@ -138,6 +140,8 @@ class ArmMonitor:
     # --- written by the push owner ---------------------------------------------------------
 
     def set_phase(self, phase: LinkPhase, reason: str) -> None:
+        if phase == "asserted" and self.push_state != "stale":
+            self._asserted_mono = self._clock()  # a re-assert while stale stays stale
         self.phase = phase
         self.controller_connected = phase in ("configuring", "asserted")
         self.refresh(reason)
@@ -178,7 +182,9 @@ class ArmMonitor:
         if self.fresh:
             return "streaming"
         if self.phase == "asserted":
-            return "stale"
+            # Just asserted: the first datagram gets stale_after to arrive.
+            waited_s = self._clock() - self._asserted_mono
+            return "stale" if waited_s > self.stale_after_s else "configuring"
         return self.phase
 
     def sample_rate(self) -> float:

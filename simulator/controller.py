@@ -176,6 +176,10 @@ class ArmController:
             _logger.warning("arm %d: line over %d bytes, closing", self.index, MAX_LINE_BYTES)
         except (ConnectionError, OSError):
             pass
+        except asyncio.CancelledError:
+            # Shutdown. End quietly: Python 3.11's stream callback logs a traceback
+            # for a handler task that finishes cancelled.
+            pass
         finally:
             if entry in self._clients:
                 self._clients.remove(entry)
