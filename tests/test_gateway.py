@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import socket
+import threading
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -322,3 +323,45 @@ def test_zenoh_key_prefix() -> None:
             sub: zenoh.Subscriber[None] = session.declare_subscriber("site-a/arm/a1/pose", got)
             wait_for(got.bodies, what="prefixed pose")
             sub.undeclare()
+
+
+def test_corrupt_datagrams_are_counted_per_reason_and_kept() -> None:
+    with stack([ArmSpec(model="RM65-B")]) as (sim, gateway, _port):
+        wait_for(lambda: streaming(gateway), what="streaming")
+        monitor = gateway.arms["a1"].monitor
+        sim.inject(0, "corrupt", percent=100.0)
+        wait_for(lambda: sum(monitor.counters.decode_errors.values()) >= 50, what="errors")
+        sim.inject(0, "clear")
+        assert monitor.counters.decode_errors["not_json"] >= 1
+        assert 0 < len(monitor.bad_datagrams) <= 8
+        assert all(bad.reason in monitor.counters.decode_errors for bad in monitor.bad_datagrams)
+        wait_for(lambda: streaming(gateway), what="streaming again")
+
+
+def test_client_mode_retries_until_the_router_is_up() -> None:
+    """A client gateway starts before its router; it keeps trying and then publishes."""
+    router_port = free_tcp_port()
+    with SimulatorThread([ArmSpec(model="RM65-B")], host="127.0.0.1", base_port=0) as sim:
+        config = gateway_config(
+            [{"id": "a1", "port": sim.arms[0].tcp_port}],
+            zenoh_port=router_port,
+            zenoh={"mode": "client", "listen": [], "connect": [f"tcp/127.0.0.1:{router_port}"]},
+        )
+        thread = GatewayThread(config, policy=FAST)
+        starter = threading.Thread(target=thread.__enter__, daemon=True)
+        starter.start()
+        time.sleep(1.5)  # the gateway is retrying zenoh.open meanwhile
+        assert not thread.gateway.ready.is_set()
+        conf = zenoh.Config()
+        conf.insert_json5("mode", '"peer"')
+        conf.insert_json5("scouting/multicast/enabled", "false")
+        conf.insert_json5("listen/endpoints", f'["tcp/127.0.0.1:{router_port}"]')
+        with zenoh.open(conf) as router:
+            got = Collector()
+            sub = router.declare_subscriber("arm/a1/joints", got)
+            try:
+                wait_for(lambda: got.bodies(), timeout_s=20, what="joints via the late router")
+            finally:
+                sub.undeclare()
+                starter.join(5)
+                thread.__exit__(None, None, None)

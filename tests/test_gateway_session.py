@@ -1,0 +1,48 @@
+"""The gateway's Zenoh session config: the optional JSON5 file, then our keys on top."""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+
+import pytest
+
+from gateway.config import ZenohConfig, parse_config
+from gateway.session import build_zenoh_config
+
+
+def zenoh_section(tmp_path: Path, **zenoh: object) -> ZenohConfig:
+    raw = {"zenoh": zenoh, "arms": [{"id": "a1", "host": "127.0.0.1"}]}
+    return parse_config(raw, source="<test>", base_dir=tmp_path).zenoh
+
+
+def test_multicast_scouting_is_always_off(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    (tmp_path / "z.json5").write_text(
+        "{ scouting: { multicast: { enabled: true } }, // a user file\n"
+        '  connect: { endpoints: ["tcp/127.0.0.1:7447"] } }'
+    )
+    cfg = zenoh_section(tmp_path, config_file="z.json5")
+    with caplog.at_level(logging.WARNING):
+        conf = build_zenoh_config(cfg)
+    assert conf.get_json("scouting/multicast/enabled") == "false"
+    assert "multicast" in caplog.text
+    assert json.loads(conf.get_json("connect/endpoints")) == ["tcp/127.0.0.1:7447"]
+
+
+def test_our_keys_override_the_file(tmp_path: Path) -> None:
+    (tmp_path / "z.json5").write_text(
+        '{ mode: "client", connect: { endpoints: ["tcp/127.0.0.1:7447"] } }'
+    )
+    cfg = zenoh_section(
+        tmp_path, config_file="z.json5", mode="peer", connect=["tcp/127.0.0.1:7500"]
+    )
+    conf = build_zenoh_config(cfg)
+    assert json.loads(conf.get_json("mode")) == "peer"
+    assert json.loads(conf.get_json("connect/endpoints")) == ["tcp/127.0.0.1:7500"]
+
+
+def test_default_session_listens_nowhere_and_scouts_nothing(tmp_path: Path) -> None:
+    conf = build_zenoh_config(zenoh_section(tmp_path))
+    assert conf.get_json("scouting/multicast/enabled") == "false"
+    assert json.loads(conf.get_json("mode")) == "peer"
