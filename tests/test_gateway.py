@@ -360,7 +360,7 @@ def test_client_mode_retries_until_the_router_is_up() -> None:
             got = Collector()
             sub = router.declare_subscriber("arm/a1/joints", got)
             try:
-                wait_for(lambda: got.bodies(), timeout_s=20, what="joints via the late router")
+                wait_for(got.bodies, timeout_s=20, what="joints via the late router")
             finally:
                 sub.undeclare()
                 starter.join(5)
