@@ -24,6 +24,7 @@ from prometheus_client import CollectorRegistry
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, Metric
 from prometheus_client.exposition import ThreadingWSGIServer, make_wsgi_app
 from prometheus_client.registry import Collector
+from prometheus_client.samples import Sample
 
 from armada.protocol import ArmState
 from armada.protocol.errors import DECODE_REASONS
@@ -60,8 +61,27 @@ MILLIAMPERE_PER_AMPERE = 1000.0
 #: How often the HTTP server checks for shutdown (bounds how long ``close`` waits).
 SHUTDOWN_POLL_S = 0.05
 
-Family = GaugeMetricFamily | CounterMetricFamily
-Row = tuple[Family, Sequence[str], float]
+#: A staged sample and the list it goes to once its arm was read without error.
+Row = tuple[list[Sample], Sample]
+
+
+class _Series:
+    """One metric family of a scrape; ``row`` stages a sample for it.
+
+    Samples are built directly (``Metric.samples`` is public) with label dicts that may be
+    shared between samples: ``add_metric`` would zip and copy labels for each, which is
+    most of a 100-arm collect.
+    """
+
+    __slots__ = ("metric", "name", "samples")
+
+    def __init__(self, metric: Metric, sample_name: str) -> None:
+        self.metric = metric
+        self.name = sample_name
+        self.samples = metric.samples
+
+    def row(self, labels: dict[str, str], value: float) -> Row:
+        return self.samples, Sample(self.name, labels, value)
 
 
 class _Scrape:
@@ -69,119 +89,78 @@ class _Scrape:
 
     def __init__(self) -> None:
         self.families: list[Metric] = []
-        arm = ["arm"]
-        joint = ["arm", "joint"]
         g, c = self._gauge, self._counter
-        self.up = g("armada_arm_up", "1 while fresh datagrams arrive, 0 when stale or down", arm)
+        self.up = g("armada_arm_up", "1 while fresh datagrams arrive, 0 when stale or down")
         self.last_ts = g(
             "armada_arm_last_datagram_timestamp_seconds",
             "Gateway receive time (Unix) of the last accepted datagram",
-            arm,
         )
-        self.info = g(
-            "armada_arm_info",
-            "Identity of the arm; always 1",
-            ["arm", "host", "model", "dof", "firmware_format"],
-        )
+        self.info = g("armada_arm_info", "Identity of the arm; always 1")
         self.connected = g(
-            "armada_controller_connected", "1 while the TCP link to the controller is up", arm
+            "armada_controller_connected", "1 while the TCP link to the controller is up"
         )
-        self.push_state = g(
-            "armada_push_state", "1 for the current push state, 0 for the others", ["arm", "state"]
-        )
+        self.push_state = g("armada_push_state", "1 for the current push state, 0 for the others")
         self.rate = g(
-            "armada_arm_receive_rate_hz", "Accepted datagrams per second over the last 10 s", arm
+            "armada_arm_receive_rate_hz", "Accepted datagrams per second over the last 10 s"
         )
-        self.period = g(
-            "armada_arm_push_period_seconds", "Configured push period (cycle x 5 ms)", arm
-        )
-        self.datagrams = c("armada_udp_datagrams", "Datagrams decoded and accepted", arm)
-        self.decode_errors = c(
-            "armada_udp_decode_errors", "Datagrams refused by the decoder", ["arm", "reason"]
-        )
-        self.rejected = c(
-            "armada_udp_rejected", "Datagrams dropped before decoding (all arms)", ["reason"]
-        )
+        self.period = g("armada_arm_push_period_seconds", "Configured push period (cycle x 5 ms)")
+        self.datagrams = c("armada_udp_datagrams", "Datagrams decoded and accepted")
+        self.decode_errors = c("armada_udp_decode_errors", "Datagrams refused by the decoder")
+        self.rejected = c("armada_udp_rejected", "Datagrams dropped before decoding (all arms)")
         self.relay_errors = c(
-            "armada_udp_relay_errors", "Failed relays of a datagram to a relay target", arm
+            "armada_udp_relay_errors", "Failed relays of a datagram to a relay target"
         )
-        self.reassertions = c(
-            "armada_push_reassertions", "set_realtime_push sent again", ["arm", "reason"]
-        )
-        self.takeovers = c(
-            "armada_push_takeovers", "Times another tool redirected the arm's push", arm
-        )
+        self.reassertions = c("armada_push_reassertions", "set_realtime_push sent again")
+        self.takeovers = c("armada_push_takeovers", "Times another tool redirected the arm's push")
         self.lines_too_long = c(
             "armada_controller_tcp_lines_too_long",
             "Controller TCP connections reset for a line over the framing limit",
-            arm,
         )
         self.skipped = c(
             "armada_metrics_collect_errors",
             "Scrapes that skipped the arm because its state could not be read",
-            arm,
         )
         self.error_code = g(
-            "armada_arm_error_code", "First active non-zero arm/system code, 0 when healthy", arm
+            "armada_arm_error_code", "First active non-zero arm/system code, 0 when healthy"
         )
         self.active_errors = g(
             "armada_arm_active_errors",
             "Active arm, system, joint, lift and expand faults (one per joint error bit)",
-            arm,
         )
         self.error_active = g(
-            "armada_arm_error_active",
-            "1 for each active fault; series exist only while active",
-            ["arm", "source", "code", "text", "joint"],
+            "armada_arm_error_active", "1 for each active fault; series exist only while active"
         )
-        self.status = g(
-            "armada_arm_status",
-            "1 for the arm's current status, 0 for the others",
-            ["arm", "status"],
-        )
-        self.temperature = g("armada_joint_temperature_celsius", "Joint temperature", joint)
-        self.current = g("armada_joint_current_amperes", "Joint motor current", joint)
-        self.voltage = g("armada_joint_voltage_volts", "Joint supply voltage", joint)
-        self.position = g("armada_joint_position_degrees", "Joint angle", joint)
-        self.speed = g("armada_joint_speed_rpm", "Joint speed (only when pushed)", joint)
-        self.enabled = g("armada_joint_enabled", "1 when the joint is enabled", joint)
-        self.joint_error = g("armada_joint_error_code", "Joint error bit flags, raw", joint)
-        force = ["arm", "axis", "kind"]
-        self.force = g("armada_force_newtons", "Force sensor force (raw or external)", force)
-        self.torque = g(
-            "armada_torque_newton_meters", "Force sensor torque (raw or external)", force
-        )
-        self.force_info = g(
-            "armada_force_sensor_info",
-            "Force sensor type and frame; always 1",
-            ["arm", "sensor", "frame"],
-        )
-        self.lift_height = g("armada_lift_height_meters", "Lift height", arm)
-        self.lift_position = g("armada_lift_position_degrees", "Lift joint angle", arm)
-        self.lift_current = g("armada_lift_current_amperes", "Lift motor current", arm)
-        self.lift_enabled = g("armada_lift_enabled", "1 when the lift is enabled", arm)
-        self.lift_error = g("armada_lift_error_code", "Lift error bit flags, raw", arm)
-        self.expand_position = g("armada_expand_position_degrees", "Expansion joint angle", arm)
-        self.expand_current = g("armada_expand_current_amperes", "Expansion joint current", arm)
-        self.expand_enabled = g(
-            "armada_expand_enabled", "1 when the expansion joint is enabled", arm
-        )
-        self.expand_error = g(
-            "armada_expand_error_code", "Expansion joint error bit flags, raw", arm
-        )
-        self.expand_mode = g(
-            "armada_expand_mode", "1 for the expansion joint's current mode", ["arm", "mode"]
-        )
+        self.status = g("armada_arm_status", "1 for the arm's current status, 0 for the others")
+        self.temperature = g("armada_joint_temperature_celsius", "Joint temperature")
+        self.current = g("armada_joint_current_amperes", "Joint motor current")
+        self.voltage = g("armada_joint_voltage_volts", "Joint supply voltage")
+        self.position = g("armada_joint_position_degrees", "Joint angle")
+        self.speed = g("armada_joint_speed_rpm", "Joint speed (only when pushed)")
+        self.enabled = g("armada_joint_enabled", "1 when the joint is enabled")
+        self.joint_error = g("armada_joint_error_code", "Joint error bit flags, raw")
+        self.force = g("armada_force_newtons", "Force sensor force (raw or external)")
+        self.torque = g("armada_torque_newton_meters", "Force sensor torque (raw or external)")
+        self.force_info = g("armada_force_sensor_info", "Force sensor type and frame; always 1")
+        self.lift_height = g("armada_lift_height_meters", "Lift height")
+        self.lift_position = g("armada_lift_position_degrees", "Lift joint angle")
+        self.lift_current = g("armada_lift_current_amperes", "Lift motor current")
+        self.lift_enabled = g("armada_lift_enabled", "1 when the lift is enabled")
+        self.lift_error = g("armada_lift_error_code", "Lift error bit flags, raw")
+        self.expand_position = g("armada_expand_position_degrees", "Expansion joint angle")
+        self.expand_current = g("armada_expand_current_amperes", "Expansion joint current")
+        self.expand_enabled = g("armada_expand_enabled", "1 when the expansion joint is enabled")
+        self.expand_error = g("armada_expand_error_code", "Expansion joint error bit flags, raw")
+        self.expand_mode = g("armada_expand_mode", "1 for the expansion joint's current mode")
 
-    def _gauge(self, name: str, doc: str, labels: list[str]) -> GaugeMetricFamily:
-        family = GaugeMetricFamily(name, doc, labels=labels)
+    def _gauge(self, name: str, doc: str) -> _Series:
+        family = GaugeMetricFamily(name, doc)
         self.families.append(family)
-        return family
+        return _Series(family, name)
 
-    def _counter(self, name: str, doc: str, labels: list[str]) -> CounterMetricFamily:
-        family = CounterMetricFamily(name, doc, labels=labels)
+    def _counter(self, name: str, doc: str) -> _Series:
+        family = CounterMetricFamily(name, doc)
         self.families.append(family)
-        return family
+        return _Series(family, family.name + "_total")
 
 
 class GatewayCollector(Collector):
@@ -203,10 +182,13 @@ class GatewayCollector(Collector):
                 self._skipped[arm_id] += 1
                 _logger.warning("metrics: arm %s skipped in this scrape", arm_id, exc_info=True)
                 rows = []
-            for family, labels, value in rows:
-                family.add_metric(labels, value)
-            scrape.skipped.add_metric([arm_id], self._skipped[arm_id])
-        scrape.rejected.add_metric(["unknown_source"], rejected)
+            for samples, sample in rows:
+                samples.append(sample)
+            scrape.skipped.samples.append(
+                Sample(scrape.skipped.name, {"arm": arm_id}, self._skipped[arm_id])
+            )
+        rejected_labels = {"reason": "unknown_source"}
+        scrape.rejected.samples.append(Sample(scrape.rejected.name, rejected_labels, rejected))
         yield from scrape.families
 
 
@@ -217,11 +199,12 @@ def _arm_rows(s: _Scrape, monitor: ArmMonitor) -> list[Row]:
     fresh = monitor.fresh and state is not None
     rows = _link_rows(s, monitor, arm, state, fresh)
     if fresh and state is not None:
-        _error_rows(s, rows, arm, state)
+        by_arm = {"arm": arm}
+        _error_rows(s, rows, by_arm, state)
         _status_rows(s, rows, arm, state.status)
         _joint_rows(s, rows, arm, state)
         _force_rows(s, rows, arm, state)
-        _lift_expand_rows(s, rows, arm, state)
+        _lift_expand_rows(s, rows, by_arm, state)
     return rows
 
 
@@ -232,92 +215,122 @@ def _link_rows(
     counters = monitor.counters
     push_state = monitor.push_state
     last_ts = monitor.last_datagram_ts
-    dof = "" if state is None else str(state.dof)
-    firmware = "" if state is None else state.firmware_format
+    info = {
+        "arm": arm,
+        "host": monitor.host,
+        "model": monitor.info.model,
+        "dof": "" if state is None else str(state.dof),
+        "firmware_format": "" if state is None else state.firmware_format,
+    }
+    by_arm = {"arm": arm}
     rows: list[Row] = [
-        (s.up, [arm], 1.0 if fresh else 0.0),
-        (s.info, [arm, monitor.host, monitor.info.model, dof, firmware], 1.0),
-        (s.connected, [arm], 1.0 if monitor.controller_connected else 0.0),
-        (s.rate, [arm], monitor.rate_hz),
-        (s.period, [arm], monitor.push_period_s),
-        (s.datagrams, [arm], counters.datagrams),
-        (s.relay_errors, [arm], counters.relay_errors),
-        (s.takeovers, [arm], counters.takeovers),
-        (s.lines_too_long, [arm], counters.tcp_lines_too_long),
+        s.up.row(by_arm, 1.0 if fresh else 0.0),
+        s.info.row(info, 1.0),
+        s.connected.row(by_arm, 1.0 if monitor.controller_connected else 0.0),
+        s.rate.row(by_arm, monitor.rate_hz),
+        s.period.row(by_arm, monitor.push_period_s),
+        s.datagrams.row(by_arm, counters.datagrams),
+        s.relay_errors.row(by_arm, counters.relay_errors),
+        s.takeovers.row(by_arm, counters.takeovers),
+        s.lines_too_long.row(by_arm, counters.tcp_lines_too_long),
     ]
     if last_ts > 0:
-        rows.append((s.last_ts, [arm], last_ts))
-    rows.extend((s.push_state, [arm, p], 1.0 if p == push_state else 0.0) for p in PUSH_STATES)
+        rows.append(s.last_ts.row(by_arm, last_ts))
+    rows.extend(
+        s.push_state.row({"arm": arm, "state": p}, 1.0 if p == push_state else 0.0)
+        for p in PUSH_STATES
+    )
     decode_errors = counters.decode_errors
-    rows.extend((s.decode_errors, [arm, r], decode_errors.get(r, 0)) for r in DECODE_REASONS)
+    rows.extend(
+        s.decode_errors.row({"arm": arm, "reason": r}, decode_errors.get(r, 0))
+        for r in DECODE_REASONS
+    )
     reassertions = counters.reassertions
-    rows.extend((s.reassertions, [arm, r], reassertions.get(r, 0)) for r in REASSERT_REASONS)
+    rows.extend(
+        s.reassertions.row({"arm": arm, "reason": r}, reassertions.get(r, 0))
+        for r in REASSERT_REASONS
+    )
     return rows
 
 
-def _error_rows(s: _Scrape, rows: list[Row], arm: str, state: ArmState) -> None:
+def _error_rows(s: _Scrape, rows: list[Row], by_arm: dict[str, str], state: ArmState) -> None:
     codes = state.system_codes
     errors = state.errors
-    rows.append((s.error_code, [arm], codes[0][1] if codes else 0))
-    rows.append((s.active_errors, [arm], len(errors)))
-    seen: set[tuple[str, ...]] = set()
+    rows.append(s.error_code.row(by_arm, codes[0][1] if codes else 0))
+    rows.append(s.active_errors.row(by_arm, len(errors)))
+    seen: set[tuple[str, str, str]] = set()
     for error in errors:
-        labels = (arm, error.source, error.hex, error.text, str(error.joint or ""))
-        if labels not in seen:  # the err list may repeat a code
-            seen.add(labels)
-            rows.append((s.error_active, labels, 1.0))
+        joint = str(error.joint or "")
+        key = (error.source, error.hex, joint)
+        if key not in seen:  # the err list may repeat a code
+            seen.add(key)
+            labels = {
+                "arm": by_arm["arm"],
+                "source": error.source,
+                "code": error.hex,
+                "text": error.text,
+                "joint": joint,
+            }
+            rows.append(s.error_active.row(labels, 1.0))
 
 
 def _status_rows(s: _Scrape, rows: list[Row], arm: str, status: str | None) -> None:
-    rows.extend((s.status, [arm, k], 1.0 if k == status else 0.0) for k in KNOWN_STATUSES)
+    rows.extend(
+        s.status.row({"arm": arm, "status": k}, 1.0 if k == status else 0.0) for k in KNOWN_STATUSES
+    )
     if status and status not in KNOWN_STATUSES:
-        rows.append((s.status, [arm, status], 1.0))
+        rows.append(s.status.row({"arm": arm, "status": status}, 1.0))
 
 
 def _joint_rows(s: _Scrape, rows: list[Row], arm: str, state: ArmState) -> None:
     joints = state.joints
     speed = joints.speed_rpm
     for i in range(state.dof):
-        labels = [arm, str(i + 1)]
-        rows.append((s.temperature, labels, joints.temperature_c[i]))
-        rows.append((s.current, labels, joints.current_ma[i] / MILLIAMPERE_PER_AMPERE))
-        rows.append((s.voltage, labels, joints.voltage_v[i]))
-        rows.append((s.position, labels, joints.position_deg[i]))
-        rows.append((s.enabled, labels, 1.0 if joints.enabled[i] else 0.0))
-        rows.append((s.joint_error, labels, joints.error_code[i]))
+        labels = {"arm": arm, "joint": str(i + 1)}  # shared by this joint's samples
+        rows.append(s.temperature.row(labels, joints.temperature_c[i]))
+        rows.append(s.current.row(labels, joints.current_ma[i] / MILLIAMPERE_PER_AMPERE))
+        rows.append(s.voltage.row(labels, joints.voltage_v[i]))
+        rows.append(s.position.row(labels, joints.position_deg[i]))
+        rows.append(s.enabled.row(labels, 1.0 if joints.enabled[i] else 0.0))
+        rows.append(s.joint_error.row(labels, joints.error_code[i]))
         if speed is not None:
-            rows.append((s.speed, labels, speed[i]))
+            rows.append(s.speed.row(labels, speed[i]))
 
 
 def _force_rows(s: _Scrape, rows: list[Row], arm: str, state: ArmState) -> None:
     force = state.force
     if force is None:
         return
-    rows.append((s.force_info, [arm, force.sensor, force.frame_name], 1.0))
+    info = {"arm": arm, "sensor": force.sensor, "frame": force.frame_name}
+    rows.append(s.force_info.row(info, 1.0))
     axes = AXES if force.sensor == "six_axis" else (ONE_AXIS_AXIS,)
     for kind, forces, torques in (
         ("raw", force.force_n, force.torque_nm),
         ("external", force.external_force_n, force.external_torque_nm),
     ):
-        rows.extend((s.force, [arm, a, kind], v) for a, v in zip(axes, forces, strict=True))
-        rows.extend((s.torque, [arm, a, kind], v) for a, v in zip(AXES, torques, strict=False))
+        labels = [{"arm": arm, "axis": a, "kind": kind} for a in AXES]
+        if len(axes) == 1:
+            labels = [{"arm": arm, "axis": ONE_AXIS_AXIS, "kind": kind}]
+        rows.extend(s.force.row(lbl, v) for lbl, v in zip(labels, forces, strict=True))
+        rows.extend(s.torque.row(lbl, v) for lbl, v in zip(labels, torques, strict=False))
 
 
-def _lift_expand_rows(s: _Scrape, rows: list[Row], arm: str, state: ArmState) -> None:
+def _lift_expand_rows(s: _Scrape, rows: list[Row], by_arm: dict[str, str], state: ArmState) -> None:
     lift = state.lift
     if lift is not None:
-        rows.append((s.lift_height, [arm], lift.height_m))
-        rows.append((s.lift_position, [arm], lift.position_deg))
-        rows.append((s.lift_current, [arm], lift.current_ma / MILLIAMPERE_PER_AMPERE))
-        rows.append((s.lift_enabled, [arm], 1.0 if lift.enabled else 0.0))
-        rows.append((s.lift_error, [arm], lift.error_code))
+        rows.append(s.lift_height.row(by_arm, lift.height_m))
+        rows.append(s.lift_position.row(by_arm, lift.position_deg))
+        rows.append(s.lift_current.row(by_arm, lift.current_ma / MILLIAMPERE_PER_AMPERE))
+        rows.append(s.lift_enabled.row(by_arm, 1.0 if lift.enabled else 0.0))
+        rows.append(s.lift_error.row(by_arm, lift.error_code))
     expand = state.expand
     if expand is not None:
-        rows.append((s.expand_position, [arm], expand.position_deg))
-        rows.append((s.expand_current, [arm], expand.current_ma / MILLIAMPERE_PER_AMPERE))
-        rows.append((s.expand_enabled, [arm], 1.0 if expand.enabled else 0.0))
-        rows.append((s.expand_error, [arm], expand.error_code))
-        rows.append((s.expand_mode, [arm, expand.mode_name], 1.0))
+        rows.append(s.expand_position.row(by_arm, expand.position_deg))
+        rows.append(s.expand_current.row(by_arm, expand.current_ma / MILLIAMPERE_PER_AMPERE))
+        rows.append(s.expand_enabled.row(by_arm, 1.0 if expand.enabled else 0.0))
+        rows.append(s.expand_error.row(by_arm, expand.error_code))
+        mode = {"arm": by_arm["arm"], "mode": expand.mode_name}
+        rows.append(s.expand_mode.row(mode, 1.0))
 
 
 def build_registry(monitors: Sequence[ArmMonitor]) -> CollectorRegistry:

@@ -1,0 +1,102 @@
+"""What does one Prometheus scrape of a big gateway cost? Prints figures; not a test.
+
+    .venv/bin/python benchmarks/scrape_cost.py [--arms N] [--runs N]
+
+``--arms`` monitors (default 100) are each fed a decoded 7-joint current-format datagram
+with joint speeds and a six-axis force sensor (tests/data/current-7dof-plus.json, the
+largest series set); no network. Each run times one full ``generate_latest(registry)``
+with ``time.perf_counter``. Two cases:
+
+- cold: before each run every arm gets a newly decoded state, so the collector also pays
+  for scaling the sections it reads (what a real scrape sees: new datagrams since the last);
+- warm: the same states again, sections already scaled.
+
+Prints the median and p99 of ``--runs`` runs (default 50), the exposition size and the
+sample count. The target is a cold median under 50 ms for 100 arms.
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import statistics
+import sys
+import time
+from pathlib import Path
+
+from prometheus_client import generate_latest
+
+from armada.protocol import decode_datagram
+from gateway.metrics import build_registry
+from gateway.monitor import ArmMonitor
+
+DATAGRAM = Path(__file__).resolve().parent.parent / "tests" / "data" / "current-7dof-plus.json"
+TARGET_MS = 50.0
+
+
+def make_monitors(count: int, data: bytes) -> list[ArmMonitor]:
+    monitors = [
+        ArmMonitor(
+            arm_id=f"arm-{i:03d}",
+            host=f"127.0.0.{i % 250 + 1}",
+            stale_after_s=3600.0,
+            push_period_s=0.005,
+        )
+        for i in range(count)
+    ]
+    feed(monitors, data)
+    return monitors
+
+
+def feed(monitors: list[ArmMonitor], data: bytes) -> None:
+    for monitor in monitors:
+        monitor.accept(decode_datagram(data))
+
+
+def time_scrapes(monitors: list[ArmMonitor], data: bytes, *, runs: int, cold: bool) -> list[float]:
+    registry = build_registry(monitors)
+    generate_latest(registry)  # warm up imports and caches
+    times_ms: list[float] = []
+    for _ in range(runs):
+        if cold:
+            feed(monitors, data)
+        start = time.perf_counter()
+        generate_latest(registry)
+        times_ms.append((time.perf_counter() - start) * 1000.0)
+    return times_ms
+
+
+def p99(values: list[float]) -> float:
+    ordered = sorted(values)
+    return ordered[min(len(ordered) - 1, round(0.99 * (len(ordered) - 1)))]
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--arms", type=int, default=100)
+    parser.add_argument("--runs", type=int, default=50)
+    args = parser.parse_args()
+    data = DATAGRAM.read_bytes()
+    monitors = make_monitors(args.arms, data)
+    body = generate_latest(build_registry(monitors))
+    samples = sum(1 for line in body.splitlines() if line and not line.startswith(b"#"))
+    print(f"python {platform.python_version()} on {platform.machine()}")
+    print(f"{args.arms} arms x 7 joints: {len(body) / 1024:.0f} KiB, {samples} samples per scrape")
+    cold_median = 0.0
+    for cold in (True, False):
+        times = time_scrapes(monitors, data, runs=args.runs, cold=cold)
+        median = statistics.median(times)
+        if cold:
+            cold_median = median
+        label = "cold" if cold else "warm"
+        print(
+            f"generate_latest ({label}, {args.runs} runs): median {median:.1f} ms, "
+            f"p99 {p99(times):.1f} ms, max {max(times):.1f} ms"
+        )
+    verdict = "OK" if cold_median < TARGET_MS else "OVER TARGET"
+    print(f"target: cold median < {TARGET_MS:.0f} ms for 100 arms: {verdict}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
