@@ -180,7 +180,9 @@ class GatewayCollector(Collector):
                 rejected += monitor.counters.rejected
             except Exception:
                 self._skipped[arm_id] += 1
-                _logger.warning("metrics: arm %s skipped in this scrape", arm_id, exc_info=True)
+                first = self._skipped[arm_id] == 1  # the traceback once, then quietly count
+                level = logging.WARNING if first else logging.DEBUG
+                _logger.log(level, "metrics: arm %s skipped in a scrape", arm_id, exc_info=True)
                 rows = []
             for samples, sample in rows:
                 samples.append(sample)

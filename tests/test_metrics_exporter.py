@@ -1,0 +1,243 @@
+"""The exporter end to end: promtool on the exposition, the gateway's /metrics endpoint,
+and a real Prometheus scraping a gateway fed by the simulator (all on 127.0.0.1).
+
+promtool and prometheus come from Debian's ``prometheus`` package. Without them these tests
+skip, except in CI (``CI=true``) where a missing tool is a failure.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import socket
+import subprocess
+import urllib.parse
+import urllib.request
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+import pytest
+from gateway_support import free_tcp_port, gateway_config, wait_for
+from prometheus_client import generate_latest
+from prometheus_client.openmetrics.exposition import generate_latest as generate_openmetrics
+from prometheus_client.openmetrics.parser import text_string_to_metric_families
+from test_metrics import fed, fixture_bytes, fixture_variant, make_monitor
+
+from armada.protocol import decode_datagram
+from gateway.app import Gateway, GatewayThread
+from gateway.config import MetricsConfig
+from gateway.errors import GatewayError, MetricsListenError
+from gateway.metrics import build_registry
+from gateway.monitor import ArmMonitor
+from gateway.push import PushPolicy
+from simulator import ArmSpec, SimulatorThread
+
+FAST = PushPolicy(check_interval_s=0.5, backoff_initial_s=0.1, backoff_max_s=0.5)
+
+
+def require_tool(name: str) -> str:
+    """The tool's path; skip without it, but fail in CI."""
+    path = shutil.which(name) or shutil.which(name, path="/usr/bin")
+    if path is not None:
+        return path
+    message = f"{name} not found (Debian package 'prometheus'; ./dev setup installs it)"
+    if os.environ.get("CI", "").lower() == "true":
+        pytest.fail(message)
+    pytest.skip(message)
+
+
+def every_fixture_monitors() -> list[ArmMonitor]:
+    monitors = [
+        fed(fixture_bytes(p.name), arm_id=p.stem)
+        for p in sorted((Path(__file__).parent / "data").glob("*.json"))
+    ]
+    odd = fed(fixture_variant("legacy-7dof.json", arm_current_status='état "inconnu"\\'), "odd")
+    never = make_monitor("never", host="arm-9.local")
+    return [*monitors, odd, never]
+
+
+# --- the exposition ----------------------------------------------------------------------
+
+
+def test_promtool_accepts_the_exposition() -> None:
+    promtool = require_tool("promtool")
+    body = generate_latest(build_registry(every_fixture_monitors()))
+    result = subprocess.run(
+        [promtool, "check", "metrics"], input=body, capture_output=True, timeout=30, check=False
+    )
+    findings = (result.stdout + result.stderr).decode()
+    assert result.returncode == 0, findings
+    assert findings.strip() == "", findings  # no lint warnings either
+
+
+def test_openmetrics_exposition_parses_back() -> None:
+    # Prometheus asks for OpenMetrics first; the library's own parser checks the syntax.
+    registry = build_registry(every_fixture_monitors())
+    body = generate_openmetrics(registry).decode()  # type: ignore[no-untyped-call]
+    parsed = text_string_to_metric_families(body)  # type: ignore[no-untyped-call]
+    families = {f.name: f for f in parsed}
+    assert families["armada_udp_datagrams"].type == "counter"
+    temperatures = [
+        s.value
+        for s in families["armada_joint_temperature_celsius"].samples
+        if s.labels["arm"] == "legacy-7dof"
+    ]
+    assert temperatures == [33.0, 35.0, 37.0, 36.0, 37.0, 39.0, 37.0]
+    odd = [s for s in families["armada_arm_status"].samples if s.labels["arm"] == "odd"]
+    assert {s.labels["status"] for s in odd if s.value == 1} == {'état "inconnu"\\'}
+
+
+# --- the gateway's endpoint --------------------------------------------------------------
+
+
+@contextmanager
+def stack(
+    spec: ArmSpec, metrics_listen: str = "127.0.0.1:0"
+) -> Iterator[tuple[SimulatorThread, Gateway]]:
+    with SimulatorThread([spec], host="127.0.0.1", base_port=0) as sim:
+        config = gateway_config(
+            [{"id": "a1", "port": sim.arms[0].tcp_port}], zenoh_port=free_tcp_port()
+        )
+        metrics = MetricsConfig.model_validate({"listen": metrics_listen})
+        config = config.model_copy(update={"metrics": metrics})
+        with GatewayThread(config, policy=FAST) as gateway:
+            yield sim, gateway
+
+
+def fetch_metrics(port: int) -> str:
+    with urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=5) as reply:
+        body: bytes = reply.read()
+        return body.decode()
+
+
+def test_gateway_serves_metrics_on_the_bound_port_and_releases_it() -> None:
+    with stack(ArmSpec(model="RM65-B", motion=False)) as (_sim, gateway):
+        port = gateway.metrics_port
+        assert port is not None and port > 0
+        wait_for(
+            lambda: 'armada_arm_up{arm="a1"} 1.0' in fetch_metrics(port), what="arm up on /metrics"
+        )
+        text = fetch_metrics(port)
+        assert 'armada_controller_connected{arm="a1"} 1.0' in text
+        assert 'armada_push_state{arm="a1",state="streaming"} 1.0' in text
+        assert 'model="RM65-B"' in text  # read from the controller at connect
+        assert 'armada_arm_push_period_seconds{arm="a1"} 0.005' in text
+    with pytest.raises(ConnectionRefusedError):
+        socket.create_connection(("127.0.0.1", port), 1).close()
+
+
+def test_a_taken_metrics_port_is_a_clear_gateway_error() -> None:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        with (
+            pytest.raises(MetricsListenError) as caught,
+            stack(ArmSpec(model="RM65-B"), f"127.0.0.1:{port}"),
+        ):
+            pass
+    assert isinstance(caught.value, GatewayError)
+    assert caught.value.port == port
+    assert f"127.0.0.1:{port}" in str(caught.value) and "[metrics] listen" in str(caught.value)
+
+
+# --- a real Prometheus -------------------------------------------------------------------
+
+SCRAPE_CONFIG = """\
+global:
+  scrape_interval: 1s
+  scrape_timeout: 1s
+scrape_configs:
+  - job_name: armada
+    static_configs:
+      - targets: ["127.0.0.1:{port}"]
+"""
+
+
+class Prometheus:
+    """A Prometheus server in tmp_path, queried through its HTTP API."""
+
+    def __init__(self, binary: str, tmp_path: Path, metrics_port: int) -> None:
+        config = tmp_path / "prometheus.yml"
+        config.write_text(SCRAPE_CONFIG.format(port=metrics_port))
+        self.port = free_tcp_port()
+        self.log = tmp_path / "prometheus.log"
+        self._log_file = self.log.open("wb")
+        self._process = subprocess.Popen(
+            [
+                binary,
+                f"--config.file={config}",
+                f"--storage.tsdb.path={tmp_path / 'tsdb'}",
+                f"--web.listen-address=127.0.0.1:{self.port}",
+                "--log.level=warn",
+            ],
+            stdout=self._log_file,
+            stderr=subprocess.STDOUT,
+        )
+
+    def stop(self) -> None:
+        self._process.terminate()
+        try:
+            self._process.wait(10)
+        except subprocess.TimeoutExpired:
+            self._process.kill()
+            self._process.wait(5)
+        self._log_file.close()
+
+    def _get(self, path: str) -> bytes:
+        url = f"http://127.0.0.1:{self.port}{path}"
+        with urllib.request.urlopen(url, timeout=5) as reply:
+            body: bytes = reply.read()
+            return body
+
+    def ready(self) -> bool:
+        if self._process.poll() is not None:
+            raise AssertionError(f"prometheus exited: {self.log.read_text()[-2000:]}")
+        try:
+            self._get("/-/ready")  # 503 (an HTTPError, an OSError) until it is
+        except OSError:
+            return False
+        return True
+
+    def query(self, promql: str) -> dict[str, float]:
+        """Instant query; the values keyed by the ``joint`` label (or "" without one)."""
+        path = "/api/v1/query?" + urllib.parse.urlencode({"query": promql})
+        reply = json.loads(self._get(path))
+        assert reply["status"] == "success", reply
+        return {r["metric"].get("joint", ""): float(r["value"][1]) for r in reply["data"]["result"]}
+
+
+def test_prometheus_scrapes_joint_temperatures_and_sees_the_arm_go_stale(
+    tmp_path: Path,
+) -> None:
+    binary = require_tool("prometheus")
+    spec = ArmSpec(model="RM75-6F", firmware="current", motion=False)
+    with stack(spec) as (sim, gateway):
+        assert gateway.metrics_port is not None
+        prometheus = Prometheus(binary, tmp_path, gateway.metrics_port)
+        try:
+            wait_for(prometheus.ready, timeout_s=15, what="prometheus ready")
+            temperatures = 'armada_joint_temperature_celsius{arm="a1"}'
+            wait_for(lambda: len(prometheus.query(temperatures)) == 7, what="7 temperatures")
+            sent = sim.arms[0].last_datagram
+            assert sent is not None
+            expected = decode_datagram(sent).joints.temperature_c
+            got = prometheus.query(temperatures)
+            assert [got[str(j)] for j in range(1, 8)] == expected
+            assert prometheus.query('armada_arm_up{arm="a1"}') == {"": 1.0}
+
+            sim.inject(0, "stop_push")
+            wait_for(
+                lambda: prometheus.query('armada_arm_up{arm="a1"}') == {"": 0.0},
+                what="armada_arm_up 0",
+            )
+            # The series left the scrape: Prometheus marks it stale, the query finds nothing.
+            wait_for(lambda: prometheus.query(temperatures) == {}, what="temperatures stale")
+            datagrams = prometheus.query('armada_udp_datagrams_total{arm="a1"}')
+            assert datagrams[""] > 0  # counters stay
+            info = prometheus.query('armada_arm_info{arm="a1",dof="7",firmware_format="current"}')
+            assert info == {"": 1.0}
+        finally:
+            prometheus.stop()
