@@ -75,6 +75,11 @@ def _error_signature(raw: Any) -> tuple[Any, ...]:
     )
 
 
+def _splice(head: bytes, body: bytes) -> bytes:
+    """``{"arm":..,"seq":n`` + ``{"a":1}`` -> ``{"arm":..,"seq":n,"a":1}``."""
+    return head + b"}" if body == b"{}" else head + b"," + body[1:]
+
+
 class ArmPublisher:
     """Zenoh publishers, liveliness and the latest-sample queryable of one arm."""
 
@@ -114,6 +119,7 @@ class ArmPublisher:
         #: the latest payload of each key, answered to ``get``
         self.latest: dict[str, bytes] = {}
         self._error_signature: tuple[Any, ...] | None = None
+        self._errors_body = b'{"ok":true,"errors":[]}'
         self._status: str | None = None
         self._token: zenoh.LivelinessToken | None = None
         self._queryable = session.declare_queryable(f"{base}/**", self._on_query)
@@ -121,43 +127,43 @@ class ArmPublisher:
     # --- per datagram (event loop) ------------------------------------------------------
 
     def publish_datagram(self, monitor: ArmMonitor, state: ArmState, ts: float) -> None:
-        header = {"arm": self._arm, "ts": ts, "seq": monitor.seq}
-        joints = payloads.joints_body(state.joints)
-        pose = payloads.pose_body(state.pose)
-        whole: dict[str, Any] = {
-            **header,
-            "dof": state.dof,
-            "firmware_format": state.firmware_format,
-            "status": state.status,
-            "joints": joints,
-            "pose": pose,
-        }
-        self._put("joints", {**header, **joints})
-        self._put("pose", {**header, **pose})
-        if (force := state.force) is not None:
-            body = payloads.force_body(force)
-            whole["force"] = body
-            self._put("force", {**header, **body})
-        for name, body in payloads.optional_sections(state):
-            whole[name] = body
-            self._put(name, {**header, **body})
+        """Every telemetry key, plus errors/status when they changed.
+
+        Each section is serialised once; a key's payload is the common header spliced
+        with the section's bytes, and ``state`` is spliced from the same bytes.
+        """
+        head = orjson.dumps({"arm": self._arm, "ts": ts, "seq": monitor.seq})[:-1]
         signature = _error_signature(state.raw)
         if signature != self._error_signature:
             self._error_signature = signature
-            self._put_event("errors", {**header, **payloads.errors_body(state)})
+            self._errors_body = orjson.dumps(payloads.errors_body(state))
+            self._put_event("errors", _splice(head, self._errors_body))
         if state.status != self._status:
             self._status = state.status
-            self._put_event("status", {**header, "status": state.status})
-        whole.update(payloads.errors_body(state))
-        self._put("state", whole)
+            self._put_event("status", _splice(head, orjson.dumps({"status": state.status})))
+        summary = orjson.dumps(
+            {"dof": state.dof, "firmware_format": state.firmware_format, "status": state.status}
+        )
+        whole = [head, b",", summary[1:-1]]
+        sections = [
+            ("joints", payloads.joints_body(state.joints)),
+            ("pose", payloads.pose_body(state.pose)),
+        ]
+        if (force := state.force) is not None:
+            sections.append(("force", payloads.force_body(force)))
+        sections.extend(payloads.optional_sections(state))
+        for name, body in sections:
+            encoded = orjson.dumps(body)
+            self._put(name, _splice(head, encoded))
+            whole += (b',"', name.encode(), b'":', encoded)
+        whole += (b",", self._errors_body[1:])  # "ok":..,"errors":[..]}
+        self._put("state", b"".join(whole))
 
-    def _put(self, name: str, body: dict[str, Any]) -> None:
-        payload = orjson.dumps(body)
+    def _put(self, name: str, payload: bytes) -> None:
         self.latest[name] = payload
         self._publishers[name].put(payload)
 
-    def _put_event(self, name: str, body: dict[str, Any]) -> None:
-        payload = orjson.dumps(body)
+    def _put_event(self, name: str, payload: bytes) -> None:
         self.latest[name] = payload
         self._sender.put(self._publishers[name], payload)
 
@@ -169,15 +175,15 @@ class ArmPublisher:
         state = monitor.latest
         if state is not None and monitor.fresh:
             header = {"arm": self._arm, "ts": monitor.last_datagram_ts, "seq": monitor.seq}
-            self._put_event("errors", {**header, **payloads.errors_body(state)})
-            self._put_event("status", {**header, "status": state.status})
+            self._put_event("errors", orjson.dumps({**header, **payloads.errors_body(state)}))
+            self._put_event("status", orjson.dumps({**header, "status": state.status}))
         self.publish_link()
 
     def publish_link(self) -> None:
         monitor = self._monitor
         body = {"arm": self._arm, "ts": time.time(), "seq": monitor.seq}
         body.update(payloads.link_body(monitor))
-        self._put_event("link", body)
+        self._put_event("link", orjson.dumps(body))
 
     def set_alive(self, alive: bool) -> None:
         """Hold the liveliness token ``<base>/alive`` exactly while the arm streams."""
