@@ -12,7 +12,9 @@ with ``time.perf_counter``. Two cases:
 - warm: the same states again, sections already scaled.
 
 Prints the median and p99 of ``--runs`` runs (default 50), the exposition size and the
-sample count. The target is a cold median under 50 ms for 100 arms.
+sample count. The target is a cold median under 50 ms for 100 arms. For context it also
+times the collector alone (building the samples, no text) and the OpenMetrics text that
+Prometheus itself asks for, both cold.
 """
 
 from __future__ import annotations
@@ -22,12 +24,14 @@ import platform
 import statistics
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
-from prometheus_client import generate_latest
+from prometheus_client import CollectorRegistry, generate_latest
+from prometheus_client.openmetrics.exposition import generate_latest as generate_openmetrics
 
 from armada.protocol import decode_datagram
-from gateway.metrics import build_registry
+from gateway.metrics import GatewayCollector, build_registry
 from gateway.monitor import ArmMonitor
 
 DATAGRAM = Path(__file__).resolve().parent.parent / "tests" / "data" / "current-7dof-plus.json"
@@ -53,17 +57,31 @@ def feed(monitors: list[ArmMonitor], data: bytes) -> None:
         monitor.accept(decode_datagram(data))
 
 
-def time_scrapes(monitors: list[ArmMonitor], data: bytes, *, runs: int, cold: bool) -> list[float]:
-    registry = build_registry(monitors)
-    generate_latest(registry)  # warm up imports and caches
+def time_runs(
+    monitors: list[ArmMonitor],
+    data: bytes,
+    render: Callable[[], object],
+    *,
+    runs: int,
+    cold: bool,
+) -> list[float]:
+    render()  # warm up imports and caches
     times_ms: list[float] = []
     for _ in range(runs):
         if cold:
             feed(monitors, data)
         start = time.perf_counter()
-        generate_latest(registry)
+        render()
         times_ms.append((time.perf_counter() - start) * 1000.0)
     return times_ms
+
+
+def report(label: str, times: list[float]) -> float:
+    median = statistics.median(times)
+    print(
+        f"{label:38s} median {median:5.1f} ms, p99 {p99(times):5.1f} ms, max {max(times):5.1f} ms"
+    )
+    return median
 
 
 def p99(values: list[float]) -> float:
@@ -82,17 +100,29 @@ def main() -> int:
     samples = sum(1 for line in body.splitlines() if line and not line.startswith(b"#"))
     print(f"python {platform.python_version()} on {platform.machine()}")
     print(f"{args.arms} arms x 7 joints: {len(body) / 1024:.0f} KiB, {samples} samples per scrape")
-    cold_median = 0.0
-    for cold in (True, False):
-        times = time_scrapes(monitors, data, runs=args.runs, cold=cold)
-        median = statistics.median(times)
-        if cold:
-            cold_median = median
-        label = "cold" if cold else "warm"
-        print(
-            f"generate_latest ({label}, {args.runs} runs): median {median:.1f} ms, "
-            f"p99 {p99(times):.1f} ms, max {max(times):.1f} ms"
-        )
+    registry: CollectorRegistry = build_registry(monitors)
+    collector = GatewayCollector(monitors)
+    runs = args.runs
+
+    def text() -> bytes:
+        return generate_latest(registry)
+
+    def collect() -> list[object]:
+        return list(collector.collect())
+
+    def openmetrics() -> bytes:
+        body: bytes = generate_openmetrics(registry)  # type: ignore[no-untyped-call]
+        return body
+
+    print(f"{runs} runs each:")
+    cold_median = report(
+        "generate_latest, cold", time_runs(monitors, data, text, runs=runs, cold=True)
+    )
+    report("generate_latest, warm", time_runs(monitors, data, text, runs=runs, cold=False))
+    report(
+        "collector alone (no text), cold", time_runs(monitors, data, collect, runs=runs, cold=True)
+    )
+    report("OpenMetrics text, cold", time_runs(monitors, data, openmetrics, runs=runs, cold=True))
     verdict = "OK" if cold_median < TARGET_MS else "OVER TARGET"
     print(f"target: cold median < {TARGET_MS:.0f} ms for 100 arms: {verdict}")
     return 0
