@@ -18,6 +18,7 @@ import logging
 import socket
 import threading
 from collections.abc import Iterator, Sequence
+from typing import Any
 from wsgiref.simple_server import WSGIRequestHandler, make_server
 
 from prometheus_client import CollectorRegistry
@@ -352,6 +353,21 @@ class _QuietHandler(WSGIRequestHandler):
         return
 
 
+def _text_format_app(registry: CollectorRegistry) -> Any:
+    """prometheus_client's WSGI app, always answering in the text format 0.0.4.
+
+    Prometheus asks for OpenMetrics first, which prometheus_client renders ~1.7x slower
+    (100 arms x 7 joints: 82 ms against 47 ms); the plain text format carries the same
+    samples, and Prometheus accepts it.
+    """
+    app = make_wsgi_app(registry)
+
+    def serve(environ: dict[str, Any], start_response: Any) -> Any:
+        return app({**environ, "HTTP_ACCEPT": "text/plain"}, start_response)
+
+    return serve
+
+
 class MetricsServer:
     """``/metrics`` (any path, as prometheus_client serves it) on its own daemon thread."""
 
@@ -365,7 +381,7 @@ class MetricsServer:
                 address_family = family
 
             self._httpd = make_server(
-                address, port, make_wsgi_app(registry), _Server, handler_class=_QuietHandler
+                address, port, _text_format_app(registry), _Server, handler_class=_QuietHandler
             )
         except OSError as exc:
             raise MetricsListenError(host, port, exc.strerror or str(exc)) from exc

@@ -241,3 +241,24 @@ def test_prometheus_scrapes_joint_temperatures_and_sees_the_arm_go_stale(
             assert info == {"": 1.0}
         finally:
             prometheus.stop()
+
+
+def test_openmetrics_requests_get_the_cheaper_text_format() -> None:
+    """Prometheus asks for OpenMetrics first; the exporter answers in text format 0.0.4."""
+    import urllib.request
+
+    from gateway.metrics import start_metrics_server
+
+    server = start_metrics_server([], host="127.0.0.1", port=0)
+    try:
+        request = urllib.request.Request(
+            f"http://127.0.0.1:{server.port}/metrics",
+            headers={"Accept": "application/openmetrics-text; version=1.0.0,text/plain;q=0.5"},
+        )
+        with urllib.request.urlopen(request, timeout=5) as response:
+            content_type = response.headers["Content-Type"]
+            body = response.read().decode()
+    finally:
+        server.close()
+    assert content_type.startswith("text/plain")
+    assert "# EOF" not in body
