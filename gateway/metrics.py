@@ -28,33 +28,13 @@ from prometheus_client.registry import Collector
 from prometheus_client.samples import Sample
 
 from armada.protocol import ArmState
+from armada.protocol.codes import ARM_STATUSES
 from armada.protocol.errors import DECODE_REASONS
 from gateway.errors import MetricsListenError
 from gateway.monitor import PUSH_STATES, REASSERT_REASONS, ArmMonitor
 
 _logger = logging.getLogger(__name__)
 
-#: Every ``arm_current_status`` the vendor documents (spelling included); each gets a series.
-KNOWN_STATUSES: tuple[str, ...] = (
-    "idle",
-    "move_L",
-    "move_J",
-    "move_C",
-    "move_S",
-    "move_through_joint",
-    "move_through_pose",
-    "move_through_force_pose",
-    "move_through_current",
-    "stop",
-    "slow_stop",
-    "pause",
-    "current_drag",
-    "sensor_drag",
-    "tech_demonstration",
-    "trajectory_reproducton",
-    "move_init_position",
-    "movev_canfd",
-)
 AXES: tuple[str, ...] = ("x", "y", "z")
 #: A one-axis force sensor's single value is exported on this axis.
 ONE_AXIS_AXIS = "z"
@@ -279,9 +259,9 @@ def _error_rows(s: _Scrape, rows: list[Row], by_arm: dict[str, str], state: ArmS
 
 def _status_rows(s: _Scrape, rows: list[Row], arm: str, status: str | None) -> None:
     rows.extend(
-        s.status.row({"arm": arm, "status": k}, 1.0 if k == status else 0.0) for k in KNOWN_STATUSES
+        s.status.row({"arm": arm, "status": k}, 1.0 if k == status else 0.0) for k in ARM_STATUSES
     )
-    if status and status not in KNOWN_STATUSES:
+    if status and status not in ARM_STATUSES:
         rows.append(s.status.row({"arm": arm, "status": status}, 1.0))
 
 

@@ -16,7 +16,8 @@ import pytest
 from prometheus_client import CollectorRegistry, generate_latest
 
 from armada.protocol import ArmState, DecodeError, decode_datagram
-from gateway.metrics import KNOWN_STATUSES, build_registry
+from armada.protocol.codes import ARM_STATUSES
+from gateway.metrics import build_registry
 from gateway.monitor import PUSH_STATES, ArmMonitor
 
 DATA = Path(__file__).parent / "data"
@@ -102,8 +103,8 @@ def test_legacy_7dof_arm_series() -> None:
     assert value(reg, "armada_arm_error_code", arm="a1") == 0.0
     assert value(reg, "armada_arm_active_errors", arm="a1") == 0.0
     assert value(reg, "armada_arm_status", arm="a1", status="idle") == 1.0
-    others = [value(reg, "armada_arm_status", arm="a1", status=s) for s in KNOWN_STATUSES[1:]]
-    assert others == [0.0] * (len(KNOWN_STATUSES) - 1)
+    others = [value(reg, "armada_arm_status", arm="a1", status=s) for s in ARM_STATUSES[1:]]
+    assert others == [0.0] * (len(ARM_STATUSES) - 1)
     assert value(reg, "armada_arm_push_period_seconds", arm="a1") == 0.005
     assert value(reg, "armada_udp_datagrams_total", arm="a1") == 1.0
     text = generate_latest(reg).decode()
@@ -204,8 +205,8 @@ def test_unknown_status_gets_its_own_series() -> None:
     data = fixture_variant("legacy-7dof.json", arm_current_status="warp_drive")
     reg = registry_of(fed(data))
     assert value(reg, "armada_arm_status", arm="a1", status="warp_drive") == 1.0
-    known = [value(reg, "armada_arm_status", arm="a1", status=s) for s in KNOWN_STATUSES]
-    assert known == [0.0] * len(KNOWN_STATUSES)
+    known = [value(reg, "armada_arm_status", arm="a1", status=s) for s in ARM_STATUSES]
+    assert known == [0.0] * len(ARM_STATUSES)
 
 
 def test_a_repeated_code_is_one_series() -> None:

@@ -10,6 +10,28 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
+#: Every ``arm_current_status`` the vendor or the SDK knows (spelling included).
+#: Other strings may come from newer firmware; they are kept, not refused.
+ARM_STATUSES: tuple[str, ...] = (
+    "idle",
+    "move_L",
+    "move_J",
+    "move_C",
+    "move_S",
+    "move_through_joint",
+    "move_through_pose",
+    "move_through_force_pose",
+    "move_through_current",
+    "stop",
+    "slow_stop",
+    "pause",
+    "current_drag",
+    "sensor_drag",
+    "tech_demonstration",
+    "trajectory_reproducton",
+    "move_init_position",
+    "movev_canfd",
+)
 ErrorSource = Literal["arm", "system", "joint", "lift", "expand"]
 
 SYSTEM_ERRORS: dict[int, str] = {

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Literal, get_args
 
 DecodeReason = Literal[
     "not_json",
@@ -15,15 +15,7 @@ DecodeReason = Literal[
 ]
 
 #: Every reason a datagram can be refused for, in a fixed order (metrics labels use it).
-DECODE_REASONS: tuple[DecodeReason, ...] = (
-    "not_json",
-    "not_object",
-    "wrong_state",
-    "missing_field",
-    "bad_type",
-    "bad_length",
-    "out_of_range",
-)
+DECODE_REASONS: tuple[DecodeReason, ...] = get_args(DecodeReason)
 
 
 class ProtocolError(Exception):
