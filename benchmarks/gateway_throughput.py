@@ -458,7 +458,7 @@ def baseline_main(listen: str, tcp_ports: list[int], udp_ports: list[int]) -> in
                 express=True,
             )
             publishers.append(publisher)
-            selector.register(sock, selectors.EVENT_READ, (index, f"a{index + 1}", publisher))
+            selector.register(sock, selectors.EVENT_READ, (index, f"a{index + 1}", publisher, sock))
         selector.register(sys.stdin, selectors.EVENT_READ, None)
         for tcp_port, udp_port in zip(tcp_ports, udp_ports, strict=True):
             set_push(tcp_port, udp_port)
@@ -478,9 +478,7 @@ def baseline_main(listen: str, tcp_ports: list[int], udp_ports: list[int]) -> in
                             return 0
                         print(json.dumps({"received": sum(seqs)}), flush=True)
                     continue
-                index, arm, publisher = key.data
-                sock = key.fileobj
-                assert isinstance(sock, socket.socket)
+                index, arm, publisher, sock = key.data
                 while True:
                     try:
                         data, _addr = sock.recvfrom(65536)
@@ -794,13 +792,15 @@ def running(case: Case) -> Iterator[Case]:
 def markdown(results: list[Result], args: argparse.Namespace) -> str:
     head = (
         "| target | arms | sent | loss | kernel drops | subscriber loss | CPU µs/datagram "
-        "| target CPU (% of a core) | p50 ms | p99 ms | max ms | RSS MB | peak rx queue KB "
-        "| sim CPU % | subscriber CPU % | machine CPU % (of 200) |\n"
-        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n"
+        "| target CPU (% of a core) | keep-up | queue wait at end ms | p50 ms | p99 ms "
+        "| max ms | RSS MB | peak rx queue KB | sim CPU % | subscriber CPU % "
+        "| machine CPU % (of 200) |\n"
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n"
     )
     rows = [
         f"| {r.target} | {r.arms} | {r.sent} | {r.loss:.3%} | {r.kernel_drops} "
-        f"| {r.sub_loss:.3%} | {r.cpu_us:.1f} | {r.cpu_target_pct:.0f} | {r.p50_ms:.2f} "
+        f"| {r.sub_loss:.3%} | {r.cpu_us:.1f} | {r.cpu_target_pct:.0f} | {r.keep_up:.1%} "
+        f"| {r.queue_wait_ms:.0f} | {r.p50_ms:.2f} "
         f"| {r.p99_ms:.2f} | {r.max_ms:.1f} | {r.rss_mb:.0f} | {r.rx_queue_peak_kb:.0f} "
         f"| {r.cpu_sim_pct:.0f} | {r.cpu_sub_pct:.0f} | {r.machine_pct:.0f} |"
         for r in results
