@@ -497,49 +497,19 @@ def baseline_main(listen: str, tcp_ports: list[int], udp_ports: list[int]) -> in
         session.close()
 
 
-# --- role: the gateway with batched (non-express) telemetry puts --------------------------
-
-
-class _BatchedSession:
-    """Delegates to a Zenoh session; telemetry publishers are declared with express=False."""
-
-    def __init__(self, session: Any) -> None:
-        self._session = session
-
-    def declare_publisher(self, key: str, **options: Any) -> Any:
-        options["express"] = False
-        return self._session.declare_publisher(key, **options)
-
-    def __getattr__(self, name: str) -> Any:
-        return getattr(self._session, name)
-
-
-def batched_gateway_main(config: str) -> int:
-    """``armada gateway`` unchanged except that Zenoh may batch the telemetry puts.
-
-    An experiment for the report (target ``gateway-batched``), not a product option.
-    """
-    import gateway.app
-    from armada.cli import main as armada_main
-    from gateway.session import open_session
-
-    def batched(cfg: Any) -> Any:
-        return _BatchedSession(open_session(cfg))
-
-    setattr(gateway.app, "open_session", batched)  # noqa: B010 - a deliberate test patch
-    return armada_main(["--log-level", "INFO", "gateway", "--config", config])
-
-
 # --- one case ----------------------------------------------------------------------------
 
 
-def gateway_toml(tcp_ports: list[int], udp_ports: list[int], zenoh_port: int) -> str:
+def gateway_toml(
+    tcp_ports: list[int], udp_ports: list[int], zenoh_port: int, *, express: bool
+) -> str:
     lines = [
         "[gateway]",
         'id = "bench"',
         "[zenoh]",
         'mode = "peer"',
         f'listen = ["tcp/{_HOST}:{zenoh_port}"]',
+        f"express = {'true' if express else 'false'}",
         "[metrics]",
         f'listen = "{_HOST}:0"',
     ]
@@ -657,10 +627,11 @@ class Case:
         self.sim = Sim(self.arms, self.args.model, self._log("sim"))
         if self.target.startswith("gateway"):
             config = self.workdir / f"{self.target}-{self.arms}.toml"
-            config.write_text(gateway_toml(self.sim.tcp_ports, self.udp_ports, self.zenoh_port))
+            express = self.target == "gateway-express"
+            config.write_text(
+                gateway_toml(self.sim.tcp_ports, self.udp_ports, self.zenoh_port, express=express)
+            )
             command = [str(_ARMADA), "--log-level", "INFO", "gateway", "--config", str(config)]
-            if self.target == "gateway-batched":
-                command = [sys.executable, str(_SCRIPT), "_gateway_batched", str(config)]
         else:
             command = [sys.executable, str(_SCRIPT), "_baseline", f"tcp/{_HOST}:{self.zenoh_port}"]
             command += [",".join(map(str, self.sim.tcp_ports)), ",".join(map(str, self.udp_ports))]
@@ -835,8 +806,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv[:1] == ["_subscriber"]:
         return subscriber_main(argv[1])
-    if argv[:1] == ["_gateway_batched"]:
-        return batched_gateway_main(argv[1])
     if argv[:1] == ["_baseline"]:
         return baseline_main(argv[1], parse_arms(argv[2]), parse_arms(argv[3]))
     parser = argparse.ArgumentParser(description=(__doc__ or "").split("\n\n")[0])
@@ -846,8 +815,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument(
         "--targets",
         default="gateway,baseline",
-        help="comma-separated: gateway, baseline, gateway-batched (the gateway with "
-        "express=False telemetry publishers, an experiment)",
+        help="comma-separated: gateway (default config: Zenoh batches telemetry), "
+        "gateway-express ([zenoh] express = true), baseline",
     )
     parser.add_argument("--model", default="RM75-6F", help="simulated arm model")
     parser.add_argument(

@@ -54,7 +54,7 @@ def make_monitors(count: int, data: bytes) -> list[ArmMonitor]:
 
 def feed(monitors: list[ArmMonitor], data: bytes) -> None:
     for monitor in monitors:
-        monitor.accept(decode_datagram(data))
+        monitor.accept(decode_datagram(data), time.time())
 
 
 def time_runs(

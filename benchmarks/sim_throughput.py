@@ -69,11 +69,11 @@ def count(sockets: list[socket.socket], seconds: float) -> tuple[int, int]:
     end = time.monotonic() + seconds
     while (left := end - time.monotonic()) > 0:
         for key, _ in selector.select(min(left, 0.1)):
-            sock = key.fileobj
-            assert isinstance(sock, socket.socket)
+            ready = key.fileobj
+            assert isinstance(ready, socket.socket)
             while True:
                 try:
-                    data = sock.recv(65536)
+                    data = ready.recv(65536)
                 except BlockingIOError:
                     break
                 received += 1

@@ -25,7 +25,7 @@ from gateway.metrics import MetricsServer, start_metrics_server
 from gateway.monitor import ArmMonitor, PushState
 from gateway.publisher import ArmPublisher, ReliableSender
 from gateway.push import PushOwner, PushPolicy, PushRequest
-from gateway.receiver import ArmReceiver, open_receiver
+from gateway.receiver import ArmReceiver
 from gateway.session import open_session
 
 _logger = logging.getLogger(__name__)
@@ -41,7 +41,7 @@ class ArmRuntime:
     config: ArmConfig
     monitor: ArmMonitor
     publisher: ArmPublisher
-    transport: asyncio.DatagramTransport
+    receiver: ArmReceiver
     udp_port: int
     owner: PushOwner
     extra: dict[str, object] = field(default_factory=dict)
@@ -98,7 +98,7 @@ class Gateway:
             if self._metrics is not None:
                 self._metrics.close()
             for arm in self.arms.values():
-                arm.transport.close()
+                arm.receiver.close()
                 with contextlib.suppress(zenoh.ZError):
                     arm.publisher.close()
             sender.close()
@@ -149,6 +149,7 @@ class Gateway:
         publisher = ArmPublisher(
             session=session,
             key_prefix=self.config.zenoh.key_prefix,
+            express=self.config.zenoh.express,
             monitor=monitor,
             sender=sender,
             loop=self._loop,
@@ -159,9 +160,7 @@ class Gateway:
             sources=await _resolve_sources(cfg.host),
             relays=list(cfg.relay),
         )
-        transport, udp_port = await open_receiver(
-            receiver, bind_host=UDP_BIND_HOST, port=cfg.udp_port
-        )
+        udp_port = receiver.open(bind_host=UDP_BIND_HOST, port=cfg.udp_port)
         request = PushRequest(
             host=cfg.host,
             port=cfg.port,
@@ -173,7 +172,7 @@ class Gateway:
         )
         owner = PushOwner(monitor=monitor, request=request, policy=self.policy)
         monitor.on_transition(self._on_transition(publisher))
-        return ArmRuntime(cfg, monitor, publisher, transport, udp_port, owner)
+        return ArmRuntime(cfg, monitor, publisher, receiver, udp_port, owner)
 
     @staticmethod
     def _on_transition(publisher: ArmPublisher) -> Callable[[ArmMonitor, PushState, str], None]:

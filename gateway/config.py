@@ -4,7 +4,7 @@ Shape of the file (every section but ``[[arms]]`` is optional; all keys are docu
 ``config/gateway.example.toml``)::
 
     [gateway]   id, check_interval, connect_timeout, reply_timeout
-    [zenoh]     mode, connect, listen, key_prefix, config_file
+    [zenoh]     mode, connect, listen, key_prefix, express, config_file
     [metrics]   listen = "127.0.0.1:9108"
     [[arms]]    id, host, port, udp_port, cycle, report_ip, stale_after,
                 force_coordinate, custom = {...}, relay = ["ip:port", ...]
@@ -268,6 +268,8 @@ class ZenohConfig(_Section):
     connect: list[ConnectEndpoint] = Field(default_factory=list)
     listen: list[ListenEndpoint] = Field(default_factory=list)
     key_prefix: KeyPrefix = ""
+    #: Telemetry publishers send each sample at once (no batching); see docs/benchmarks.md.
+    express: bool = False
     #: A Zenoh JSON5 configuration file; the settings above are applied on top of it.
     config_file: Path | None = None
 

@@ -119,17 +119,15 @@ class ArmMonitor:
 
     # --- written by the receiver, once per datagram --------------------------------------
 
-    def accept(self, state: ArmState) -> float:
-        """Record one decoded datagram; return its receive time (wall clock)."""
-        now = self._wall_clock()
+    def accept(self, state: ArmState, ts: float) -> None:
+        """Record one decoded datagram read from the socket at ``ts`` (wall clock)."""
         self.latest = state
         self.seq += 1
         self.counters.datagrams += 1
-        self.last_datagram_ts = now
+        self.last_datagram_ts = ts
         self._last_datagram_mono = self._clock()
         if self.push_state != "streaming" and not self.in_conflict:
             self.refresh("datagrams arriving")
-        return now
 
     def reject_undecodable(self, data: bytes, error: DecodeError) -> None:
         self.counters.decode_errors[error.reason] += 1

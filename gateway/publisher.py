@@ -1,7 +1,8 @@
 """Republishing one arm on Zenoh.
 
     <prefix>arm/<id>/state, joints, pose, force, lift, expand, hand, aloha, plus
-        every datagram; congestion control DROP, express (a late sample is worthless)
+        every datagram; congestion control DROP (a late sample is worthless); batched
+        by Zenoh unless ``[zenoh] express`` (batching measured cheaper and lossless)
     <prefix>arm/<id>/errors, status, link
         on change and once a second; reliable, BLOCK, high priority (never dropped).
         These puts run on one ``ReliableSender`` thread so that a blocked queue
@@ -88,6 +89,7 @@ class ArmPublisher:
         *,
         session: zenoh.Session,
         key_prefix: str,
+        express: bool,
         monitor: ArmMonitor,
         sender: ReliableSender,
         loop: asyncio.AbstractEventLoop,
@@ -106,7 +108,7 @@ class ArmPublisher:
                 self.keys[name],
                 encoding=_JSON,
                 congestion_control=zenoh.CongestionControl.DROP,
-                express=True,
+                express=express,
             )
         for name in EVENT_KEYS:
             self._publishers[name] = session.declare_publisher(

@@ -1,20 +1,29 @@
 """The UDP socket of one arm: source filter -> relay -> decode -> state -> publish.
 
-``datagram_received`` stays thin: no awaits, no logging per datagram, no tasks. A refused
-datagram is counted (per reason) and kept in a small ring for ``--debug`` dumps.
+The socket is non-blocking and registered with the event loop's selector; each time it
+is readable the receiver drains up to ``MAX_BATCH`` datagrams (asyncio's datagram
+transport reads one per wake-up, which costs a selector round per datagram). The path
+stays thin: no awaits, no logging per datagram, no tasks. A refused datagram is counted
+(per reason) and kept in a small ring for ``--debug`` dumps.
 """
 
 from __future__ import annotations
 
 import asyncio
 import socket
-from typing import Protocol, cast
+import time
+from typing import Protocol
 
 from armada.protocol import ArmState, DecodeError, decode_datagram
 from gateway.monitor import ArmMonitor
 
-#: Kernel receive buffer asked for: ~2 s of a 1.7 KB datagram every 5 ms, plus bursts.
-RECEIVE_BUFFER_BYTES = 4 * 1024 * 1024
+#: Kernel receive buffer asked for (Linux doubles it): ~1 s of 1.7 KB datagrams every
+#: 5 ms with the kernel's per-datagram overhead, enough for pauses like a metrics scrape,
+#: small enough that a gateway that fell behind drops old data rather than lag for long.
+RECEIVE_BUFFER_BYTES = 1024 * 1024
+#: Datagrams read per wake-up at most, so one flooding arm cannot starve the others.
+MAX_BATCH = 64
+_MAX_DATAGRAM = 65536
 
 
 class TelemetrySink(Protocol):
@@ -23,7 +32,7 @@ class TelemetrySink(Protocol):
     def publish_datagram(self, monitor: ArmMonitor, state: ArmState, ts: float) -> None: ...
 
 
-class ArmReceiver(asyncio.DatagramProtocol):
+class ArmReceiver:
     def __init__(
         self,
         *,
@@ -36,12 +45,46 @@ class ArmReceiver(asyncio.DatagramProtocol):
         self._sink = sink
         self._sources = sources
         self._relays = relays
-        self._transport: asyncio.DatagramTransport | None = None
+        self._sock: socket.socket | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
 
-    def connection_made(self, transport: asyncio.BaseTransport) -> None:
-        self._transport = cast(asyncio.DatagramTransport, transport)
+    def open(self, *, bind_host: str, port: int) -> int:
+        """Bind the arm's socket and start reading; return the bound port."""
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RECEIVE_BUFFER_BYTES)
+            sock.bind((bind_host, port))
+            sock.setblocking(False)
+        except OSError:
+            sock.close()
+            raise
+        self._sock = sock
+        self._loop = asyncio.get_running_loop()
+        self._loop.add_reader(sock.fileno(), self._on_readable)
+        bound: int = sock.getsockname()[1]
+        return bound
 
-    def datagram_received(self, data: bytes, addr: tuple[str | bytes | int, ...]) -> None:
+    def close(self) -> None:
+        if self._sock is not None and self._loop is not None:
+            self._loop.remove_reader(self._sock.fileno())
+            self._sock.close()
+            self._sock = None
+
+    def _on_readable(self) -> None:
+        sock = self._sock
+        assert sock is not None
+        for _ in range(MAX_BATCH):
+            try:
+                data, addr = sock.recvfrom(_MAX_DATAGRAM)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:  # ICMP errors of relay sends surface here (ECONNREFUSED)
+                self._monitor.counters.relay_errors += 1
+                continue
+            self.datagram_received(data, addr, time.time())
+
+    def datagram_received(self, data: bytes, addr: tuple[str, int], ts: float) -> None:
+        """One datagram, ``ts`` the wall-clock time it was read from the socket."""
         monitor = self._monitor
         if addr[0] not in self._sources:
             monitor.counters.rejected += 1
@@ -53,34 +96,14 @@ class ArmReceiver(asyncio.DatagramProtocol):
         except DecodeError as exc:
             monitor.reject_undecodable(data, exc)
             return
-        ts = monitor.accept(state)
+        monitor.accept(state, ts)
         self._sink.publish_datagram(monitor, state, ts)
 
     def _relay(self, data: bytes) -> None:
-        transport = self._transport
-        assert transport is not None
+        sock = self._sock
+        assert sock is not None
         for target in self._relays:
             try:
-                transport.sendto(data, target)
-            except OSError:
+                sock.sendto(data, target)
+            except OSError:  # full send buffer, or a target that refused the last one
                 self._monitor.counters.relay_errors += 1
-
-    def error_received(self, exc: Exception) -> None:
-        # ICMP port unreachable from a relay target that is not listening, typically.
-        self._monitor.counters.relay_errors += 1
-
-
-async def open_receiver(
-    receiver: ArmReceiver, *, bind_host: str, port: int
-) -> tuple[asyncio.DatagramTransport, int]:
-    """Bind the arm's UDP socket; return the transport and the bound port."""
-    loop = asyncio.get_running_loop()
-    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    try:
-        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RECEIVE_BUFFER_BYTES)
-        sock.bind((bind_host, port))
-    except OSError:
-        sock.close()
-        raise
-    transport, _ = await loop.create_datagram_endpoint(lambda: receiver, sock=sock)
-    return transport, sock.getsockname()[1]

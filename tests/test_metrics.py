@@ -44,6 +44,9 @@ def fixture_variant(name: str, **changes: Any) -> bytes:
     return json.dumps(doc).encode()
 
 
+RECEIVED_AT = 1_700_000_000.25
+
+
 def make_monitor(
     arm_id: str = "a1", clock: ManualClock | None = None, *, host: str = "127.0.0.1"
 ) -> ArmMonitor:
@@ -53,13 +56,13 @@ def make_monitor(
         stale_after_s=STALE_AFTER_S,
         push_period_s=0.005,
         clock=clock or ManualClock(),
-        wall_clock=lambda: 1_700_000_000.25,
+        wall_clock=lambda: RECEIVED_AT,
     )
 
 
 def fed(data: bytes, arm_id: str = "a1", clock: ManualClock | None = None) -> ArmMonitor:
     monitor = make_monitor(arm_id, clock)
-    monitor.accept(decode_datagram(data))
+    monitor.accept(decode_datagram(data), RECEIVED_AT)
     return monitor
 
 
@@ -255,7 +258,7 @@ def test_a_stale_arm_loses_its_value_series_but_keeps_identity_and_counters() ->
     assert value(reg, "armada_controller_connected", arm="a1") == 0.0
     assert value(reg, "armada_push_state", arm="a1", state=monitor.push_state) == 1.0
     # Fresh again: the series come back.
-    monitor.accept(decode_datagram(fixture_bytes("current-6dof-faults.json")))
+    monitor.accept(decode_datagram(fixture_bytes("current-6dof-faults.json")), RECEIVED_AT)
     assert value(reg, "armada_arm_up", arm="a1") == 1.0
     assert joint(reg, "armada_joint_temperature_celsius", 1) == 33.0
     assert value(reg, "armada_udp_datagrams_total", arm="a1") == 2.0
@@ -344,7 +347,7 @@ def test_scrapes_while_another_thread_writes_the_monitor() -> None:
         n = 0
         while not stop.is_set():
             # Fresh objects each time, so the collector also races the lazy scaling.
-            monitor.accept(ArmState(states[n % 3].raw))
+            monitor.accept(ArmState(states[n % 3].raw), RECEIVED_AT)
             monitor.counters.reassertions["stale"] += 1
             monitor.set_phase("asserted" if n % 2 else "down", "test")
             n += 1
