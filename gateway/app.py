@@ -16,7 +16,7 @@ import logging
 import socket
 import threading
 from collections.abc import Callable
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 
 import zenoh
 
@@ -44,10 +44,10 @@ class ArmRuntime:
     receiver: ArmReceiver
     udp_port: int
     owner: PushOwner
-    extra: dict[str, object] = field(default_factory=dict)
 
 
 def _policy_from(config: GatewayConfig, base: PushPolicy | None) -> PushPolicy:
+    """The timing constants of ``base`` (tests shorten them) with the configured ones."""
     return replace(
         base or PushPolicy(),
         check_interval_s=config.gateway.check_interval_s,
@@ -73,7 +73,6 @@ class Gateway:
         self.ready = threading.Event()
         self._stop: asyncio.Event | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
-        self._on_ready: list[Callable[[Gateway], None]] = []
         self._metrics: MetricsServer | None = None
         #: The bound Prometheus port (``[metrics] listen`` may ask for 0), once ready.
         self.metrics_port: int | None = None
@@ -83,9 +82,6 @@ class Gateway:
         loop, stop = self._loop, self._stop
         if loop is not None and stop is not None:
             loop.call_soon_threadsafe(stop.set)
-
-    def on_ready(self, callback: Callable[[Gateway], None]) -> None:
-        self._on_ready.append(callback)
 
     async def run(self) -> None:
         self._loop = asyncio.get_running_loop()
@@ -123,8 +119,6 @@ class Gateway:
             ", ".join(f"{a.config.id}<-udp:{a.udp_port}" for a in self.arms.values()),
         )
         self.ready.set()
-        for callback in self._on_ready:
-            callback(self)
         async with asyncio.TaskGroup() as tasks:
             runners = [
                 tasks.create_task(arm.owner.run(), name=f"armada[{arm_id}].push_owner")

@@ -43,7 +43,9 @@ def stack(
             {"id": f"a{i + 1}", "port": sim.arms[i].tcp_port, **options[i]}
             for i in range(len(specs))
         ]
-        config = gateway_config(arms, zenoh_port=zenoh_port)
+        config = gateway_config(
+            arms, zenoh_port=zenoh_port, gateway={"check_interval": policy.check_interval_s}
+        )
         with GatewayThread(config, policy=policy) as gateway:
             yield sim, gateway, zenoh_port
 
