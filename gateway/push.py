@@ -92,6 +92,7 @@ class PushOwner:
         self._went_stale = asyncio.Event()
         self._target = ""
         self._ours = False  # the last config read from the controller named us
+        self._ours_once = False  # a push was asserted in an earlier session
         monitor.on_transition(self._on_transition)
 
     def _on_transition(self, monitor: ArmMonitor, old: PushState, reason: str) -> None:
@@ -99,11 +100,10 @@ class PushOwner:
             self._went_stale.set()
 
     async def run(self) -> None:
-        first = True
         while True:
-            self._monitor.set_phase("connecting", f"connecting to {self._address}")
-            reason = await self._session(reassert_reason=None if first else "reconnect")
-            first = False
+            if self._monitor.phase != "down":  # retries while down stay "down": no flapping
+                self._monitor.set_phase("connecting", f"connecting to {self._address}")
+            reason = await self._session(reassert_reason="reconnect" if self._ours_once else None)
             self._monitor.set_phase("down", reason)
             delay = self._backoff.next_delay()
             _logger.debug("arm %s: reconnecting in %.2fs", self._monitor.arm_id, delay)
@@ -184,7 +184,7 @@ class PushOwner:
         problem = self._mismatch(config)
         if problem:
             raise ControllerError(arm_id, f"push not taken: {problem}")
-        self._ours = True
+        self._ours = self._ours_once = True
         self._monitor.set_phase("asserted", f"push verified at {self._target_text}")
 
     @property

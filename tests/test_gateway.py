@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import socket
 import threading
 import time
@@ -367,3 +368,24 @@ def test_client_mode_retries_until_the_router_is_up() -> None:
                 sub.undeclare()
                 starter.join(5)
                 thread.__exit__(None, None, None)
+
+
+def test_a_controller_that_comes_up_late_is_picked_up_without_flapping(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    port = free_tcp_port()
+    zenoh_port = free_tcp_port()
+    config = gateway_config([{"id": "a1", "port": port}], zenoh_port=zenoh_port)
+    with (
+        caplog.at_level(logging.INFO, logger="gateway.monitor"),
+        GatewayThread(config, policy=FAST) as gateway,
+    ):
+        monitor = gateway.arms["a1"].monitor
+        wait_for(lambda: monitor.push_state == "down", what="down")
+        time.sleep(1.5)  # several connection attempts (back-off 0.1 .. 0.5 s)
+        with SimulatorThread([ArmSpec(model="RM65-B")], host="127.0.0.1", base_port=port):
+            wait_for(lambda: streaming(gateway), what="streaming")
+            assert monitor.counters.reassertions["reconnect"] == 0
+            transitions = [r.getMessage() for r in caplog.records if "push" in r.getMessage()]
+    assert sum("-> down" in t for t in transitions) == 1, transitions
+    assert not any("down -> connecting" in t for t in transitions), transitions
