@@ -188,3 +188,29 @@ def test_a_reply_line_over_64k_resets_the_connection_and_is_counted(
         wait_for(lambda: monitor.counters.tcp_lines_too_long >= 2, what="two resets")
         assert long_line_controller.connections >= 2
         assert monitor.push_state in ("down", "connecting", "configuring")
+
+
+def test_debug_logs_refused_datagrams(tmp_path: Path) -> None:
+    zenoh_port = free_tcp_port()
+    with SimulatorThread([ArmSpec(model="RM65-B")], host="127.0.0.1", base_port=0) as sim:
+        config = write_config(
+            tmp_path / "gw.toml", arm_port=sim.arms[0].tcp_port, zenoh_port=zenoh_port
+        )
+        proc = subprocess.Popen(
+            [*ARMADA, "gateway", "--debug", "--config", str(config)],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        try:
+            wait_for(lambda: sim.arms[0].push_target is not None, timeout_s=20, what="push")
+            sim.inject(0, "corrupt", percent=100.0, mode="garbage")
+            time.sleep(2.5)  # the dump runs once a second
+            proc.send_signal(signal.SIGTERM)
+            _, stderr = proc.communicate(timeout=10)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.communicate(timeout=5)
+    assert proc.returncode == 0
+    assert "arm a1: refused datagram (not_json" in stderr
