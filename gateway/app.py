@@ -56,11 +56,19 @@ def _policy_from(config: GatewayConfig, base: PushPolicy | None) -> PushPolicy:
     )
 
 
-async def _resolve_sources(host: str) -> frozenset[str]:
-    """The addresses datagrams from this controller may come from."""
+async def _resolve_sources(host: str) -> set[str]:
+    """The addresses datagrams from this controller may come from (IPv4).
+
+    A name that does not resolve now is not fatal: the push owner adds the address of
+    the TCP link to the controller once it connects.
+    """
     loop = asyncio.get_running_loop()
-    infos = await loop.getaddrinfo(host, None, family=socket.AF_INET, type=socket.SOCK_DGRAM)
-    return frozenset(str(info[4][0]) for info in infos)
+    try:
+        infos = await loop.getaddrinfo(host, None, family=socket.AF_INET, type=socket.SOCK_DGRAM)
+    except OSError as exc:
+        _logger.warning("cannot resolve %s yet (%s); accepting its TCP peer address", host, exc)
+        return set()
+    return {str(info[4][0]) for info in infos}
 
 
 class Gateway:
@@ -139,6 +147,7 @@ class Gateway:
             host=cfg.host,
             stale_after_s=cfg.stale_after_s,
             push_period_s=cfg.push_period_s,
+            sources=await _resolve_sources(cfg.host),
         )
         publisher = ArmPublisher(
             session=session,
@@ -151,7 +160,6 @@ class Gateway:
         receiver = ArmReceiver(
             monitor=monitor,
             sink=publisher,
-            sources=await _resolve_sources(cfg.host),
             relays=list(cfg.relay),
         )
         udp_port = receiver.open(bind_host=UDP_BIND_HOST, port=cfg.udp_port)

@@ -90,6 +90,7 @@ class ArmMonitor:
         host: str,
         stale_after_s: float,
         push_period_s: float,
+        sources: set[str] | None = None,
         clock: Callable[[], float] = time.monotonic,
         wall_clock: Callable[[], float] = time.time,
     ) -> None:
@@ -97,6 +98,9 @@ class ArmMonitor:
         self.host = host
         self.stale_after_s = stale_after_s
         self.push_period_s = push_period_s
+        #: source addresses whose datagrams are accepted: ``host`` resolved, plus the
+        #: peer address of every TCP link to the controller
+        self.sources: set[str] = set() if sources is None else sources
         self._clock = clock
         self._wall_clock = wall_clock
         self.latest: ArmState | None = None

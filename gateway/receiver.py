@@ -38,12 +38,11 @@ class ArmReceiver:
         *,
         monitor: ArmMonitor,
         sink: TelemetrySink,
-        sources: frozenset[str],
         relays: list[tuple[str, int]],
     ) -> None:
         self._monitor = monitor
         self._sink = sink
-        self._sources = sources
+        self._sources = monitor.sources  # the same set the push owner adds to
         self._relays = relays
         self._sock: socket.socket | None = None
         self._loop: asyncio.AbstractEventLoop | None = None

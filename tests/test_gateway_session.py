@@ -46,3 +46,26 @@ def test_default_session_listens_nowhere_and_scouts_nothing(tmp_path: Path) -> N
     conf = build_zenoh_config(zenoh_section(tmp_path))
     assert conf.get_json("scouting/multicast/enabled") == "false"
     assert json.loads(conf.get_json("mode")) == "peer"
+
+
+def test_an_unresolvable_host_is_not_fatal(
+    monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    """DNS failure can't be made for real without sending queries off the machine: injected."""
+    import asyncio
+    import socket
+
+    from gateway import app
+
+    async def resolve() -> set[str]:
+        loop = asyncio.get_running_loop()
+
+        async def fail(*_args: object, **_kwargs: object) -> list[object]:
+            raise socket.gaierror(socket.EAI_NONAME, "Name or service not known")
+
+        monkeypatch.setattr(loop, "getaddrinfo", fail)
+        return await app._resolve_sources("arm-7.plant")
+
+    with caplog.at_level(logging.WARNING):
+        assert asyncio.run(resolve()) == set()
+    assert "cannot resolve arm-7.plant" in caplog.text
