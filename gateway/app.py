@@ -21,6 +21,7 @@ from dataclasses import dataclass, replace
 import zenoh
 
 from gateway.config import ArmConfig, GatewayConfig
+from gateway.errors import GatewayError
 from gateway.metrics import MetricsServer, start_metrics_server
 from gateway.monitor import ArmMonitor, PushState
 from gateway.publisher import ArmPublisher, ReliableSender
@@ -162,7 +163,12 @@ class Gateway:
             sink=publisher,
             relays=list(cfg.relay),
         )
-        udp_port = receiver.open(bind_host=UDP_BIND_HOST, port=cfg.udp_port)
+        try:
+            udp_port = receiver.open(bind_host=UDP_BIND_HOST, port=cfg.udp_port)
+        except OSError as exc:
+            raise GatewayError(
+                f"arm {cfg.id}: cannot receive on UDP port {cfg.udp_port}: {exc.strerror or exc}"
+            ) from exc
         request = PushRequest(
             host=cfg.host,
             port=cfg.port,

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -214,3 +215,21 @@ def test_debug_logs_refused_datagrams(tmp_path: Path) -> None:
                 proc.communicate(timeout=5)
     assert proc.returncode == 0
     assert "arm a1: refused datagram (not_json" in stderr
+
+
+def test_a_udp_port_in_use_exits_1_with_a_message(tmp_path: Path) -> None:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as taken:
+        taken.bind(("0.0.0.0", 0))
+        port = taken.getsockname()[1]
+        config = write_config(tmp_path / "gw.toml", arm_port=18080, zenoh_port=free_tcp_port())
+        config.write_text(config.read_text().replace("udp_port = 0", f"udp_port = {port}"))
+        done = subprocess.run(
+            [*ARMADA, "gateway", "--config", str(config)],
+            capture_output=True,
+            text=True,
+            timeout=30,
+            check=False,
+        )
+    assert done.returncode == 1
+    assert f"arm a1: cannot receive on UDP port {port}" in done.stderr
+    assert "Traceback" not in done.stderr
