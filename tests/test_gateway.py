@@ -389,3 +389,22 @@ def test_a_controller_that_comes_up_late_is_picked_up_without_flapping(
             transitions = [r.getMessage() for r in caplog.records if "push" in r.getMessage()]
     assert sum("-> down" in t for t in transitions) == 1, transitions
     assert not any("down -> connecting" in t for t in transitions), transitions
+
+
+def test_configured_cycle_custom_and_force_frame_reach_the_controller() -> None:
+    options = {"cycle": 2, "force_coordinate": 2, "custom": {"joint_speed": True, "hand": True}}
+    spec = ArmSpec(model="RM75-6F", sections=frozenset({"hand"}))
+    with stack([spec], [options]) as (sim, gateway, port), zenoh_client(port) as session:
+        wait_for(lambda: streaming(gateway), what="streaming")
+        reply = sim.arms[0].config.to_reply()
+        assert (reply["cycle"], reply["force_coordinate"]) == (2, 2)
+        assert reply["custom"]["joint_speed"] is True and reply["custom"]["hand"] is True
+        got = Collector()
+        sub = session.declare_subscriber("arm/a1/**", got)
+        wait_for(lambda: got.last("/hand") and got.last("/force"), what="hand and force")
+        assert got.last("/force")["frame"] == "tool"  # type: ignore[index]
+        got.clear()
+        time.sleep(2.0)
+        assert 190 <= len(got.bodies("/joints")) <= 210  # 100/s at cycle 2
+        assert gateway.arms["a1"].monitor.push_period_s == 0.01
+        sub.undeclare()
