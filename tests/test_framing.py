@@ -1,4 +1,8 @@
+import itertools
+
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from armada.protocol.errors import FrameTooLongError
 from armada.protocol.framing import LineFramer, encode_line
@@ -43,3 +47,23 @@ def test_line_at_limit_passes() -> None:
 
 def test_encode_line() -> None:
     assert encode_line(b"{}") == b"{}\r\n"
+
+
+_LINES = st.lists(
+    st.binary(max_size=40).map(lambda b: b.replace(b"\r\n", b"")), min_size=0, max_size=8
+)
+
+
+@given(lines=_LINES, cuts=st.lists(st.integers(min_value=0, max_value=400), max_size=10))
+@settings(max_examples=200, deadline=None)
+def test_any_chunking_gives_the_same_lines(lines: list[bytes], cuts: list[int]) -> None:
+    stream = b"".join(encode_line(line) for line in lines)
+    points = sorted({0, len(stream), *(c for c in cuts if c < len(stream))})
+    framer = LineFramer()
+    got: list[bytes] = []
+    for start, end in itertools.pairwise(points):
+        got.extend(framer.feed(stream[start:end]))
+    # However the stream is cut (also between \r and \n), the lines are those of the
+    # whole stream split at \r\n.
+    assert got == stream.split(b"\r\n")[:-1]
+    assert framer.pending == 0
