@@ -183,10 +183,22 @@ class PushOwner:
             raise ControllerError(arm_id, f"controller refused set_realtime_push: {reply}")
         config = await self._get_config(link)
         problem = self._mismatch(config)
+        self._ours_once = True
+        if problem and self._foreign(config):
+            # Another tool set its target between our set and get: a takeover, which the
+            # watch loop answers as the conflict policy allows (not a broken link).
+            self._record_takeover(time.monotonic(), problem)
+            self._ours = False
+            self._monitor.set_phase("asserted", f"push taken over at once ({problem})")
+            return
         if problem:
             raise ControllerError(arm_id, f"push not taken: {problem}")
-        self._ours = self._ours_once = True
+        self._ours = True
         self._monitor.set_phase("asserted", f"push verified at {self._target_text}")
+
+    def _foreign(self, config: RealtimePushConfig) -> bool:
+        """The controller pushes somewhere else than this gateway."""
+        return (config.ip, config.port) != (self._target, self._request.udp_port)
 
     @property
     def _target_text(self) -> str:
@@ -228,7 +240,7 @@ class PushOwner:
         problem = self._mismatch(config)
         now = time.monotonic()
         self._expire_conflict(now)
-        if problem and (config.ip, config.port) != (self._target, self._request.udp_port):
+        if problem and self._foreign(config):
             if self._ours:  # count each takeover once, not at every check while it lasts
                 self._record_takeover(now, problem)
             self._ours = False

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import json
 import signal
 import socket
 import subprocess
@@ -11,6 +12,7 @@ import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Self
 
 import pytest
 from gateway_support import Collector, free_tcp_port, gateway_config, wait_for, zenoh_client
@@ -127,11 +129,8 @@ def test_signal_stops_the_gateway_cleanly_within_2s(tmp_path: Path, sig: signal.
     assert "gateway gw-cli stopped" in stderr
 
 
-class LongLineController:
-    """A controller that answers every command with a line over the 64 KiB limit.
-
-    The simulator never does this; it stands in for a misbehaving controller.
-    """
+class FakeController:
+    """A scripted controller for misbehaviour the simulator never shows."""
 
     def __init__(self) -> None:
         self.connections = 0
@@ -150,6 +149,22 @@ class LongLineController:
         self._loop.run_until_complete(server.wait_closed())
 
     async def _serve(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        raise NotImplementedError
+
+    def __enter__(self) -> Self:
+        self._thread.start()
+        self._ready.wait(5)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._loop.call_soon_threadsafe(self._loop.stop)
+        self._thread.join(5)
+
+
+class LongLineController(FakeController):
+    """Answers every command with a line over the 64 KiB limit."""
+
+    async def _serve(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         self.connections += 1
         try:
             await reader.readuntil(b"\r\n")
@@ -161,14 +176,32 @@ class LongLineController:
         finally:
             writer.close()
 
-    def __enter__(self) -> LongLineController:
-        self._thread.start()
-        self._ready.wait(5)
-        return self
 
-    def __exit__(self, *exc: object) -> None:
-        self._loop.call_soon_threadsafe(self._loop.stop)
-        self._thread.join(5)
+class RacedController(FakeController):
+    """Accepts every set_realtime_push, but another tool's target is what get reports.
+
+    This is what the gateway sees when another tool takes the push between its set and
+    its verifying get.
+    """
+
+    async def _serve(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        self.connections += 1
+        other = {"cycle": 1, "enable": True, "port": 9, "ip": "127.0.0.1", "custom": {}}
+        try:
+            while line := await reader.readuntil(b"\r\n"):
+                name = json.loads(line)["command"]
+                if name == "set_realtime_push":
+                    reply: dict[str, object] = {"command": name, "state": True}
+                elif name == "get_realtime_push":
+                    reply = {"command": name, **other}
+                else:
+                    reply = {"state": "arm_software_info", "Product_version": "RM65-B"}
+                writer.write(json.dumps(reply).encode() + b"\r\n")
+                await writer.drain()
+        except (ConnectionError, asyncio.IncompleteReadError):
+            pass
+        finally:
+            writer.close()
 
 
 @pytest.fixture
@@ -233,3 +266,20 @@ def test_a_udp_port_in_use_exits_1_with_a_message(tmp_path: Path) -> None:
     assert done.returncode == 1
     assert f"arm a1: cannot receive on UDP port {port}" in done.stderr
     assert "Traceback" not in done.stderr
+
+
+def test_a_takeover_between_set_and_verify_is_a_takeover_not_a_broken_link() -> None:
+    with RacedController() as controller:
+        config = gateway_config(
+            [{"id": "a1", "port": controller.port}],
+            zenoh_port=free_tcp_port(),
+            gateway={"check_interval": 0.2},
+        )
+        policy = PushPolicy(conflict_reassert_interval_s=30.0, stale_reassert_interval_s=0.2)
+        with GatewayThread(config, policy=policy) as gateway:
+            monitor = gateway.arms["a1"].monitor
+            wait_for(lambda: monitor.push_state == "conflict", what="conflict")
+            assert monitor.counters.takeovers == 3
+            assert monitor.counters.reassertions["takeover"] == 2
+            assert monitor.counters.reassertions["reconnect"] == 0
+            assert controller.connections == 1
