@@ -135,6 +135,7 @@ def optional_sections(state: ArmState) -> list[tuple[str, Body]]:
     """The sections present in this datagram beyond joints/pose: (key chunk, body)."""
     found: list[tuple[str, Body]] = []
     raw = state.raw
+    # The key tests spare absent sections the lazy property's call on every datagram.
     if "lift_state" in raw and (lift := state.lift) is not None:
         found.append(("lift", lift_body(lift)))
     if "expand_state" in raw and (expand := state.expand) is not None:

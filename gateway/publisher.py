@@ -123,6 +123,8 @@ class ArmPublisher:
         self._error_signature: tuple[Any, ...] | None = None
         self._errors_body = b'{"ok":true,"errors":[]}'
         self._status: str | None = None
+        self._summary_key: tuple[int, str, str | None] | None = None
+        self._summary = b""
         self._token: zenoh.LivelinessToken | None = None
         self._queryable = session.declare_queryable(f"{base}/**", self._on_query)
 
@@ -143,10 +145,13 @@ class ArmPublisher:
         if state.status != self._status:
             self._status = state.status
             self._put_event("status", _splice(head, orjson.dumps({"status": state.status})))
-        summary = orjson.dumps(
-            {"dof": state.dof, "firmware_format": state.firmware_format, "status": state.status}
-        )
-        whole = [head, b",", summary[1:-1]]
+        summary_key = (state.dof, state.firmware_format, state.status)
+        if summary_key != self._summary_key:  # changes with the status, not per datagram
+            self._summary_key = summary_key
+            dof, firmware_format, status = summary_key
+            body = {"dof": dof, "firmware_format": firmware_format, "status": status}
+            self._summary = orjson.dumps(body)[1:-1]
+        whole = [head, b",", self._summary]
         sections = [
             ("joints", payloads.joints_body(state.joints)),
             ("pose", payloads.pose_body(state.pose)),
