@@ -1,0 +1,134 @@
+"""The Zenoh key names of Armada's stream: the one place they are spelled.
+
+Every program that publishes or reads Armada's keys builds them here: the gateway, the
+fleet service, the demo, the tests, and any user program::
+
+    from armada import keys
+
+    keys.arm_key("arm1", "joints")            # 'arm/arm1/joints'
+    keys.arm_key("arm1", "joints", "site-a")  # 'site-a/arm/arm1/joints'
+    keys.arm_selector("joints")               # 'arm/*/joints': every arm's joints
+    keys.parse_arm_key("site-a/arm/arm1/link", "site-a")  # ('arm1', 'link')
+
+Layout (``<prefix>/`` is omitted when the prefix is empty)::
+
+    <prefix>/arm/<id>/<name>          gateway: one key per section (ARM_KEYS)
+    <prefix>/arm/<id>/alive           gateway: liveliness token while the arm streams
+    <prefix>/fleet/alarms/<arm>/<kind> fleet service: one event per alarm transition
+    <prefix>/fleet/alarms             fleet service: queryable, the active alarms
+    <prefix>/fleet/arms               fleet service: queryable, one summary per arm
+    <prefix>/fleet/ack                fleet service: queryable, acknowledges an alarm
+
+Payloads are JSON; their types are in :mod:`armada.payloads`.
+"""
+
+from __future__ import annotations
+
+from typing import Final, Literal, get_args
+
+#: Published with every decoded datagram (congestion control DROP, batched).
+TelemetryKey = Literal[
+    "state", "joints", "pose", "force", "lift", "expand", "hand", "aloha", "plus"
+]
+#: Published on change and periodically (reliable, BLOCK, high priority).
+EventKey = Literal["errors", "status", "link", "thermal"]
+ArmKeyName = TelemetryKey | EventKey
+
+TELEMETRY_KEYS: Final[tuple[TelemetryKey, ...]] = get_args(TelemetryKey)
+EVENT_KEYS: Final[tuple[EventKey, ...]] = get_args(EventKey)
+ARM_KEYS: Final[tuple[ArmKeyName, ...]] = (*TELEMETRY_KEYS, *EVENT_KEYS)
+#: The liveliness token's last chunk (not a published key).
+ALIVE: Final = "alive"
+
+_ARM: Final = "arm"
+_FLEET: Final = "fleet"
+
+
+def _prefixed(prefix: str, key: str) -> str:
+    return f"{prefix}/{key}" if prefix else key
+
+
+def arm_base(arm_id: str, prefix: str = "") -> str:
+    """``<prefix>/arm/<id>``: the root of one arm's keys."""
+    return _prefixed(prefix, f"{_ARM}/{arm_id}")
+
+
+def arm_key(arm_id: str, name: ArmKeyName, prefix: str = "") -> str:
+    """The key of one section of one arm."""
+    return f"{arm_base(arm_id, prefix)}/{name}"
+
+
+def alive_key(arm_id: str, prefix: str = "") -> str:
+    """The liveliness token held while the arm streams."""
+    return f"{arm_base(arm_id, prefix)}/{ALIVE}"
+
+
+def arm_selector(name: str = "**", arm: str = "*", prefix: str = "") -> str:
+    """A key expression over arms: ``arm_selector("errors")`` is every arm's errors."""
+    return f"{arm_base(arm, prefix)}/{name}"
+
+
+def alive_selector(prefix: str = "") -> str:
+    """Every arm's liveliness token."""
+    return arm_selector(ALIVE, prefix=prefix)
+
+
+def parse_arm_key(key: str, prefix: str = "") -> tuple[str, str] | None:
+    """``(arm_id, name)`` of a key built by :func:`arm_key` or :func:`alive_key`."""
+    head = f"{prefix}/{_ARM}/" if prefix else f"{_ARM}/"
+    if not key.startswith(head):
+        return None
+    arm_id, slash, name = key[len(head) :].partition("/")
+    if not slash or not arm_id or not name or "/" in name:
+        return None
+    return arm_id, name
+
+
+# --- the fleet service ---------------------------------------------------------------------
+
+
+def fleet_alarm_key(arm_id: str, kind: str, prefix: str = "") -> str:
+    """Where the transitions of one arm's alarms of one kind are published."""
+    return _prefixed(prefix, f"{_FLEET}/alarms/{arm_id}/{kind}")
+
+
+def fleet_alarm_selector(arm: str = "*", kind: str = "*", prefix: str = "") -> str:
+    """Alarm events of some arms and kinds (``*`` for all)."""
+    return fleet_alarm_key(arm, kind, prefix)
+
+
+def fleet_alarms_key(prefix: str = "") -> str:
+    """Queryable: the active alarms (``?arm=..;since=..;all`` narrows or widens)."""
+    return _prefixed(prefix, f"{_FLEET}/alarms")
+
+
+def fleet_arms_key(prefix: str = "") -> str:
+    """Queryable: one summary per arm the fleet service knows."""
+    return _prefixed(prefix, f"{_FLEET}/arms")
+
+
+def fleet_ack_key(prefix: str = "") -> str:
+    """Queryable: acknowledge an alarm (``?id=<alarm id>;by=<name>``)."""
+    return _prefixed(prefix, f"{_FLEET}/ack")
+
+
+__all__ = [
+    "ALIVE",
+    "ARM_KEYS",
+    "EVENT_KEYS",
+    "TELEMETRY_KEYS",
+    "ArmKeyName",
+    "EventKey",
+    "TelemetryKey",
+    "alive_key",
+    "alive_selector",
+    "arm_base",
+    "arm_key",
+    "arm_selector",
+    "fleet_ack_key",
+    "fleet_alarm_key",
+    "fleet_alarm_selector",
+    "fleet_alarms_key",
+    "fleet_arms_key",
+    "parse_arm_key",
+]

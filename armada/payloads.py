@@ -1,0 +1,316 @@
+"""The payload types of Armada's stream: what each key in :mod:`armada.keys` carries.
+
+The public, typed way to read Armada from a program::
+
+    from armada import keys, payloads
+
+    sample = session.get(keys.arm_key("arm1", "joints"))  # or a subscriber
+    joints = payloads.Joints.decode(reply.ok.payload.to_bytes())
+    joints.temperature_c[3]
+
+Every model decodes JSON (``Model.decode(bytes)``) and encodes it (``model.encode()``).
+Unknown fields are ignored when decoding, so a program built against this version keeps
+working when a newer gateway adds fields. Field names carry their unit. The gateway
+builds these same bodies on its hot path without the models (a test holds the two
+together); the fleet service and the tools use the models.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Literal, Self
+
+from pydantic import BaseModel, ConfigDict
+
+from armada.protocol.codes import ErrorSource
+
+PushState = Literal["connecting", "configuring", "streaming", "stale", "conflict", "down"]
+ForceSensor = Literal["six_axis", "one_axis"]
+FirmwareFormat = Literal["legacy", "current"]
+
+
+class Payload(BaseModel):
+    """Base of every payload: JSON in, JSON out, unknown fields ignored."""
+
+    model_config = ConfigDict(extra="ignore", frozen=True)
+
+    @classmethod
+    def decode(cls, data: bytes | str) -> Self:
+        """Parse and validate one JSON payload; ``pydantic.ValidationError`` when it is not."""
+        return cls.model_validate_json(data)
+
+    def encode(self) -> bytes:
+        """JSON bytes; fields that are ``None`` are left out."""
+        return self.model_dump_json(exclude_none=True).encode()
+
+
+class Sample(Payload):
+    """The header of every gateway payload."""
+
+    #: the arm's id
+    arm: str
+    #: gateway receive time of the datagram (Unix seconds); publish time for ``link``
+    ts: float
+    #: per-arm counter of accepted datagrams
+    seq: int
+
+
+# --- sections, as they appear alone and inside ``state`` ----------------------------------
+
+
+class JointsBody(Payload):
+    position_deg: list[float]
+    current_ma: list[float]
+    voltage_v: list[float]
+    temperature_c: list[float]
+    enabled: list[bool]
+    error_code: list[int]
+    #: only when the push carries joint speed (``custom.joint_speed``)
+    speed_rpm: list[float] | None = None
+    speed_raw: list[int] | None = None
+
+
+class PoseBody(Payload):
+    position_m: list[float]
+    euler_rad: list[float]
+    quat_wxyz: list[float]
+
+
+class Wrench(Payload):
+    force_n: list[float]
+    torque_nm: list[float]
+
+
+class ForceBody(Payload):
+    sensor: ForceSensor
+    force: Wrench
+    external_force: Wrench
+    frame: str
+
+
+class LiftBody(Payload):
+    height_m: float
+    position_deg: float
+    current_ma: float
+    error_code: int
+    enabled: bool
+
+
+class ExpandBody(Payload):
+    position_deg: float
+    current_ma: float
+    error_code: int
+    enabled: bool
+    mode: str
+    mode_code: int
+    joint_id: int
+
+
+class HandBody(Payload):
+    position: list[int]
+    angle: list[int]
+    force_mn: list[int]
+    state: list[int]
+    error: int
+
+
+class AlohaBody(Payload):
+    io1: bool
+    io2: bool
+
+
+class PlusBody(Payload):
+    """``rm_plus_state`` / ``rm_plus_base`` as the controller sent them."""
+
+    state: dict[str, Any] | str | None = None
+    base: dict[str, Any] | str | None = None
+
+
+class ErrorEntry(Payload):
+    """One active fault; ``joint`` (1-based) for joint, lift and expand errors."""
+
+    source: ErrorSource
+    code: int
+    hex: str
+    text: str
+    joint: int | None = None
+
+
+class ErrorsBody(Payload):
+    ok: bool
+    errors: list[ErrorEntry]
+
+
+# --- one model per key --------------------------------------------------------------------
+
+
+class Joints(Sample, JointsBody):
+    """``arm/<id>/joints``, every datagram."""
+
+
+class Pose(Sample, PoseBody):
+    """``arm/<id>/pose``, every datagram."""
+
+
+class Force(Sample, ForceBody):
+    """``arm/<id>/force``, every datagram with a force sensor."""
+
+
+class Lift(Sample, LiftBody):
+    """``arm/<id>/lift``."""
+
+
+class Expand(Sample, ExpandBody):
+    """``arm/<id>/expand``."""
+
+
+class Hand(Sample, HandBody):
+    """``arm/<id>/hand``."""
+
+
+class Aloha(Sample, AlohaBody):
+    """``arm/<id>/aloha``."""
+
+
+class Plus(Sample, PlusBody):
+    """``arm/<id>/plus``."""
+
+
+class Errors(Sample, ErrorsBody):
+    """``arm/<id>/errors``: at once on any change, and once a second."""
+
+
+class Status(Sample):
+    """``arm/<id>/status``: ``arm_current_status``, on change and once a second."""
+
+    status: str | None
+
+
+class Thermal(Sample):
+    """``arm/<id>/thermal``: joint temperatures once a second (for low-rate consumers)."""
+
+    temperature_c: list[float]
+
+    def hottest(self) -> tuple[int, float] | None:
+        """(1-based joint, temperature) of the hottest joint."""
+        if not self.temperature_c:
+            return None
+        index = max(range(len(self.temperature_c)), key=self.temperature_c.__getitem__)
+        return index + 1, self.temperature_c[index]
+
+
+class Link(Sample):
+    """``arm/<id>/link``: push state and link health, on change and once a second."""
+
+    push_state: PushState
+    controller_connected: bool
+    push_target: str
+    last_datagram_ts: float | None = None
+    rate_hz: float
+    datagrams: int
+    decode_errors: int
+    decode_errors_by_reason: dict[str, int]
+    rejected: int
+    reassertions: int
+    reassertions_by_reason: dict[str, int]
+    takeovers: int
+
+
+class State(Sample):
+    """``arm/<id>/state``: the whole datagram in engineering units."""
+
+    dof: int
+    firmware_format: FirmwareFormat
+    status: str | None
+    joints: JointsBody
+    pose: PoseBody
+    force: ForceBody | None = None
+    lift: LiftBody | None = None
+    expand: ExpandBody | None = None
+    hand: HandBody | None = None
+    aloha: AlohaBody | None = None
+    plus: PlusBody | None = None
+    ok: bool
+    errors: list[ErrorEntry]
+
+
+#: The payload model of each gateway key name.
+ARM_PAYLOADS: dict[str, type[Sample]] = {
+    "state": State,
+    "joints": Joints,
+    "pose": Pose,
+    "force": Force,
+    "lift": Lift,
+    "expand": Expand,
+    "hand": Hand,
+    "aloha": Aloha,
+    "plus": Plus,
+    "errors": Errors,
+    "status": Status,
+    "link": Link,
+    "thermal": Thermal,
+}
+
+
+# --- the fleet service ---------------------------------------------------------------------
+
+AlarmKind = Literal[
+    "arm_error",
+    "joint_error",
+    "joint_overtemp",
+    "joint_overtemp_predicted",
+    "emergency_stop",
+    "arm_offline",
+    "push_conflict",
+    "controller_link_down",
+]
+Severity = Literal["warning", "critical"]
+AlarmState = Literal["raised", "acknowledged", "cleared"]
+
+
+class AlarmEvent(Payload):
+    """``fleet/alarms/<arm>/<kind>``: one alarm transition (and the alarm as it now is)."""
+
+    #: stable id of the alarm (the same for all its transitions)
+    id: str
+    arm: str
+    kind: AlarmKind
+    state: AlarmState
+    severity: Severity
+    #: the vendor's code (arm_error, joint_error), with its hex spelling
+    code: int | None = None
+    hex: str | None = None
+    #: 1-based joint, where the alarm is about one joint
+    joint: int | None = None
+    #: the vendor's text for the code, or what the condition is
+    text: str
+    raised_at: float
+    acked_at: float | None = None
+    acked_by: str | None = None
+    cleared_at: float | None = None
+    #: the fleet service's per-transition sequence number (journal order)
+    seq: int = 0
+    #: the fleet service that raised it
+    fleet: str = ""
+    #: extra facts of the kind: e.g. the temperature, the predicted time of crit
+    detail: dict[str, Any] | None = None
+
+
+class ArmSummary(Payload):
+    """One row of ``fleet/arms``."""
+
+    arm: str
+    online: bool
+    status: str | None = None
+    push_state: PushState | None = None
+    active_alarms: int = 0
+    hottest_joint: int | None = None
+    hottest_c: float | None = None
+    last_seen: float | None = None
+
+
+class AckReply(Payload):
+    """The reply of ``fleet/ack``: the acknowledged alarm, or why not."""
+
+    ok: bool
+    alarm: AlarmEvent | None = None
+    error: str | None = None
