@@ -2,7 +2,8 @@
 
 Each program has a light ``cli`` module with ``add_arguments(parser)`` and
 ``run(args) -> int``; ``run`` imports the program's runtime, so building the parser
-never imports Zenoh or opens anything.
+never imports Zenoh or opens anything. A target ``"module:name"`` names an object in the
+module that has the two functions (one module serving several subcommands).
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ import importlib
 import logging
 import sys
 from collections.abc import Sequence
+from typing import Any
 
 from armada import __version__
 
@@ -20,7 +22,15 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "sim": ("simulator.cli", "simulate one or more RealMan arm controllers on 127.0.0.1"),
     "gateway": ("gateway.cli", "own each arm's realtime push and republish it on Zenoh"),
     "demo": ("armada.demo", "run simulated arms and a gateway on 127.0.0.1 with a live printout"),
+    "router": ("armada.router", "run a Zenoh router for gateways, the fleet service and the CLI"),
 }
+
+
+def _program(target: str) -> Any:
+    """The module (or ``module:name`` object) with ``add_arguments`` and ``run``."""
+    module_name, _, attribute = target.partition(":")
+    program = importlib.import_module(module_name)
+    return getattr(program, attribute) if attribute else program
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -39,7 +49,7 @@ def build_parser() -> argparse.ArgumentParser:
     for name, (module_name, summary) in SUBCOMMANDS.items():
         sub = commands.add_parser(name, help=summary, description=summary)
         sub.set_defaults(_module=module_name)
-        importlib.import_module(module_name).add_arguments(sub)
+        _program(module_name).add_arguments(sub)
     return parser
 
 
@@ -51,7 +61,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",
         stream=sys.stderr,
     )
-    code: int = importlib.import_module(args._module).run(args)
+    code: int = _program(args._module).run(args)
     return code
 
 

@@ -1,0 +1,153 @@
+"""``armada router``: a Zenoh router in one process, for a site's gateways, fleet service and CLI.
+
+Gateways, the fleet service and ``armada alarms`` can all run as Zenoh clients of one
+router instead of a mesh of peers::
+
+    armada router                                   # listens on tcp/127.0.0.1:7447
+    armada router --listen tcp/0.0.0.0:7447 --listen tcp/[::]:7448
+    armada router --config site-router.json5        # any Zenoh setting; ours go on top
+
+The settings Armada applies over ``--config``: ``mode: router``, multicast scouting off
+(always: routers and clients find each other by explicit endpoints), ``listen/endpoints``
+from ``--listen`` (default ``tcp/127.0.0.1:7447`` unless the file names its own) and
+``connect/endpoints`` from ``--connect`` (other routers). It prints what it listens on and
+runs until SIGINT or SIGTERM, then closes the session and exits 0 within 2 s.
+
+Exit status: 0 after a signal, 1 when the router cannot start (an endpoint in use),
+2 for a bad ``--config`` file or endpoint.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import re
+import signal
+import sys
+import threading
+from collections.abc import Sequence
+from pathlib import Path
+from types import FrameType
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    import zenoh
+
+_logger = logging.getLogger(__name__)
+
+DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
+EXIT_FAILED = 1
+EXIT_CONFIG = 2
+#: How often the main thread looks at the stop flag (bounds the reaction to a signal).
+STOP_POLL_S = 0.1
+#: Zenoh error messages end in the Rust source location; operators do not need it.
+_RUST_LOCATION = re.compile(r"\s+at \S+\.rs:\d+\.?")
+
+
+class RouterConfigError(Exception):
+    """``--config`` or an endpoint cannot be used; the message says which and why."""
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--listen",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help=f"endpoint to listen on, repeatable (default: {DEFAULT_LISTEN}, "
+        "unless --config names listen endpoints)",
+    )
+    parser.add_argument(
+        "--connect",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="another router to connect to, repeatable (default: none)",
+    )
+    parser.add_argument(
+        "--config",
+        type=Path,
+        metavar="FILE",
+        help="a Zenoh JSON5 configuration file; the settings above are applied over it",
+    )
+
+
+def zenoh_error_text(exc: BaseException) -> str:
+    """A Zenoh error's message without the Rust source locations."""
+    return _RUST_LOCATION.sub("", str(exc)).strip()
+
+
+def build_router_config(
+    *, listen: Sequence[str], connect: Sequence[str], config_file: Path | None
+) -> tuple[zenoh.Config, list[str]]:
+    """The router's Zenoh config and the endpoints it will listen on."""
+    import zenoh  # noqa: PLC0415  (the parser is built without importing Zenoh)
+
+    try:
+        conf = zenoh.Config.from_file(str(config_file)) if config_file else zenoh.Config()
+    except zenoh.ZError as exc:
+        raise RouterConfigError(f"{config_file}: {zenoh_error_text(exc)}") from exc
+    if config_file and conf.get_json("scouting/multicast/enabled") == "true":
+        _logger.warning(
+            "%s enables multicast scouting; Armada turns it off and connects by endpoints",
+            config_file,
+        )
+    endpoints = list(listen) or _file_listen_endpoints(conf) or [DEFAULT_LISTEN]
+    settings = {
+        "mode": json.dumps("router"),
+        "scouting/multicast/enabled": "false",
+        "listen/endpoints": json.dumps(endpoints),
+    }
+    if connect:
+        settings["connect/endpoints"] = json.dumps(list(connect))
+    for key, value in settings.items():
+        try:
+            conf.insert_json5(key, value)
+        except zenoh.ZError as exc:
+            raise RouterConfigError(f"{key} = {value}: {zenoh_error_text(exc)}") from exc
+    return conf, endpoints
+
+
+def _file_listen_endpoints(conf: zenoh.Config) -> list[str]:
+    """The listen endpoints a config file names (Zenoh's built-in default does not count)."""
+    import zenoh  # noqa: PLC0415
+
+    named = json.loads(conf.get_json("listen/endpoints"))
+    if named == json.loads(zenoh.Config().get_json("listen/endpoints")):
+        return []
+    if isinstance(named, dict):  # per-mode lists: {"router": [...], "peer": [...]}
+        named = named.get("router", [])
+    return [str(endpoint) for endpoint in named] if isinstance(named, list) else []
+
+
+def run(args: argparse.Namespace) -> int:
+    import zenoh  # noqa: PLC0415
+
+    try:
+        conf, endpoints = build_router_config(
+            listen=args.listen, connect=args.connect, config_file=args.config
+        )
+    except RouterConfigError as exc:
+        print(f"armada router: {exc}", file=sys.stderr)
+        return EXIT_CONFIG
+    stop = threading.Event()
+
+    def request_stop(signum: int, frame: FrameType | None) -> None:
+        stop.set()
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, request_stop)
+    try:
+        session = zenoh.open(conf)
+    except zenoh.ZError as exc:
+        print(f"armada router: cannot start: {zenoh_error_text(exc)}", file=sys.stderr)
+        return EXIT_FAILED
+    try:
+        print(f"armada router {session.info.zid()} listening on {', '.join(endpoints)}", flush=True)
+        while not stop.wait(STOP_POLL_S):
+            pass
+    finally:
+        session.close()
+    print("armada router stopped", flush=True)
+    return 0
