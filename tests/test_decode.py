@@ -18,6 +18,15 @@ from armada.protocol import units
 from armada.protocol.codes import UNKNOWN_SYSTEM_TEXT, ActiveError
 from armada.protocol.decode import ArmState, decode_datagram
 from armada.protocol.errors import DECODE_REASONS, DecodeError, DecodeReason
+from armada.protocol.wire import (
+    INT64_MAX,
+    INT64_MIN,
+    MAX_ERROR_CODES,
+    MAX_FREE_FORM_DEPTH,
+    MAX_FREE_FORM_STRING,
+    MAX_FREE_FORM_VALUES,
+    MAX_STATUS_LENGTH,
+)
 
 DATA_DIR = Path(__file__).parent / "data"
 Doc = dict[str, Any]
@@ -560,6 +569,42 @@ BAD_INPUTS: list[tuple[str, bytes, DecodeReason]] = [
     ("a negative 40-digit integer", replace_value(("sys_err",), -(10**40)), "out_of_range"),
     ("err entry beyond int32", replace_value(("err",), [2**31]), "out_of_range"),
     ("err int beyond int32", replace_value(("err",), -(2**31) - 1), "out_of_range"),
+    # Bounds (docs/protocol.md "Limits"): nothing accepted is too big to publish or export.
+    ("err list too long", replace_value(("err",), [0x1001] * (MAX_ERROR_CODES + 1)), "bad_length"),
+    (
+        "status too long",
+        replace_value(("arm_current_status",), "m" * (MAX_STATUS_LENGTH + 1)),
+        "bad_length",
+    ),
+    ("plus integer 2**64", replace_value(("rm_plus_state",), {"pos": [1, 2**64]}), "out_of_range"),
+    ("plus integer int64 max + 1", replace_value(("rm_plus_base",), {"id": 2**63}), "out_of_range"),
+    ("plus integer -2**70", replace_value(("rm_plus_base",), {"b": -(2**70)}), "out_of_range"),
+    ("plus NaN", SAMPLE.replace(b'"arm_err"', b'"rm_plus_state":{"f":NaN},"arm_err"'), "bad_type"),
+    (
+        "plus 1e400",
+        SAMPLE.replace(b'"arm_err"', b'"rm_plus_base":{"f":1e400},"arm_err"'),
+        "bad_type",
+    ),
+    (
+        "plus nested too deep",
+        replace_value(("rm_plus_state",), {"a": [[[[[[[[0]]]]]]]]}),
+        "bad_length",
+    ),
+    (
+        "plus string too long",
+        replace_value(("rm_plus_base",), {"sv": "v" * (MAX_FREE_FORM_STRING + 1)}),
+        "bad_length",
+    ),
+    (
+        "plus key too long",
+        replace_value(("rm_plus_base",), {"k" * (MAX_FREE_FORM_STRING + 1): 1}),
+        "bad_length",
+    ),
+    (
+        "plus too many values",
+        replace_value(("rm_plus_state",), {"touch": [0] * MAX_FREE_FORM_VALUES}),
+        "bad_length",
+    ),
 ]
 
 
@@ -585,6 +630,40 @@ def test_int32_bounds_themselves_decode() -> None:
 
     state = decode_datagram(variant("legacy-7dof.json", bounds))
     assert state.joints.position_deg[:2] == [2147483.647, -2147483.648]
+
+
+def test_bounds_themselves_decode() -> None:
+    deepest: Any = 0
+    for _ in range(MAX_FREE_FORM_DEPTH - 1):
+        deepest = [deepest]
+
+    def at_bounds(doc: Doc) -> None:
+        doc["err"] = [0x1001] * MAX_ERROR_CODES
+        doc["arm_current_status"] = "m" * MAX_STATUS_LENGTH
+        doc["rm_plus_state"] = {"deep": deepest, "ints": [INT64_MIN, INT64_MAX, 1.5, None]}
+        doc["rm_plus_base"] = {
+            "s" * MAX_FREE_FORM_STRING: "v" * MAX_FREE_FORM_STRING,
+            "touch": [0] * (MAX_FREE_FORM_VALUES - 2),  # + the two keys
+        }
+
+    state = decode_datagram(variant("legacy-7dof.json", at_bounds))
+    assert len(state.system_codes) == MAX_ERROR_CODES  # the sample's arm_err, sys_err are 0
+    assert state.status == "m" * MAX_STATUS_LENGTH
+    assert isinstance(state.plus_state, dict)
+    assert state.plus_state["ints"][:2] == [INT64_MIN, INT64_MAX]
+
+
+@pytest.mark.parametrize(
+    ("value", "where"),
+    [
+        ({"pos": [1, 2, 2**64]}, "rm_plus_state: pos.2: integer beyond int64"),
+        ({"a": {"b": "x" * 300}}, "rm_plus_state: a.b: string longer than 256 characters"),
+        ({"a": [[[[[[[[1]]]]]]]]}, "rm_plus_state: a.0.0.0.0.0.0.0: nested deeper than 8 levels"),
+    ],
+)
+def test_free_form_refusal_names_the_place(value: object, where: str) -> None:
+    error = refused(replace_value(("rm_plus_state",), value))
+    assert error.detail == where
 
 
 def test_detail_names_the_field() -> None:

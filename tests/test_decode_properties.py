@@ -1,9 +1,10 @@
 """Property-based tests of ``decode_datagram`` (hypothesis).
 
 The contract under test: for any input bytes, decoding either succeeds, and then every
-engineering value equals raw / divisor of the parsed JSON and every section reads without
-error, or raises ``DecodeError`` with a reason in ``DECODE_REASONS``. Nothing else escapes.
-Where the damage is known (a dropped key, a value of the wrong type) the reason is too.
+engineering value equals raw / divisor of the parsed JSON, every section reads without
+error and every body the gateway publishes serialises with orjson, or raises
+``DecodeError`` with a reason in ``DECODE_REASONS``. Nothing else escapes. Where the
+damage is known (a dropped key, a value of the wrong type) the reason is too.
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ import json
 from pathlib import Path
 from typing import Any
 
+import orjson
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -20,7 +22,18 @@ from armada.protocol import units
 from armada.protocol.codes import JOINT_FRAME_LOSS
 from armada.protocol.decode import AlohaReading, ArmState, decode_datagram
 from armada.protocol.errors import DECODE_REASONS, DecodeError, DecodeReason
-from armada.protocol.wire import INT32_MAX, INT32_MIN, MAX_JOINTS
+from armada.protocol.wire import (
+    INT32_MAX,
+    INT32_MIN,
+    INT64_MAX,
+    INT64_MIN,
+    MAX_ERROR_CODES,
+    MAX_FREE_FORM_DEPTH,
+    MAX_FREE_FORM_STRING,
+    MAX_JOINTS,
+    MAX_STATUS_LENGTH,
+)
+from gateway import payloads
 
 Doc = dict[str, Any]
 Path_ = tuple[str | int, ...]
@@ -71,6 +84,48 @@ json_values = st.recursive(
     json_scalars,
     lambda inner: (
         st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=6), inner, max_size=4)
+    ),
+    max_leaves=12,
+)
+#: What a device may put in ``rm_plus_*``: any JSON within the decoder's bounds.
+free_form_scalars = (
+    st.none()
+    | st.booleans()
+    | st.integers(INT64_MIN, INT64_MAX)
+    | st.sampled_from([INT64_MIN, INT64_MAX])
+    | st.floats(allow_nan=False, allow_infinity=False)
+    | st.text(max_size=8)
+)
+free_form_values = st.recursive(
+    free_form_scalars,
+    lambda inner: (
+        st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=6), inner, max_size=4)
+    ),
+    max_leaves=12,
+)
+#: Anything at all, including what is beyond every bound (huge integers, deep nesting,
+#: long strings, non-finite floats); the decoder must refuse it or publish it whole.
+hostile_scalars = (
+    json_scalars
+    | st.integers(INT64_MAX - 2, 2**200)
+    | st.integers(-(2**200), INT64_MIN + 2)
+    | st.floats()
+    | st.text(min_size=MAX_FREE_FORM_STRING - 2, max_size=MAX_FREE_FORM_STRING + 2)
+)
+
+
+def nested(value: Any, levels: int) -> Any:
+    for _ in range(levels):
+        value = [value]
+    return value
+
+
+hostile_values = st.recursive(
+    hostile_scalars,
+    lambda inner: (
+        st.lists(inner, max_size=4)
+        | st.dictionaries(st.text(max_size=6), inner, max_size=4)
+        | st.builds(nested, inner, st.integers(MAX_FREE_FORM_DEPTH - 2, MAX_FREE_FORM_DEPTH + 2))
     ),
     max_leaves=12,
 )
@@ -132,7 +187,7 @@ def sections(draw: st.DrawFn) -> Doc:
         }
         doc["hand"]["hand_err"] = draw(int32s)
     plus = st.sampled_from(["disable", "offline"]) | st.dictionaries(
-        st.text(max_size=8), json_values, max_size=5
+        st.text(max_size=8), free_form_values, max_size=5
     )
     for key in ("rm_plus_state", "rm_plus_base"):
         if draw(st.booleans()):
@@ -228,7 +283,22 @@ def decoded_or_refused(data: bytes) -> ArmState | DecodeError:
         assert exc.reason in DECODE_REASONS
         return exc
     assert_consistent(state, json.loads(data))
+    assert_publishable(state)
     return state
+
+
+def assert_publishable(state: ArmState) -> None:
+    """Every body the gateway publishes for ``state`` serialises, section by section."""
+    orjson.dumps(payloads.joints_body(state.joints))
+    orjson.dumps(payloads.pose_body(state.pose))
+    if state.force is not None:
+        orjson.dumps(payloads.force_body(state.force))
+    orjson.dumps(payloads.errors_body(state))
+    for _key, body in payloads.optional_sections(state):
+        orjson.dumps(body)
+    orjson.dumps(payloads.plus_body(state))
+    orjson.dumps({"dof": state.dof, "firmware_format": state.firmware_format})
+    orjson.dumps({"status": state.status})
 
 
 def split_bits(flags: int) -> list[int]:
@@ -498,3 +568,44 @@ def test_arbitrary_json(value: Any) -> None:
     assert isinstance(result, DecodeError)
     if not isinstance(value, dict):
         assert result.reason == "not_object"
+
+
+# --- whatever is accepted can be published ------------------------------------------------
+
+REFUSED_FOR_SIZE_OR_RANGE = frozenset({"out_of_range", "bad_length", "bad_type"})
+
+
+@PROPERTY
+@given(doc=any_datagram, key=st.sampled_from(sorted(FREE_FORM)), value=hostile_values)
+def test_anything_in_rm_plus_is_refused_or_publishable(doc: Doc, key: str, value: Any) -> None:
+    data = encode(replaced(doc, (key,), {"data": value}))
+    result = decoded_or_refused(data)  # accepted: every section serialises (orjson)
+    if isinstance(result, DecodeError):
+        assert result.reason in REFUSED_FOR_SIZE_OR_RANGE, result
+        assert result.detail.startswith(key), result
+
+
+@PROPERTY
+@given(doc=any_datagram, data=st.data())
+def test_any_value_replaced_by_anything_hostile(doc: Doc, data: st.DataObject) -> None:
+    path = data.draw(st.sampled_from(paths(doc)), label="path")
+    decoded_or_refused(encode(replaced(doc, path, data.draw(hostile_values, label="value"))))
+
+
+@PROPERTY
+@given(
+    doc=any_datagram,
+    codes=st.integers(0, MAX_ERROR_CODES + 3),
+    status=st.integers(0, MAX_STATUS_LENGTH + 3),
+)
+def test_error_list_and_status_up_to_their_bounds(doc: Doc, codes: int, status: int) -> None:
+    doc = {k: v for k, v in doc.items() if k not in ERROR_KEYS}
+    doc["err"] = [0x1001 + i for i in range(codes)]
+    doc["arm_current_status"] = "s" * status
+    result = decoded_or_refused(encode(doc))
+    if codes <= MAX_ERROR_CODES and status <= MAX_STATUS_LENGTH:
+        assert isinstance(result, ArmState), result
+        assert len(result.system_codes) == codes
+    else:
+        assert isinstance(result, DecodeError)
+        assert result.reason == "bad_length", result

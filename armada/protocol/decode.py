@@ -18,7 +18,13 @@ from pydantic import ValidationError
 from armada.protocol import units
 from armada.protocol.codes import ActiveError, joint_errors, system_error
 from armada.protocol.errors import DecodeError, DecodeReason
-from armada.protocol.wire import DATAGRAM_ADAPTER, DatagramWire
+from armada.protocol.wire import (
+    DATAGRAM_ADAPTER,
+    FREE_FORM_BAD_TYPE,
+    FREE_FORM_OUT_OF_RANGE,
+    FREE_FORM_TOO_LONG,
+    DatagramWire,
+)
 
 FirmwareFormat = Literal["legacy", "current"]
 ForceSensor = Literal["six_axis", "one_axis"]
@@ -299,6 +305,10 @@ _REASON_BY_TYPE: dict[str, DecodeReason] = {
     "missing": "missing_field",
     "too_short": "bad_length",
     "too_long": "bad_length",
+    "string_too_long": "bad_length",
+    FREE_FORM_TOO_LONG: "bad_length",
+    FREE_FORM_OUT_OF_RANGE: "out_of_range",
+    FREE_FORM_BAD_TYPE: "bad_type",
     "greater_than_equal": "out_of_range",
     "less_than_equal": "out_of_range",
     "greater_than": "out_of_range",
@@ -326,12 +336,17 @@ def _reason_of(error: Any) -> DecodeReason:
     return _REASON_BY_TYPE.get(kind, "bad_type")
 
 
+def _is_key(part: str | int) -> bool:
+    """A datagram key or index, not a union branch's label (``list[constrained-int]``)."""
+    return isinstance(part, int) or part.isidentifier()
+
+
 def _decode_error(exc: ValidationError) -> DecodeError:
     details = exc.errors(include_url=False, include_input=False)
     reasons = {_reason_of(e) for e in details}
     reason = next(r for r in _PRECEDENCE if r in reasons)
     first = next(e for e in details if _reason_of(e) == reason)
-    where = ".".join(str(part) for part in first["loc"]) or "datagram"
+    where = ".".join(str(p) for p in first["loc"] if _is_key(p)) or "datagram"
     return DecodeError(reason, f"{where}: {first['msg']}")
 
 

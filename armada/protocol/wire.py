@@ -20,15 +20,44 @@ TCP commands and replies (``\\r\\n``-framed JSON) are BaseModels below.
 
 from __future__ import annotations
 
-from typing import Annotated, Any, Literal, NotRequired
+import math
+from collections.abc import Callable, Iterable
+from typing import Annotated, Any, Final, Literal, NotRequired
 
-from pydantic import BaseModel, ConfigDict, Field, StrictBool, TypeAdapter
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    ConfigDict,
+    Field,
+    StrictBool,
+    TypeAdapter,
+)
+from pydantic_core import PydanticCustomError
 from typing_extensions import TypedDict
 
 INT32_MIN = -(2**31)
 INT32_MAX = 2**31 - 1
-MAX_JOINTS = 8
 DATAGRAM_STATE = "realtime_arm_joint_state"
+
+# --- bounds on everything a datagram may carry (docs/protocol.md "Limits") ---------------
+# Each is named once, here. Beyond a bound the datagram is refused (``DecodeError``), so
+# nothing the decoder accepts is too big to publish, export or serialise.
+
+#: Entries of each joint array (and of the hand arrays): 1..8 joints.
+MAX_JOINTS: Final = 8
+#: Codes in the ``err`` list (current firmware); the controller sends the active ones.
+MAX_ERROR_CODES: Final = 32
+#: Characters of ``arm_current_status`` (the longest known status has 23).
+MAX_STATUS_LENGTH: Final = 64
+#: Nesting of an ``rm_plus_*`` object: the object itself is level 1, an array in it 2.
+MAX_FREE_FORM_DEPTH: Final = 8
+#: Values (object members and array elements, all levels) in one ``rm_plus_*`` object.
+MAX_FREE_FORM_VALUES: Final = 4096
+#: Characters of a string or an object key inside an ``rm_plus_*`` object.
+MAX_FREE_FORM_STRING: Final = 256
+#: Integers inside an ``rm_plus_*`` object: int64, what orjson (and most consumers) hold.
+INT64_MIN: Final = -(2**63)
+INT64_MAX: Final = 2**63 - 1
 
 Int32 = Annotated[int, Field(ge=INT32_MIN, le=INT32_MAX)]
 JointArray = Annotated[list[Int32], Field(min_length=1, max_length=MAX_JOINTS)]
@@ -37,6 +66,8 @@ Vec4 = Annotated[list[Int32], Field(min_length=4, max_length=4)]
 Vec6 = Annotated[list[Int32], Field(min_length=6, max_length=6)]
 Vec1 = Annotated[list[Int32], Field(min_length=1, max_length=1)]
 HandArray = Annotated[list[Int32], Field(max_length=MAX_JOINTS)]
+ErrorCodes = Annotated[list[Int32], Field(max_length=MAX_ERROR_CODES)]
+Status = Annotated[str, Field(max_length=MAX_STATUS_LENGTH)]
 
 _STRICT = ConfigDict(strict=True, extra="ignore")
 
@@ -107,11 +138,101 @@ class HandWire(TypedDict):
     hand_err: Int32
 
 
+# --- free-form device data (rm_plus_state / rm_plus_base) ------------------------------
+
+#: pydantic error types of a free-form value beyond its bounds (decode.py maps them).
+FREE_FORM_OUT_OF_RANGE = "free_form_out_of_range"
+FREE_FORM_TOO_LONG = "free_form_too_long"
+FREE_FORM_BAD_TYPE = "free_form_bad_type"
+
+
+def _fits(
+    node: dict[str, Any] | list[Any],
+    levels: int,
+    budget: int,
+    *,
+    lo: int = INT64_MIN,
+    hi: int = INT64_MAX,
+    longest: int = MAX_FREE_FORM_STRING,
+    finite: Callable[[float], bool] = math.isfinite,
+) -> int:
+    """The value budget left after ``node``, or -1 when it breaks a bound.
+
+    The hot path (every datagram with ``rm_plus_*``): no paths, locals only.
+    """
+    budget -= len(node)
+    if budget < 0 or levels <= 0:
+        return -1
+    values: Iterable[Any] = node
+    if type(node) is dict:
+        for key in node:
+            if len(key) > longest:
+                return -1
+        values = node.values()
+    for value in values:
+        kind = type(value)
+        if kind is int:
+            if value > hi or value < lo:
+                return -1
+        elif kind is str:
+            if len(value) > longest:
+                return -1
+        elif kind is list or kind is dict:
+            budget = _fits(value, levels - 1, budget)
+            if budget < 0:
+                return -1
+        elif kind is float and not finite(value):
+            return -1
+    return budget
+
+
+def _refuse(kind: str, where: list[str | int], problem: str) -> PydanticCustomError:
+    path = ".".join(str(part) for part in where) or "(top)"
+    # Passed as context values, so braces in a key stay literal.
+    return PydanticCustomError(kind, "{where}: {problem}", {"where": path, "problem": problem})
+
+
+def _find_problem(
+    node: dict[str, Any] | list[Any], where: list[str | int], left: list[int]
+) -> None:
+    """Raise the first broken bound below ``node``, with its path (the slow, rare path)."""
+    if len(where) >= MAX_FREE_FORM_DEPTH:
+        raise _refuse(FREE_FORM_TOO_LONG, where, f"nested deeper than {MAX_FREE_FORM_DEPTH} levels")
+    left[0] -= len(node)
+    if left[0] < 0:
+        raise _refuse(FREE_FORM_TOO_LONG, where, f"more than {MAX_FREE_FORM_VALUES} values")
+    items: Iterable[tuple[str | int, Any]] = (
+        node.items() if isinstance(node, dict) else enumerate(node)
+    )
+    for key, value in items:
+        if isinstance(key, str) and len(key) > MAX_FREE_FORM_STRING:
+            problem = f"key longer than {MAX_FREE_FORM_STRING} characters"
+            raise _refuse(FREE_FORM_TOO_LONG, [*where, key[:32] + "..."], problem)
+        here = [*where, key]
+        if type(value) is int and not INT64_MIN <= value <= INT64_MAX:
+            raise _refuse(FREE_FORM_OUT_OF_RANGE, here, "integer beyond int64")
+        if type(value) is str and len(value) > MAX_FREE_FORM_STRING:
+            problem = f"string longer than {MAX_FREE_FORM_STRING} characters"
+            raise _refuse(FREE_FORM_TOO_LONG, here, problem)
+        if type(value) is float and not math.isfinite(value):
+            raise _refuse(FREE_FORM_BAD_TYPE, here, f"{value} is not a JSON number")
+        if isinstance(value, dict | list):
+            _find_problem(value, here, left)
+
+
+def check_free_form(value: dict[str, Any]) -> dict[str, Any]:
+    """Refuse a free-form object that breaks a bound (depth, values, strings, numbers)."""
+    if _fits(value, MAX_FREE_FORM_DEPTH, MAX_FREE_FORM_VALUES) < 0:
+        _find_problem(value, [], [MAX_FREE_FORM_VALUES])
+    return value
+
+
 #: ``rm_plus_state`` / ``rm_plus_base``: the device's data, or why there is none.
 #: ``left_to_right``: pydantic's default "smart" union validates an object twice (the
 #: two sections cost ~2x their parse time); the branches cannot both match anyway.
 PlusWire = Annotated[
-    dict[str, Any] | Literal["disable", "offline"], Field(union_mode="left_to_right")
+    Annotated[dict[str, Any], AfterValidator(check_free_form)] | Literal["disable", "offline"],
+    Field(union_mode="left_to_right"),
 ]
 
 
@@ -124,8 +245,8 @@ class DatagramWire(TypedDict):
     waypoint: WaypointWire
     arm_err: NotRequired[Int32]
     sys_err: NotRequired[Int32]
-    err: NotRequired[list[Int32] | Int32]
-    arm_current_status: NotRequired[str]
+    err: NotRequired[ErrorCodes | Int32]
+    arm_current_status: NotRequired[Status]
     six_force_sensor: NotRequired[SixForceWire]
     one_force_sensor: NotRequired[OneForceWire]
     lift_state: NotRequired[LiftWire]
