@@ -1,0 +1,326 @@
+"""Fleet service configuration: a TOML file validated into frozen pydantic models.
+
+Shape of the file (every section but ``[journal]`` is optional; every key is documented,
+with its default and range, in ``config/fleet.example.toml``)::
+
+    [fleet]          id
+    [zenoh]          mode, connect, listen, key_prefix, express, config_file (as the gateway's)
+    [journal]        path, max_rows
+    [metrics]        listen = "127.0.0.1:9109"
+    [alertmanager]   url, resend_interval, timeout, queue_limit
+    [rules]          overtemp_warn_c, overtemp_crit_c, hysteresis_c, offline_after,
+                     clear_after, predict_window, predict_horizon
+    [rules.arms.<id>]  any of the [rules] keys, for one arm
+
+Validation is as strict as the gateway's (the same error formatting, reused from
+:mod:`gateway.config`): an unknown key, a wrong type, a value out of range is an error
+naming its dotted key (``rules.arms.arm1.hysteresis_c``), all problems at once, in one
+:class:`~fleet.errors.ConfigError`. A per-arm table is checked as the whole set of rules
+that arm gets (its keys over the ``[rules]`` ones), so ``warn < crit`` and the hysteresis
+bound hold for every arm.
+"""
+
+from __future__ import annotations
+
+import logging
+import re
+import socket
+import tomllib
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Annotated, Any, Final
+from urllib.parse import urlsplit
+
+from pydantic import (
+    BaseModel,
+    BeforeValidator,
+    ConfigDict,
+    Field,
+    TypeAdapter,
+    ValidationError,
+    ValidationInfo,
+    field_validator,
+)
+
+from fleet.errors import ConfigError
+from gateway.config import (
+    ArmId,
+    HostPort,
+    Loc,
+    ZenohConfig,
+    _describe,
+    _FindingsError,
+    _invalid,
+    _parse_metrics_listen,
+    _problems_from,
+    _show,
+)
+
+_logger = logging.getLogger(__name__)
+
+#: How often the gateway publishes errors, status, thermal and link unchanged
+#: (``gateway.app.PERIODIC_PUBLISH_S``; a test holds the two equal).
+GATEWAY_PERIOD_S: Final = 1.0
+#: ``offline_after`` must leave room for one missed periodic publication and jitter.
+MIN_OFFLINE_AFTER_S: Final = 1.5 * GATEWAY_PERIOD_S
+DEFAULT_METRICS_LISTEN: Final = HostPort("127.0.0.1", 9109)
+
+_FLEET_ID = re.compile(r"[A-Za-z0-9_.-]{1,64}")
+_ARM_ID_ADAPTER: Final = TypeAdapter(ArmId)
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", strict=True, frozen=True, allow_inf_nan=False)
+
+
+# --- single values ---------------------------------------------------------------------
+
+
+def _check_fleet_id(value: str) -> str:
+    if _FLEET_ID.fullmatch(value):
+        return value
+    raise _invalid(f"{value!r} is not a valid fleet id (1..64 letters, digits, '_', '.', '-')")
+
+
+def _parse_url(value: object) -> str:
+    """``http(s)://host[:port][/path]``, returned without a trailing ``/``."""
+    if not isinstance(value, str):
+        raise _invalid(f"expected a URL string like 'http://127.0.0.1:9093', got {_show(value)}")
+    parts = urlsplit(value)
+    if parts.scheme not in ("http", "https") or not parts.hostname:
+        raise _invalid(f"expected an http:// or https:// URL with a host, got {value!r}")
+    try:
+        parts.port  # noqa: B018 - urlsplit checks the port only when asked
+    except ValueError:
+        raise _invalid(f"bad port in {value!r}") from None
+    if parts.query or parts.fragment:
+        raise _invalid(f"a base URL has no query or fragment, got {value!r}")
+    return value.rstrip("/")
+
+
+# --- sections --------------------------------------------------------------------------
+
+
+class FleetSection(_Section):
+    """``[fleet]``: the identity of this fleet service (in events and Alertmanager labels)."""
+
+    id: str = Field(default_factory=socket.gethostname, validate_default=True)
+
+    @field_validator("id")
+    @classmethod
+    def _valid_id(cls, value: str) -> str:
+        return _check_fleet_id(value)
+
+
+class JournalConfig(_Section):
+    """``[journal]``: the SQLite file every alarm transition is committed to."""
+
+    path: Path
+    #: Rows kept; beyond, the oldest rows of cleared alarms are deleted (never active ones).
+    max_rows: int = Field(default=1_000_000, ge=1_000, le=100_000_000)
+
+    @field_validator("path", mode="before")
+    @classmethod
+    def _resolve_path(cls, value: object, info: ValidationInfo) -> Path:
+        if not isinstance(value, str) or not value:
+            raise _invalid(f"expected a file path string, got {_show(value)}")
+        base_dir = (info.context or {}).get("base_dir") or Path.cwd()
+        path = (Path(base_dir) / value).absolute()
+        if path.is_dir():
+            raise _invalid(f"{str(path)!r} is a directory, not a journal file")
+        if not path.parent.is_dir():
+            raise _invalid(f"directory {str(path.parent)!r} does not exist")
+        return path
+
+
+class FleetMetricsConfig(_Section):
+    """``[metrics]``: where the fleet service's Prometheus exporter listens."""
+
+    listen: Annotated[HostPort, BeforeValidator(_parse_metrics_listen)] = DEFAULT_METRICS_LISTEN
+
+    @property
+    def listen_host(self) -> str:
+        return self.listen.host
+
+    @property
+    def listen_port(self) -> int:
+        return self.listen.port
+
+
+class AlertmanagerConfig(_Section):
+    """``[alertmanager]``: where alerts go (nowhere when ``url`` is not set)."""
+
+    url: Annotated[str, BeforeValidator(_parse_url)] | None = None
+    resend_interval_s: float = Field(default=60.0, ge=1, le=3600, alias="resend_interval")
+    timeout_s: float = Field(default=5.0, gt=0, le=60, alias="timeout")
+    queue_limit: int = Field(default=10_000, ge=1, le=1_000_000)
+
+
+class ArmRules(_Section):
+    """The alarm thresholds and timings one arm gets (``[rules]``, or merged with its
+    ``[rules.arms.<id>]`` table)."""
+
+    overtemp_warn_c: float = Field(default=60.0, ge=0, le=150)
+    overtemp_crit_c: float = Field(default=70.0, ge=0, le=150, validate_default=True)
+    hysteresis_c: float = Field(default=3.0, ge=0, validate_default=True)
+    offline_after_s: float = Field(
+        default=2.0, ge=MIN_OFFLINE_AFTER_S, le=3600, alias="offline_after"
+    )
+    clear_after_s: float = Field(default=1.0, ge=0, le=3600, alias="clear_after")
+    predict_window_s: float = Field(default=60.0, ge=10, le=600, alias="predict_window")
+    predict_horizon_s: float = Field(default=300.0, gt=0, le=86_400, alias="predict_horizon")
+
+    @field_validator("overtemp_crit_c")
+    @classmethod
+    def _crit_above_warn(cls, value: float, info: ValidationInfo) -> float:
+        warn = info.data.get("overtemp_warn_c")
+        if warn is not None and value <= warn:
+            raise _invalid(f"{value:g} must be above overtemp_warn_c {warn:g}")
+        return value
+
+    @field_validator("hysteresis_c")
+    @classmethod
+    def _hysteresis_within_band(cls, value: float, info: ValidationInfo) -> float:
+        warn, crit = info.data.get("overtemp_warn_c"), info.data.get("overtemp_crit_c")
+        if warn is not None and crit is not None and value >= crit - warn:
+            raise _invalid(
+                f"{value:g} must be below overtemp_crit_c - overtemp_warn_c = {crit - warn:g} "
+                "(a critical alarm must clear above the warning threshold)"
+            )
+        return value
+
+
+class RulesConfig(ArmRules):
+    """``[rules]``: the rules of every arm, and per-arm tables that change some of them."""
+
+    #: ``[rules.arms.<id>]``, each merged over the ``[rules]`` keys: what that arm gets.
+    arms: dict[str, ArmRules] = Field(default_factory=dict)
+
+    @field_validator("arms", mode="before")
+    @classmethod
+    def _merge_arms(cls, value: object, info: ValidationInfo) -> dict[str, ArmRules]:
+        if not isinstance(value, dict):
+            raise _invalid(f"expected a table of [rules.arms.<id>] tables, got {_show(value)}")
+        # The [rules] keys that are valid themselves (the others are reported at their key).
+        base = {
+            ArmRules.model_fields[name].alias or name: found
+            for name, found in info.data.items()
+            if name in ArmRules.model_fields
+        }
+        base_valid = len(base) == len(ArmRules.model_fields) and not _validate_rules(base, ())[1]
+        findings: list[tuple[Loc, str]] = []
+        merged: dict[str, ArmRules] = {}
+        for arm_id, table in value.items():
+            loc: Loc = (arm_id,)
+            arm_findings = _arm_id_findings(arm_id, loc)
+            if not isinstance(table, dict):
+                arm_findings.append((loc, f"expected a table of rules, got {_show(table)}"))
+            else:
+                rules, problems = _validate_rules({**base, **table}, loc)
+                if not base_valid:  # report what this table itself gets wrong, not [rules]
+                    problems = [p for p in problems if len(p[0]) > 1 and p[0][1] in table]
+                arm_findings.extend(problems)
+                if rules is not None:
+                    merged[arm_id] = rules
+            findings.extend(arm_findings)
+        if findings:
+            raise _FindingsError(findings)
+        return merged
+
+    def for_arm(self, arm_id: str) -> ArmRules:
+        """The rules of this arm: its ``[rules.arms.<id>]`` table over ``[rules]``."""
+        return self.arms.get(arm_id, self)
+
+
+def _arm_id_findings(arm_id: str, loc: Loc) -> list[tuple[Loc, str]]:
+    try:
+        _ARM_ID_ADAPTER.validate_python(arm_id)
+    except ValidationError as exc:
+        return [(loc, _describe(detail)) for detail in exc.errors(include_url=False)]
+    return []
+
+
+def _validate_rules(
+    raw: Mapping[str, Any], prefix: Loc
+) -> tuple[ArmRules | None, list[tuple[Loc, str]]]:
+    try:
+        return ArmRules.model_validate(raw), []
+    except ValidationError as exc:
+        return None, _nested_findings(exc, prefix)
+
+
+def _nested_findings(error: ValidationError, prefix: Loc) -> list[tuple[Loc, str]]:
+    """The problems of a model validated inside a validator, at paths below ``prefix``."""
+    findings: list[tuple[Loc, str]] = []
+    for detail in error.errors(include_url=False):
+        loc = prefix + tuple(detail["loc"])
+        found = detail.get("ctx", {}).get("error")
+        if isinstance(found, _FindingsError):
+            findings.extend((loc + sub, text) for sub, text in found.findings)
+        else:
+            findings.append((loc, _describe(detail)))
+    return findings
+
+
+class FleetConfig(_Section):
+    """The whole fleet service configuration file."""
+
+    fleet: FleetSection = Field(default_factory=FleetSection)
+    zenoh: ZenohConfig = Field(default_factory=ZenohConfig)
+    journal: JournalConfig
+    metrics: FleetMetricsConfig = Field(default_factory=FleetMetricsConfig)
+    alertmanager: AlertmanagerConfig = Field(default_factory=AlertmanagerConfig)
+    rules: RulesConfig = Field(default_factory=RulesConfig)
+
+
+# --- entry points ----------------------------------------------------------------------
+
+
+def load_fleet_config(path: Path) -> FleetConfig:
+    """Read and validate a fleet TOML file; relative paths in it are relative to its dir."""
+    source = str(path)
+    try:
+        with path.open("rb") as file:
+            data = tomllib.load(file)
+    except OSError as exc:
+        problem = f"cannot read the file: {exc.strerror or exc}"
+        raise ConfigError.single(source, "", problem) from exc
+    except UnicodeDecodeError as exc:
+        raise ConfigError.single(source, "", f"not UTF-8 text (byte {exc.start})") from exc
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError.single(source, "", f"invalid TOML: {exc}") from exc
+    config = parse_fleet_config(data, source, base_dir=path.parent)
+    _logger.debug("loaded %s: fleet %s", source, config.fleet.id)
+    return config
+
+
+def parse_fleet_config(
+    raw: Mapping[str, Any], source: str = "<config>", *, base_dir: Path | None = None
+) -> FleetConfig:
+    """Validate an already parsed configuration (e.g. a dict in a test).
+
+    ``source`` names it in error messages; ``base_dir`` resolves ``journal.path`` and
+    ``zenoh.config_file`` (default: the current directory).
+    """
+    context = {"base_dir": base_dir if base_dir is not None else Path.cwd()}
+    try:
+        return FleetConfig.model_validate(dict(raw), context=context)
+    except ValidationError as exc:
+        raise ConfigError(source, _problems_from(exc)) from exc
+
+
+__all__ = [
+    "DEFAULT_METRICS_LISTEN",
+    "GATEWAY_PERIOD_S",
+    "MIN_OFFLINE_AFTER_S",
+    "AlertmanagerConfig",
+    "ArmId",
+    "ArmRules",
+    "FleetConfig",
+    "FleetMetricsConfig",
+    "FleetSection",
+    "JournalConfig",
+    "RulesConfig",
+    "load_fleet_config",
+    "parse_fleet_config",
+]

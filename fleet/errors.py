@@ -1,0 +1,51 @@
+"""Errors of the fleet service: one base class and leaves that carry the facts.
+
+There is no package-wide root error yet; :class:`FleetError` is the fleet service's, as
+:class:`gateway.errors.GatewayError` is the gateway's. A program that wants "anything the
+fleet service raised on purpose" catches :class:`FleetError`.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from gateway import errors as gateway_errors
+from gateway.errors import ConfigProblem
+
+
+class FleetError(Exception):
+    """Base class of every error the fleet service raises on purpose."""
+
+
+class ConfigError(FleetError, gateway_errors.ConfigError):
+    """The fleet configuration cannot be used; lists every problem found, one per line.
+
+    The gateway's :class:`gateway.errors.ConfigError` (same ``source``, ``problems``,
+    ``key``, ``problem`` and message: ``"<source>: <key>: <problem>"`` per line), and a
+    :class:`FleetError`, so either ``except`` catches it and the CLI reports both alike.
+    """
+
+
+class JournalError(FleetError):
+    """The journal cannot be opened, read or written.
+
+    ``path`` is the journal file, ``operation`` what was being done (``open``, ``append``,
+    ``mark_published``, ``read``), ``reason`` SQLite's or the OS's words.
+    """
+
+    def __init__(self, path: Path, operation: str, reason: str) -> None:
+        super().__init__(f"journal {str(path)!r}: cannot {operation}: {reason}")
+        self.path = path
+        self.operation = operation
+        self.reason = reason
+
+
+class UnknownAlarmError(FleetError):
+    """No active alarm has this id (never raised, or already cleared)."""
+
+    def __init__(self, alarm_id: str) -> None:
+        super().__init__(f"no active alarm with id {alarm_id!r}")
+        self.alarm_id = alarm_id
+
+
+__all__ = ["ConfigError", "ConfigProblem", "FleetError", "JournalError", "UnknownAlarmError"]
