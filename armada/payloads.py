@@ -293,6 +293,10 @@ class AlarmEvent(Payload):
     fleet: str = ""
     #: extra facts of the kind: e.g. the temperature, the predicted time of crit
     detail: dict[str, Any] | None = None
+    #: the alarm's arm is offline (or the alarm was restored and not yet seen again): it is
+    #: neither cleared nor re-raised until the arm's data shows its condition again. A view
+    #: of the alarm now, not a transition of its own
+    held: bool = False
 
 
 class ArmSummary(Payload):
