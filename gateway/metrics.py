@@ -14,16 +14,19 @@ documented in docs/metrics.md: they are the product's interface.
 
 from __future__ import annotations
 
+import asyncio
 import logging
 import socket
 import threading
-from collections.abc import Iterator, Sequence
+import urllib.parse
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
 from typing import Any
-from wsgiref.simple_server import WSGIRequestHandler, make_server
 
 from prometheus_client import CollectorRegistry
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, Metric
-from prometheus_client.exposition import ThreadingWSGIServer, make_wsgi_app
+from prometheus_client.exposition import make_wsgi_app
 from prometheus_client.registry import Collector
 from prometheus_client.samples import Sample
 
@@ -39,8 +42,14 @@ AXES: tuple[str, ...] = ("x", "y", "z")
 #: A one-axis force sensor's single value is exported on this axis.
 ONE_AXIS_AXIS = "z"
 MILLIAMPERE_PER_AMPERE = 1000.0
-#: How often the HTTP server checks for shutdown (bounds how long ``close`` waits).
-SHUTDOWN_POLL_S = 0.05
+#: At most this many ``armada_arm_error_active`` series per arm in one scrape (the first
+#: ones in ``ArmState.errors`` order: arm/system codes, then joints, lift, expand); the
+#: rest are counted in ``armada_arm_error_series_dropped``. The decoder's bounds allow
+#: about 300 distinct faults per datagram (32 codes, 8 joints x 32 bits, lift, expand).
+MAX_ERROR_SERIES_PER_ARM = 64
+#: The controller's model string (``get_arm_software_info``) is cut to this many
+#: characters in the ``model`` label.
+MAX_MODEL_LABEL_LENGTH = 64
 
 #: A staged sample and the list it goes to once its arm was read without error.
 Row = tuple[list[Sample], Sample]
@@ -110,6 +119,10 @@ class _Scrape:
         )
         self.error_active = g(
             "armada_arm_error_active", "1 for each active fault; series exist only while active"
+        )
+        self.error_dropped = g(
+            "armada_arm_error_series_dropped",
+            f"Active faults left out of armada_arm_error_active (over {MAX_ERROR_SERIES_PER_ARM})",
         )
         self.status = g("armada_arm_status", "1 for the arm's current status, 0 for the others")
         self.temperature = g("armada_joint_temperature_celsius", "Joint temperature")
@@ -201,7 +214,7 @@ def _link_rows(
     info = {
         "arm": arm,
         "host": monitor.host,
-        "model": monitor.info.model,
+        "model": monitor.info.model[:MAX_MODEL_LABEL_LENGTH],
         "dof": "" if state is None else str(state.dof),
         "firmware_format": "" if state is None else state.firmware_format,
     }
@@ -242,19 +255,25 @@ def _error_rows(s: _Scrape, rows: list[Row], by_arm: dict[str, str], state: ArmS
     rows.append(s.error_code.row(by_arm, codes[0][1] if codes else 0))
     rows.append(s.active_errors.row(by_arm, len(errors)))
     seen: set[tuple[str, str, str]] = set()
+    dropped = 0
     for error in errors:
         joint = str(error.joint or "")
         key = (error.source, error.hex, joint)
-        if key not in seen:  # the err list may repeat a code
-            seen.add(key)
-            labels = {
-                "arm": by_arm["arm"],
-                "source": error.source,
-                "code": error.hex,
-                "text": error.text,
-                "joint": joint,
-            }
-            rows.append(s.error_active.row(labels, 1.0))
+        if key in seen:  # the err list may repeat a code
+            continue
+        seen.add(key)
+        if len(seen) > MAX_ERROR_SERIES_PER_ARM:
+            dropped += 1
+            continue
+        labels = {
+            "arm": by_arm["arm"],
+            "source": error.source,
+            "code": error.hex,
+            "text": error.text,
+            "joint": joint,
+        }
+        rows.append(s.error_active.row(labels, 1.0))
+    rows.append(s.error_dropped.row(by_arm, dropped))
 
 
 def _status_rows(s: _Scrape, rows: list[Row], arm: str, status: str | None) -> None:
@@ -326,14 +345,43 @@ def build_registry(monitors: Sequence[ArmMonitor]) -> CollectorRegistry:
 # --- the HTTP endpoint -------------------------------------------------------------------
 
 
-class _QuietHandler(WSGIRequestHandler):
-    """No access log line per scrape."""
+@dataclass(frozen=True, slots=True)
+class HttpLimits:
+    """Bounds of the ``/metrics`` endpoint (docs/gateway.md "Limits and defaults").
 
-    def log_message(self, format: str, *args: object) -> None:
-        return
+    Connections are read on one event-loop thread, so an idle or slow client costs a
+    socket, never a thread; only complete requests reach the ``render_threads`` that run
+    the collectors.
+    """
+
+    #: A connection must deliver its request line and headers within this many seconds of
+    #: being accepted (idle, half-open and slow clients are closed after it).
+    request_timeout_s: float = 5.0
+    #: Sending a response may take at most this long (a client that does not read).
+    write_timeout_s: float = 10.0
+    #: Connections open at once. Beyond, the oldest one still waiting for its request is
+    #: closed to make room; if every one is being answered, the new one is closed.
+    max_connections: int = 256
+    #: Bytes of request line plus headers; a longer request head gets 431 and is closed.
+    max_request_bytes: int = 8192
+    #: Scrapes rendered at once (each runs every collector); further ones queue.
+    render_threads: int = 2
+    #: The listen backlog (connections the kernel queues before they are accepted). 128
+    #: made a burst of 200 simultaneous connects wait for a SYN retransmit (1 s).
+    backlog: int = 256
 
 
-def _text_format_app(registry: CollectorRegistry) -> Any:
+DEFAULT_HTTP_LIMITS = HttpLimits()
+_STATUS_TEXT = {
+    400: "Bad Request",
+    431: "Request Header Fields Too Large",
+    500: "Internal Server Error",
+}
+
+Wsgi = Callable[[dict[str, Any], Callable[..., Any]], Iterable[bytes]]
+
+
+def _text_format_app(registry: Collector) -> Wsgi:
     """prometheus_client's WSGI app, always answering in the text format 0.0.4.
 
     Prometheus asks for OpenMetrics first, which prometheus_client renders ~1.7x slower
@@ -342,52 +390,220 @@ def _text_format_app(registry: CollectorRegistry) -> Any:
     """
     app = make_wsgi_app(registry)
 
-    def serve(environ: dict[str, Any], start_response: Any) -> Any:
-        return app({**environ, "HTTP_ACCEPT": "text/plain"}, start_response)
+    def serve(environ: dict[str, Any], start_response: Callable[..., Any]) -> Iterable[bytes]:
+        result: Iterable[bytes] = app({**environ, "HTTP_ACCEPT": "text/plain"}, start_response)
+        return result
 
     return serve
 
 
-class MetricsServer:
-    """``/metrics`` (any path, as prometheus_client serves it) on its own daemon thread."""
+def _response(status: str, headers: Sequence[tuple[str, str]], body: bytes) -> bytes:
+    lines = [f"HTTP/1.1 {status}", *(f"{k}: {v}" for k, v in headers)]
+    lines += [f"Content-Length: {len(body)}", "Connection: close", "", ""]
+    return "\r\n".join(lines).encode("latin-1") + body
 
-    def __init__(self, registry: CollectorRegistry, *, host: str, port: int) -> None:
+
+def _error_response(code: int) -> bytes:
+    text = _STATUS_TEXT[code]
+    return _response(f"{code} {text}", [("Content-Type", "text/plain")], f"{text}\n".encode())
+
+
+def _environ(head: bytes) -> dict[str, Any] | None:
+    """The WSGI environ of a request head, or None when it is not HTTP/1.x."""
+    lines = head.decode("latin-1").split("\r\n")
+    parts = lines[0].split(" ")
+    if len(parts) != 3 or not parts[2].startswith("HTTP/1."):
+        return None
+    method, target, version = parts
+    path, _, query = target.partition("?")
+    environ: dict[str, Any] = {
+        "REQUEST_METHOD": method,
+        "PATH_INFO": urllib.parse.unquote(path, encoding="latin-1"),
+        "QUERY_STRING": query,
+        "SERVER_PROTOCOL": version,
+    }
+    for line in lines[1:]:
+        name, colon, value = line.partition(":")
+        if not line:
+            continue
+        if not colon:
+            return None
+        environ["HTTP_" + name.strip().upper().replace("-", "_")] = value.strip()
+    return environ
+
+
+class MetricsServer:
+    """Serves a registry's metrics over HTTP (any path, as prometheus_client does).
+
+    One daemon thread runs an asyncio loop that accepts and reads connections within the
+    bounds of ``limits``; complete requests are answered by prometheus_client's WSGI app
+    on at most ``limits.render_threads`` threads. ``close`` stops it and frees the port.
+    """
+
+    def __init__(
+        self,
+        registry: Collector,
+        *,
+        host: str,
+        port: int,
+        limits: HttpLimits = DEFAULT_HTTP_LIMITS,
+    ) -> None:
         self.registry = registry
         self.host = host
+        self.limits = limits
         try:
-            family, address = _listen_address(host, port)
-
-            class _Server(ThreadingWSGIServer):
-                address_family = family
-
-            self._httpd = make_server(
-                address, port, _text_format_app(registry), _Server, handler_class=_QuietHandler
-            )
+            listener = _listen(host, port, limits.backlog)
         except OSError as exc:
             raise MetricsListenError(host, port, exc.strerror or str(exc)) from exc
-        self.port: int = self._httpd.server_port
+        self.port: int = listener.getsockname()[1]
+        self._app = _text_format_app(registry)
+        self._render = ThreadPoolExecutor(limits.render_threads, "armada-metrics-render")
+        #: Open connections, oldest first; True once the request is read (being answered).
+        self._connections: dict[asyncio.StreamWriter, bool] = {}
+        self._loop = asyncio.new_event_loop()
+        self._stopping: asyncio.Event | None = None
+        self._closed = False
+        ready = threading.Event()
         self._thread = threading.Thread(
-            target=self._httpd.serve_forever,
-            kwargs={"poll_interval": SHUTDOWN_POLL_S},
-            name="armada-metrics",
-            daemon=True,
+            target=self._run, args=(listener, ready), name="armada-metrics", daemon=True
         )
         self._thread.start()
+        ready.wait(timeout=5.0)
 
     def close(self) -> None:
-        """Stop serving and release the port."""
-        self._httpd.shutdown()
-        self._httpd.server_close()
+        """Stop serving, drop open connections and release the port."""
+        if self._closed:
+            return
+        self._closed = True
+        stopping = self._stopping
+        if stopping is not None and self._thread.is_alive():
+            self._loop.call_soon_threadsafe(stopping.set)
         self._thread.join(timeout=2.0)
+        self._render.shutdown(wait=False, cancel_futures=True)
+
+    def _run(self, listener: socket.socket, ready: threading.Event) -> None:
+        asyncio.set_event_loop(self._loop)
+        try:
+            self._loop.run_until_complete(self._serve(listener, ready))
+        finally:
+            self._loop.close()
+            listener.close()
+
+    async def _serve(self, listener: socket.socket, ready: threading.Event) -> None:
+        self._stopping = asyncio.Event()
+        server = await asyncio.start_server(
+            self._handle,
+            sock=listener,
+            backlog=self.limits.backlog,
+            limit=self.limits.max_request_bytes,
+        )
+        ready.set()
+        try:
+            await self._stopping.wait()
+        finally:
+            server.close()
+            for writer in list(self._connections):
+                writer.transport.abort()
+            await server.wait_closed()
+            tasks = asyncio.all_tasks() - {asyncio.current_task()}
+            await asyncio.gather(*tasks, return_exceptions=True)
+
+    def _make_room(self) -> bool:
+        """Close the oldest connection still waiting for its request; False if none."""
+        for writer, answering in self._connections.items():
+            if not answering:
+                _logger.debug("metrics: connection limit reached, closing the oldest idle one")
+                writer.transport.abort()
+                del self._connections[writer]
+                return True
+        return False
+
+    async def _handle(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        limits = self.limits
+        if len(self._connections) >= limits.max_connections and not self._make_room():
+            writer.transport.abort()
+            return
+        self._connections[writer] = False
+        try:
+            try:
+                head = await asyncio.wait_for(
+                    reader.readuntil(b"\r\n\r\n"), limits.request_timeout_s
+                )
+            except (asyncio.LimitOverrunError, ValueError):
+                reply = _error_response(431)
+            else:
+                environ = _environ(head[:-4])
+                if environ is None:
+                    reply = _error_response(400)
+                else:
+                    self._connections[writer] = True
+                    reply = await self._answer_on_a_render_thread(environ)
+            writer.write(reply)
+            await asyncio.wait_for(writer.drain(), limits.write_timeout_s)
+        except (TimeoutError, asyncio.IncompleteReadError, ConnectionError, OSError) as exc:
+            _logger.debug("metrics: connection dropped (%s)", type(exc).__name__)
+        except asyncio.CancelledError:
+            pass
+        finally:
+            self._connections.pop(writer, None)
+            writer.transport.abort()
+
+    async def _answer_on_a_render_thread(self, environ: dict[str, Any]) -> bytes:
+        loop = asyncio.get_running_loop()
+        try:
+            return await loop.run_in_executor(self._render, self._answer, environ)
+        except Exception:  # a collector's bug: that scrape fails, the server stays
+            _logger.warning("metrics: rendering a scrape failed", exc_info=True)
+            return _error_response(500)
+
+    def _answer(self, environ: dict[str, Any]) -> bytes:
+        """Run the WSGI app on a render thread; the whole response as bytes."""
+        reply: list[tuple[str, list[tuple[str, str]]]] = []
+
+        def start_response(status: str, headers: list[tuple[str, str]], *_: object) -> None:
+            reply.append((status, headers))
+
+        body = b"".join(self._app(environ, start_response))
+        status, headers = reply[0]
+        return _response(status, headers, body)
 
 
-def _listen_address(host: str, port: int) -> tuple[socket.AddressFamily, str]:
+def _listen(host: str, port: int, backlog: int) -> socket.socket:
     info = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE)[0]
-    return info[0], str(info[4][0])
+    listener = socket.socket(info[0], socket.SOCK_STREAM)
+    try:
+        listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        listener.bind(info[4])
+        listener.listen(backlog)
+        listener.setblocking(False)
+    except OSError:
+        listener.close()
+        raise
+    return listener
+
+
+def serve_collector(
+    collector: Collector,
+    *,
+    host: str,
+    port: int,
+    limits: HttpLimits = DEFAULT_HTTP_LIMITS,
+) -> MetricsServer:
+    """Serve any prometheus_client collector (or registry) on host:port, e.g. the fleet's.
+
+    A collector that is not a registry gets a private one of its own; port 0 picks a free
+    port (``server.port``). Raises ``MetricsListenError`` when the address cannot be bound.
+    """
+    if isinstance(collector, CollectorRegistry):
+        registry = collector
+    else:
+        registry = CollectorRegistry(auto_describe=False)
+        registry.register(collector)
+    return MetricsServer(registry, host=host, port=port, limits=limits)
 
 
 def start_metrics_server(monitors: Sequence[ArmMonitor], *, host: str, port: int) -> MetricsServer:
     """Serve the monitors' metrics on host:port (0 = a free port); ``MetricsListenError``."""
-    server = MetricsServer(build_registry(monitors), host=host, port=port)
+    server = serve_collector(GatewayCollector(monitors), host=host, port=port)
     _logger.info("metrics on http://%s:%d/metrics", host, server.port)
     return server

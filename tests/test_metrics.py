@@ -17,7 +17,7 @@ from prometheus_client import CollectorRegistry, generate_latest
 
 from armada.protocol import ArmState, DecodeError, decode_datagram
 from armada.protocol.codes import ARM_STATUSES
-from gateway.metrics import build_registry
+from gateway.metrics import MAX_ERROR_SERIES_PER_ARM, MAX_MODEL_LABEL_LENGTH, build_registry
 from gateway.monitor import PUSH_STATES, ArmMonitor
 
 DATA = Path(__file__).parent / "data"
@@ -218,6 +218,55 @@ def test_a_repeated_code_is_one_series() -> None:
     assert text.count('armada_arm_error_active{arm="a1",code="0x1001"') == 1
 
 
+def error_series(registry: CollectorRegistry, arm: str = "a1") -> list[dict[str, str]]:
+    return [
+        sample.labels
+        for family in registry.collect()
+        for sample in family.samples
+        if sample.name == "armada_arm_error_active" and sample.labels["arm"] == arm
+    ]
+
+
+def test_error_series_per_arm_are_capped_and_the_cut_is_counted() -> None:
+    # 32 system codes + 7 joints with every bit of an int32 set (28 faults each): 228.
+    data = fixture_variant(
+        "current-7dof-plus.json",
+        err=list(range(0x1001, 0x1001 + 32)),
+        joint_status={
+            **json.loads(fixture_bytes("current-7dof-plus.json"))["joint_status"],
+            "joint_err_code": [0x7FFFFFFF] * 7,
+        },
+    )
+    state = decode_datagram(data)
+    assert len(state.errors) == 32 + 7 * 28
+    reg = registry_of(fed(data), fed(fixture_bytes("current-6dof-faults.json"), arm_id="a2"))
+    series = error_series(reg)
+    assert len(series) == MAX_ERROR_SERIES_PER_ARM
+    # The first faults in ArmState.errors order are kept: every system code, then joint 1.
+    assert [s["code"] for s in series[:32]] == [f"0x{c:04X}" for c in range(0x1001, 0x1021)]
+    assert {s["joint"] for s in series[32:]} == {"1", "2"}
+    dropped = value(reg, "armada_arm_error_series_dropped", arm="a1")
+    assert dropped == len(state.errors) - MAX_ERROR_SERIES_PER_ARM
+    assert value(reg, "armada_arm_active_errors", arm="a1") == len(state.errors)  # all counted
+    # The cap is per arm: the other arm's faults are all there.
+    assert len(error_series(reg, "a2")) == 9
+    assert value(reg, "armada_arm_error_series_dropped", arm="a2") == 0.0
+
+
+def test_a_healthy_arm_drops_no_error_series() -> None:
+    reg = registry_of(fed(fixture_bytes("legacy-7dof.json")))
+    assert value(reg, "armada_arm_error_series_dropped", arm="a1") == 0.0
+
+
+def test_an_overlong_model_string_is_cut_in_its_label() -> None:
+    monitor = fed(fixture_bytes("legacy-7dof.json"))
+    monitor.info.model = "RM75-6F" + "x" * 60_000  # as the controller sent it
+    text = generate_latest(registry_of(monitor)).decode()
+    model = "RM75-6F" + "x" * (MAX_MODEL_LABEL_LENGTH - 7)
+    assert f'model="{model}"' in text
+    assert len(text) < 20_000
+
+
 # --- staleness ---------------------------------------------------------------------------
 
 
@@ -228,6 +277,7 @@ def value_series_of(registry: CollectorRegistry) -> list[str]:
         "armada_arm_error_code",
         "armada_arm_active_errors",
         "armada_arm_error_active",
+        "armada_arm_error_series_dropped",
         "armada_arm_status",
     )
     return sorted(
