@@ -7,29 +7,44 @@ skip, except in CI (``CI=true``) where a missing tool is a failure.
 
 from __future__ import annotations
 
+import gzip
+import http.client
 import json
 import os
 import shutil
 import socket
 import subprocess
+import threading
+import time
 import urllib.parse
 import urllib.request
 from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
 from gateway_support import free_tcp_port, gateway_config, wait_for
 from prometheus_client import generate_latest
+from prometheus_client.core import GaugeMetricFamily, Metric
 from prometheus_client.openmetrics.exposition import generate_latest as generate_openmetrics
 from prometheus_client.openmetrics.parser import text_string_to_metric_families
+from prometheus_client.registry import Collector
 from test_metrics import fed, fixture_bytes, fixture_variant, make_monitor
 
 from armada.protocol import decode_datagram
 from gateway.app import Gateway, GatewayThread
 from gateway.config import MetricsConfig
 from gateway.errors import GatewayError, MetricsListenError
-from gateway.metrics import build_registry
+from gateway.metrics import (
+    DEFAULT_HTTP_LIMITS,
+    GatewayCollector,
+    HttpLimits,
+    MetricsServer,
+    build_registry,
+    serve_collector,
+    start_metrics_server,
+)
 from gateway.monitor import ArmMonitor
 from gateway.push import PushPolicy
 from simulator import ArmSpec, SimulatorThread
@@ -245,10 +260,6 @@ def test_prometheus_scrapes_joint_temperatures_and_sees_the_arm_go_stale(
 
 def test_openmetrics_requests_get_the_cheaper_text_format() -> None:
     """Prometheus asks for OpenMetrics first; the exporter answers in text format 0.0.4."""
-    import urllib.request
-
-    from gateway.metrics import start_metrics_server
-
     server = start_metrics_server([], host="127.0.0.1", port=0)
     try:
         request = urllib.request.Request(
@@ -262,3 +273,183 @@ def test_openmetrics_requests_get_the_cheaper_text_format() -> None:
         server.close()
     assert content_type.startswith("text/plain")
     assert "# EOF" not in body
+
+
+# --- the endpoint under hostile or heavy load ----------------------------------------------
+
+
+@contextmanager
+def served(limits: HttpLimits | None = None) -> Iterator[MetricsServer]:
+    """The exporter of one fed arm on 127.0.0.1 (default limits unless given)."""
+    monitors = [fed(fixture_bytes("legacy-7dof.json"))]
+    if limits is None:
+        server = start_metrics_server(monitors, host="127.0.0.1", port=0)
+    else:
+        server = serve_collector(
+            GatewayCollector(monitors), host="127.0.0.1", port=0, limits=limits
+        )
+    try:
+        yield server
+    finally:
+        server.close()
+
+
+def scrape(port: int, timeout_s: float = 5.0) -> tuple[int, str, float]:
+    """Status, body and seconds taken of one GET /metrics."""
+    started = time.monotonic()
+    connection = http.client.HTTPConnection("127.0.0.1", port, timeout=timeout_s)
+    try:
+        connection.request("GET", "/metrics")
+        response = connection.getresponse()
+        body = response.read().decode()
+    finally:
+        connection.close()
+    return response.status, body, time.monotonic() - started
+
+
+def idle_connections(port: int, count: int) -> list[socket.socket]:
+    return [socket.create_connection(("127.0.0.1", port), timeout=5) for _ in range(count)]
+
+
+def closed_by_server(sock: socket.socket, within_s: float) -> bool:
+    """True when the server closes ``sock`` (EOF or reset) within ``within_s``."""
+    sock.settimeout(within_s)
+    try:
+        return sock.recv(1024) == b""
+    except ConnectionResetError:
+        return True
+    except TimeoutError:
+        return False
+
+
+def test_200_half_open_connections_hold_no_thread_and_a_scrape_still_answers() -> None:
+    with served() as server:
+        assert scrape(server.port)[0] == 200  # the render threads exist from here on
+        baseline = threading.active_count()
+        idle = idle_connections(server.port, 200)
+        partial = idle_connections(server.port, 20)
+        for sock in partial:  # a request line, then nothing: a slow or stuck client
+            sock.sendall(b"GET /metrics HTTP/1.1\r\nHost: 127.0.0.1\r\n")
+        try:
+            time.sleep(0.3)  # let the server accept them all
+            status, body, took_s = scrape(server.port)
+            assert status == 200 and 'armada_arm_up{arm="a1"} 1.0' in body
+            assert took_s < 1.0, f"a scrape took {took_s:.2f} s behind 220 idle connections"
+            assert threading.active_count() <= baseline
+            # Closed by the server once the request timeout has passed, not held forever.
+            deadline_s = DEFAULT_HTTP_LIMITS.request_timeout_s + 3.0
+            started = time.monotonic()
+            for sock in idle + partial:
+                left_s = max(0.1, deadline_s - (time.monotonic() - started))
+                assert closed_by_server(sock, left_s), "an idle connection was kept open"
+            assert threading.active_count() <= baseline
+        finally:
+            for sock in idle + partial:
+                sock.close()
+        assert scrape(server.port)[0] == 200
+
+
+def test_200_concurrent_scrapes_all_succeed() -> None:
+    with served() as server:
+        start = threading.Barrier(200)
+
+        def one(_: int) -> tuple[int, str, float]:
+            start.wait(timeout=10)
+            return scrape(server.port, timeout_s=10.0)
+
+        with ThreadPoolExecutor(max_workers=200) as pool:
+            results = list(pool.map(one, range(200)))
+    assert [status for status, _, _ in results] == [200] * 200
+    assert all('armada_arm_up{arm="a1"} 1.0' in body for _, body, _ in results)
+    slowest_s = max(took_s for _, _, took_s in results)
+    assert slowest_s < 5.0, f"slowest of 200 concurrent scrapes: {slowest_s:.2f} s"
+
+
+def test_the_listen_backlog_is_a_normal_one() -> None:
+    ss = shutil.which("ss")
+    if ss is None:
+        pytest.skip("ss (iproute2) not found")
+    with served() as server:
+        listing = subprocess.run(
+            [ss, "-ltnH", f"sport = :{server.port}"], capture_output=True, text=True, check=True
+        ).stdout.split()
+    # State Recv-Q Send-Q Local Peer: for a listening socket Send-Q is the backlog.
+    assert listing[0] == "LISTEN"
+    assert int(listing[2]) == DEFAULT_HTTP_LIMITS.backlog >= 128
+
+
+def test_a_request_trickling_in_is_closed_at_the_request_timeout() -> None:
+    with served(HttpLimits(request_timeout_s=1.0)) as server:
+        with socket.create_connection(("127.0.0.1", server.port), timeout=5) as sock:
+            started = time.monotonic()
+            closed = False
+            for byte in b"GET /metrics HTTP/1.1\r\nHost: x\r\n":  # one byte every 0.2 s
+                try:
+                    sock.sendall(bytes([byte]))
+                except (BrokenPipeError, ConnectionResetError):
+                    closed = True
+                    break
+                time.sleep(0.2)
+            closed = closed or closed_by_server(sock, 2.0)
+            took_s = time.monotonic() - started
+        assert closed and 0.9 < took_s < 3.0, took_s
+        assert scrape(server.port)[0] == 200
+
+
+def test_over_the_connection_limit_the_oldest_idle_connection_makes_room() -> None:
+    with served(HttpLimits(max_connections=10, request_timeout_s=30.0)) as server:
+        idle = idle_connections(server.port, 10)
+        try:
+            time.sleep(0.3)
+            status, _, took_s = scrape(server.port)
+            assert status == 200 and took_s < 1.0
+            assert closed_by_server(idle[0], 2.0)  # the oldest one went
+            assert not closed_by_server(idle[-1], 0.2)  # the newest ones stay
+        finally:
+            for sock in idle:
+                sock.close()
+
+
+def raw_exchange(port: int, request: bytes) -> bytes:
+    with socket.create_connection(("127.0.0.1", port), timeout=5) as sock:
+        sock.sendall(request)
+        reply = b""
+        while chunk := sock.recv(65536):
+            reply += chunk
+    return reply
+
+
+def test_a_bad_or_oversized_request_gets_a_clear_status() -> None:
+    with served() as server:
+        huge = b"GET /metrics HTTP/1.1\r\nX-Junk: " + b"j" * 10_000 + b"\r\n\r\n"
+        assert raw_exchange(server.port, huge).startswith(b"HTTP/1.1 431 ")
+        assert raw_exchange(server.port, b"HELLO\r\n\r\n").startswith(b"HTTP/1.1 400 ")
+        reply = raw_exchange(server.port, b"POST /metrics HTTP/1.1\r\nHost: x\r\n\r\n")
+        assert reply.startswith(b"HTTP/1.1 405 ")
+
+
+def test_gzip_is_served_when_asked() -> None:
+    with served() as server:
+        connection = http.client.HTTPConnection("127.0.0.1", server.port, timeout=5)
+        connection.request("GET", "/metrics", headers={"Accept-Encoding": "gzip"})
+        response = connection.getresponse()
+        body = gzip.decompress(response.read()).decode()
+        connection.close()
+    assert response.getheader("Content-Encoding") == "gzip"
+    assert 'armada_arm_up{arm="a1"} 1.0' in body
+
+
+class _FleetLike(Collector):
+    def collect(self) -> Iterator[Metric]:
+        yield GaugeMetricFamily("fleet_example_up", "A collector other than the gateway's", 1.0)
+
+
+def test_the_server_serves_any_collector() -> None:
+    server = serve_collector(_FleetLike(), host="127.0.0.1", port=0)
+    try:
+        status, body, _ = scrape(server.port)
+    finally:
+        server.close()
+    assert status == 200 and "fleet_example_up 1.0" in body
+    with pytest.raises(ConnectionRefusedError):
+        socket.create_connection(("127.0.0.1", server.port), 1).close()
