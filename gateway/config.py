@@ -52,6 +52,18 @@ ZENOH_PROTOCOLS = frozenset({"tcp", "udp", "tls", "quic", "ws"})
 #: Push period of ``cycle = 1``.
 CYCLE_PERIOD_S = 0.005
 
+# Ranges of every duration (seconds, inclusive), documented in config/gateway.example.toml
+# and docs/gateway.md "Limits and defaults". Beyond them a config cannot work: a check
+# every nanosecond floods the controller, a timeout of 1e300 s never fires.
+#: ``[gateway] check_interval``: re-reading the push target at most 10 times a second.
+CHECK_INTERVAL_RANGE_S = (0.1, 3600.0)
+#: ``[gateway] connect_timeout`` and ``reply_timeout``.
+TIMEOUT_RANGE_S = (0.05, 60.0)
+#: ``[[arms]] stale_after``: above 0 (and longer than the push period), at most a minute.
+STALE_AFTER_MAX_S = 60.0
+#: Zenoh transports that listen on a TCP port (the others, udp and quic, on a UDP port).
+ZENOH_TCP_PROTOCOLS = frozenset({"tcp", "tls", "ws"})
+
 _ARM_ID = re.compile(r"[A-Za-z0-9_-]+")
 _GATEWAY_ID = re.compile(r"[A-Za-z0-9_.-]+")
 _HOST_LABEL = re.compile(r"(?!-)[A-Za-z0-9-]{1,63}(?<!-)")
@@ -256,9 +268,18 @@ class GatewaySection(_Section):
 
     id: GatewayId = Field(default_factory=socket.gethostname, validate_default=True)
     #: How often each arm's push target is re-read with ``get_realtime_push``.
-    check_interval_s: float = Field(default=5.0, gt=0, alias="check_interval")
-    connect_timeout_s: float = Field(default=2.0, gt=0, alias="connect_timeout")
-    reply_timeout_s: float = Field(default=1.0, gt=0, alias="reply_timeout")
+    check_interval_s: float = Field(
+        default=5.0,
+        ge=CHECK_INTERVAL_RANGE_S[0],
+        le=CHECK_INTERVAL_RANGE_S[1],
+        alias="check_interval",
+    )
+    connect_timeout_s: float = Field(
+        default=2.0, ge=TIMEOUT_RANGE_S[0], le=TIMEOUT_RANGE_S[1], alias="connect_timeout"
+    )
+    reply_timeout_s: float = Field(
+        default=1.0, ge=TIMEOUT_RANGE_S[0], le=TIMEOUT_RANGE_S[1], alias="reply_timeout"
+    )
 
 
 class ZenohConfig(_Section):
@@ -322,7 +343,7 @@ class ArmConfig(_Section):
     udp_port: int = Field(default=8089, ge=0, le=65535)
     cycle: int = Field(default=1, ge=1, le=100)
     report_ip: ReportIp = "auto"
-    stale_after_s: float = Field(default=0.5, gt=0, alias="stale_after")
+    stale_after_s: float = Field(default=0.5, gt=0, le=STALE_AFTER_MAX_S, alias="stale_after")
     force_coordinate: int | None = Field(default=None, ge=0, le=2)
     custom: dict[str, bool] = Field(default_factory=dict)
     relay: list[RelayTarget] = Field(default_factory=list)
@@ -392,7 +413,7 @@ class GatewayConfig(_Section):
 
     @model_validator(mode="after")
     def _arms_distinct(self) -> Self:
-        findings = _cross_check_arms(self.arms)
+        findings = _cross_check_arms(self.arms) + _cross_check_ports(self)
         if findings:
             raise _FindingsError(findings)
         return self
@@ -405,12 +426,42 @@ class GatewayConfig(_Section):
         raise KeyError(arm_id)
 
 
+def _same_host(host: str) -> str:
+    """A form of ``host`` equal for every spelling of one address (no name is resolved)."""
+    try:
+        address = ipaddress.ip_address(host)
+    except ValueError:
+        return host.lower().rstrip(".")
+    if isinstance(address, ipaddress.IPv6Address) and address.ipv4_mapped is not None:
+        address = address.ipv4_mapped
+    return str(address)
+
+
+def _overlap(host_a: str, host_b: str) -> bool:
+    """Two listen hosts that cannot both bind one port (equal, or one is a wildcard)."""
+    a, b = _same_host(host_a), _same_host(host_b)
+    return a == b or {a, b} & {"0.0.0.0", "::"} != set()
+
+
 def _cross_check_arms(arms: Sequence[ArmConfig]) -> list[tuple[Loc, str]]:
-    """Unique arm ids, unique UDP ports (0 excepted), no relay back into our own UDP port."""
+    """Unique arm ids, controllers and UDP ports (0 excepted), no relay into our own port."""
     findings: list[tuple[Loc, str]] = []
     by_id: dict[str, int] = {}
     by_udp_port: dict[int, int] = {}
+    by_controller: dict[tuple[str, int], int] = {}
     for index, arm in enumerate(arms):
+        controller = (_same_host(arm.host), arm.port)
+        if controller in by_controller:
+            other = by_controller[controller]
+            findings.append(
+                (
+                    ("arms", index, "host"),
+                    f"controller {arm.host}:{arm.port} is already arms[{other}] "
+                    f"({arms[other].id!r}); two arms on one controller take its push "
+                    "from each other",
+                )
+            )
+        by_controller.setdefault(controller, index)
         if arm.id in by_id:
             findings.append(
                 (("arms", index, "id"), f"duplicate arm id {arm.id!r} (also arms[{by_id[arm.id]}])")
@@ -439,6 +490,31 @@ def _cross_check_arms(arms: Sequence[ArmConfig]) -> list[tuple[Loc, str]]:
                         "(the datagrams would loop)",
                     )
                 )
+    return findings
+
+
+def _cross_check_ports(config: GatewayConfig) -> list[tuple[Loc, str]]:
+    """Listen addresses that would collide at start: metrics vs Zenoh, Zenoh vs arms."""
+    findings: list[tuple[Loc, str]] = []
+    metrics = config.metrics.listen
+    udp_ports = {arm.udp_port: index for index, arm in enumerate(config.arms) if arm.udp_port}
+    seen: dict[str, int] = {}
+    for index, endpoint in enumerate(config.zenoh.listen):
+        where: Loc = ("zenoh", "listen", index)
+        if endpoint in seen:
+            findings.append((where, f"duplicate endpoint (also zenoh.listen[{seen[endpoint]}])"))
+        seen.setdefault(endpoint, index)
+        proto, _, address = endpoint.partition("/")
+        host, port_text = _split_host_port(address)
+        port = int(port_text)
+        if port == 0:
+            continue
+        if proto in ZENOH_TCP_PROTOCOLS:
+            if port == metrics.port and _overlap(host, metrics.host):
+                findings.append((where, f"TCP port {port} is also the [metrics] listen port"))
+        elif port in udp_ports:
+            arm = udp_ports[port]
+            findings.append((where, f"UDP port {port} is also arms[{arm}].udp_port"))
     return findings
 
 

@@ -26,7 +26,7 @@ REPO = Path(__file__).resolve().parents[1]
 EXAMPLE = REPO / "config" / "gateway.example.toml"
 DEMO = REPO / "config" / "gateway.demo.toml"
 ARM = '[[arms]]\nid = "arm1"\nhost = "127.0.0.1"\n'
-ARM2 = '[[arms]]\nid = "arm2"\nhost = "127.0.0.1"\n'
+ARM2 = '[[arms]]\nid = "arm2"\nhost = "127.0.0.1"\nport = 8081\n'  # another controller
 
 
 def write(tmp_path: Path, text: str, name: str = "gw.toml") -> Path:
@@ -354,7 +354,7 @@ ERROR_CASES: list[tuple[str, str, str, str]] = [
         "check interval zero",
         f"[gateway]\ncheck_interval = 0\n{ARM}",
         "gateway.check_interval",
-        "greater than 0",
+        "greater than or equal to 0.1",
     ),
     (
         "timeout as string",
@@ -453,3 +453,121 @@ def test_config_error_needs_a_problem() -> None:
         ConfigError("<x>", [])
     single = ConfigError.single("<x>", "", "broken")
     assert str(single) == "<x>: broken"
+
+
+# --- configs that pass the types but cannot work -------------------------------------------
+
+DURATION_CASES = [
+    # (section text, key, value, fragment): a nanosecond check floods the controller, a
+    # timeout of 1e300 s never fires.
+    ("[gateway]\n", "check_interval", "1e-9", "greater than or equal to 0.1"),
+    ("[gateway]\n", "check_interval", "0.09", "greater than or equal to 0.1"),
+    ("[gateway]\n", "check_interval", "3601", "less than or equal to 3600"),
+    ("[gateway]\n", "connect_timeout", "0.01", "greater than or equal to 0.05"),
+    ("[gateway]\n", "connect_timeout", "1e300", "less than or equal to 60"),
+    ("[gateway]\n", "reply_timeout", "0.0", "greater than or equal to 0.05"),
+    ("[gateway]\n", "reply_timeout", "61", "less than or equal to 60"),
+    (ARM, "stale_after", "60.5", "less than or equal to 60"),
+    (ARM, "stale_after", "1e300", "less than or equal to 60"),
+]
+
+
+@pytest.mark.parametrize(
+    ("section", "key", "given", "fragment"),
+    DURATION_CASES,
+    ids=[f"{case[1]}={case[2]}" for case in DURATION_CASES],
+)
+def test_durations_beyond_their_range_name_the_key(
+    tmp_path: Path, section: str, key: str, given: str, fragment: str
+) -> None:
+    text = f"{section}{key} = {given}\n" + ("" if section == ARM else ARM)
+    error = load_error(write(tmp_path, text))
+    where = f"arms[0].{key}" if section == ARM else f"gateway.{key}"
+    assert fragment in problem_at(error, where).problem
+
+
+def test_durations_at_their_range_ends_load(tmp_path: Path) -> None:
+    low = "[gateway]\ncheck_interval = 0.1\nconnect_timeout = 0.05\nreply_timeout = 0.05\n"
+    config = load_config(write(tmp_path, f"{low}{ARM}stale_after = 0.006\n"))
+    assert (config.gateway.check_interval_s, config.arms[0].stale_after_s) == (0.1, 0.006)
+    high = "[gateway]\ncheck_interval = 3600\nconnect_timeout = 60\nreply_timeout = 60\n"
+    config = load_config(write(tmp_path, f"{high}{ARM}stale_after = 60\n"))
+    assert (config.gateway.reply_timeout_s, config.arms[0].stale_after_s) == (60.0, 60.0)
+
+
+def test_the_example_documents_every_duration_range() -> None:
+    text = EXAMPLE.read_text(encoding="utf-8")
+    for fragment in ("0.1..3600", "0.05..60", "at most 60"):
+        assert fragment in text, fragment
+
+
+@pytest.mark.parametrize(
+    ("first", "second"),
+    [
+        ("127.0.0.1", "127.0.0.1"),
+        ("192.168.1.18", "::ffff:192.168.1.18"),
+        ("::1", "0:0:0:0:0:0:0:1"),
+        ("Arm-1.Local", "arm-1.local"),
+    ],
+)
+def test_two_arms_on_one_controller_are_refused(tmp_path: Path, first: str, second: str) -> None:
+    text = (
+        f'[[arms]]\nid = "a"\nhost = "{first}"\nudp_port = 9001\n'
+        f'[[arms]]\nid = "b"\nhost = "{second}"\nudp_port = 9002\n'
+    )
+    problem = problem_at(load_error(write(tmp_path, text)), "arms[1].host").problem
+    assert f"controller {second}:8080 is already arms[0] ('a')" in problem
+
+
+def test_two_arms_on_one_host_with_different_ports_load(tmp_path: Path) -> None:
+    config = load_config(write(tmp_path, f"{ARM}udp_port = 9001\n{ARM2}udp_port = 9002\n"))
+    assert [(arm.host, arm.port) for arm in config.arms] == [
+        ("127.0.0.1", 8080),
+        ("127.0.0.1", 8081),
+    ]
+
+
+LISTEN_CLASH_CASES = [
+    (
+        "zenoh tcp on the metrics port",
+        f'[zenoh]\nlisten = ["tcp/127.0.0.1:9108"]\n{ARM}',
+        "zenoh.listen[0]",
+        "TCP port 9108 is also the [metrics] listen port",
+    ),
+    (
+        "zenoh on every address, metrics on loopback",
+        f'[zenoh]\nlisten = ["ws/0.0.0.0:9200"]\n[metrics]\nlisten = "127.0.0.1:9200"\n{ARM}',
+        "zenoh.listen[0]",
+        "TCP port 9200",
+    ),
+    (
+        "zenoh udp on an arm's udp port",
+        f'[zenoh]\nlisten = ["udp/127.0.0.1:8089"]\n{ARM}',
+        "zenoh.listen[0]",
+        "UDP port 8089 is also arms[0].udp_port",
+    ),
+    (
+        "the same zenoh endpoint twice",
+        f'[zenoh]\nlisten = ["tcp/127.0.0.1:7447", "tcp/127.0.0.1:7447"]\n{ARM}',
+        "zenoh.listen[1]",
+        "duplicate endpoint (also zenoh.listen[0])",
+    ),
+]
+
+
+@pytest.mark.parametrize(
+    ("text", "key", "fragment"),
+    [case[1:] for case in LISTEN_CLASH_CASES],
+    ids=[case[0] for case in LISTEN_CLASH_CASES],
+)
+def test_listen_addresses_that_would_clash_at_start(
+    tmp_path: Path, text: str, key: str, fragment: str
+) -> None:
+    assert fragment in problem_at(load_error(write(tmp_path, text)), key).problem
+
+
+def test_listen_ports_that_do_not_clash_load(tmp_path: Path) -> None:
+    text = (
+        f'[zenoh]\nlisten = ["tcp/127.0.0.1:0", "udp/127.0.0.1:9108", "tcp/127.0.0.2:9108"]\n{ARM}'
+    )
+    assert len(load_config(write(tmp_path, text)).zenoh.listen) == 3
