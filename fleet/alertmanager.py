@@ -1,0 +1,576 @@
+"""Alarm transitions to Alertmanager (v2 API, ``POST /api/v2/alerts``).
+
+    update(event) / resync(active) / set_offline(arm, offline)     (any thread, never block)
+        -> one entry per alarm id (the latest state wins), dirty until delivered
+    run():  deliver loop   batches dirty entries into POSTs; re-sends every firing alert
+                           every ``resend_interval_s``; capped exponential back-off on failure
+            probe loop     ``GET /api/v2/status`` every ``probe_interval_s``: Alertmanager
+                           back after an outage, or restarted (its ``uptime`` changed), gets
+                           every firing alert again at once (it keeps alerts only in memory)
+
+A firing alert is sent with ``endsAt = now + ENDS_AT_RESENDS x resend_interval_s``: while the
+fleet service runs it is re-sent long before that, and if the service dies Alertmanager
+resolves its alerts by itself. A cleared alarm is sent with ``endsAt = cleared_at``.
+
+Bounds: at most ``queue_limit`` alarms are tracked (firing, plus cleared ones not yet
+delivered). When a new alarm arrives at the limit, the oldest pending resolution is dropped
+first (Alertmanager resolves it by its ``endsAt`` anyway), then the oldest firing alarm;
+``dropped_total`` counts them. A cleared alarm is final: later firing states of the same id
+(late or replayed) are ignored (``ignored_total``), so a resolution is never lost to them.
+
+Labels are the alert's identity in Alertmanager and never change while an alarm lives; if
+one does (a severity change), the old label set is resolved and the new one fires.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import logging
+import random
+import threading
+import time
+from collections import OrderedDict
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from typing import Any, Final, get_args
+
+import httpx
+import orjson
+
+from armada.payloads import AlarmEvent, AlarmKind
+
+_logger = logging.getLogger(__name__)
+
+#: ``alertname`` of each alarm kind: ``arm_error`` -> ``ArmadaArmError``.
+ALERT_NAMES: Final[dict[str, str]] = {
+    kind: "Armada" + "".join(part.capitalize() for part in kind.split("_"))
+    for kind in get_args(AlarmKind)
+}
+#: Label on every alert that is held (and inhibited in Alertmanager) while its arm is offline.
+HELD_LABEL: Final = "held_while_offline"
+#: A firing alert's ``endsAt`` is this many resend intervals ahead.
+ENDS_AT_RESENDS: Final = 3
+#: Bound of every annotation value (characters).
+ANNOTATION_MAX_CHARS: Final = 1000
+#: Label sets of one alarm waiting to be resolved after its labels changed.
+RETIRED_MAX: Final = 4
+ALERTS_PATH: Final = "/api/v2/alerts"
+STATUS_PATH: Final = "/api/v2/status"
+
+
+@dataclass(frozen=True)
+class AlertmanagerHealth:
+    """A snapshot of the notifier's state (read at scrape time)."""
+
+    #: the last probe answered and no delivery failed since
+    up: bool = False
+    #: wall-clock time of the last successful POST
+    last_success_ts: float | None = None
+    #: alerts delivered (one per alert in each successful POST)
+    sent_total: int = 0
+    #: failed POST attempts (connection error, timeout, non-2xx other than 400)
+    failed_total: int = 0
+    #: alarms waiting for delivery
+    queued: int = 0
+    #: alarms tracked: firing, plus cleared ones not yet delivered (bounded by queue_limit)
+    tracked: int = 0
+    #: alarms dropped because the queue was full
+    dropped_total: int = 0
+    #: updates merged into an undelivered state of the same alarm
+    coalesced_total: int = 0
+    #: firing states of an alarm already cleared (late or replayed), ignored
+    ignored_total: int = 0
+    #: POSTs answered 400 (Alertmanager keeps the valid alerts of the batch)
+    rejected_total: int = 0
+    #: Alertmanager restarts seen by the probe (its uptime changed)
+    restarts_seen_total: int = 0
+
+
+@dataclass
+class _Entry:
+    event: AlarmEvent
+    labels: dict[str, str]
+    version: int = 0
+    delivered: bool = False
+    #: (labels, startsAt, endsAt) of label sets this alarm had before, to resolve
+    retired: list[tuple[dict[str, str], float, float]] = field(default_factory=list)
+
+
+@dataclass(frozen=True)
+class _Item:
+    alarm_id: str
+    version: int
+    event: AlarmEvent
+    labels: dict[str, str]
+    retired: tuple[tuple[dict[str, str], float, float], ...]
+    held: bool
+
+
+def alert_labels(event: AlarmEvent, fleet_id: str) -> dict[str, str]:
+    """The alert's identity: the same for every transition of one alarm."""
+    labels = {
+        "alertname": ALERT_NAMES[event.kind],
+        "arm": event.arm,
+        "kind": event.kind,
+        "severity": event.severity,
+        "fleet": fleet_id,
+        "alarm_id": event.id,
+    }
+    if event.code is not None:
+        labels["code"] = str(event.code)
+    if event.joint is not None:
+        labels["joint"] = str(event.joint)
+    if event.kind != "arm_offline":
+        labels[HELD_LABEL] = "true"
+    return labels
+
+
+def alert_annotations(event: AlarmEvent, *, held: bool) -> dict[str, str]:
+    """Text of the alert; may change between transitions without changing its identity."""
+    where = " ".join(
+        part
+        for part in (
+            event.arm,
+            f"joint {event.joint}" if event.joint is not None else "",
+            event.hex or "",
+        )
+        if part
+    )
+    notes = {
+        "summary": f"{where}: {event.text}",
+        "description": (
+            f"{event.kind} ({event.severity}) on arm {event.arm} since {_iso(event.raised_at)}: "
+            f"{event.text}"
+        ),
+        "text": event.text,
+        "alarm_state": event.state,
+        "raised_at": _iso(event.raised_at),
+    }
+    if event.hex is not None:
+        notes["hex"] = event.hex
+    if event.acked_at is not None:
+        notes["acked_at"] = _iso(event.acked_at)
+        notes["acked_by"] = event.acked_by or ""
+    if event.cleared_at is not None:
+        notes["cleared_at"] = _iso(event.cleared_at)
+    if event.detail:
+        notes["detail"] = orjson.dumps(event.detail, default=str).decode()
+    if held:
+        notes["held"] = "true"
+        notes["description"] += " (held: the arm is offline)"
+    return {key: value[:ANNOTATION_MAX_CHARS] for key, value in notes.items()}
+
+
+def _iso(ts: float) -> str:
+    """RFC 3339 in UTC; a time that is not one (NaN, out of range) becomes the epoch."""
+    try:
+        return datetime.fromtimestamp(ts, UTC).isoformat()
+    except (ValueError, OverflowError, OSError):
+        return "1970-01-01T00:00:00+00:00"
+
+
+class AlertmanagerNotifier:
+    """Keeps Alertmanager's view of the fleet's alarms right, whatever Alertmanager does."""
+
+    def __init__(
+        self,
+        *,
+        url: str,
+        fleet_id: str,
+        resend_interval_s: float = 60.0,
+        timeout_s: float = 5.0,
+        queue_limit: int = 10000,
+        clock: Callable[[], float] = time.time,
+        probe_interval_s: float = 5.0,
+        backoff_initial_s: float = 0.5,
+        backoff_max_s: float = 10.0,
+        max_batch: int = 1000,
+        final_flush_s: float = 2.0,
+    ) -> None:
+        if resend_interval_s <= 0 or timeout_s <= 0 or probe_interval_s <= 0:
+            raise ValueError("resend_interval_s, timeout_s and probe_interval_s must be > 0")
+        if queue_limit < 1 or max_batch < 1:
+            raise ValueError("queue_limit and max_batch must be >= 1")
+        base = url.rstrip("/")
+        self._alerts_url = base + ALERTS_PATH
+        self._status_url = base + STATUS_PATH
+        self._fleet_id = fleet_id
+        self._resend_interval_s = resend_interval_s
+        self._timeout_s = timeout_s
+        self._queue_limit = queue_limit
+        self._clock = clock
+        self._probe_interval_s = probe_interval_s
+        self._backoff_initial_s = backoff_initial_s
+        self._backoff_max_s = backoff_max_s
+        self._max_batch = max_batch
+        self._final_flush_s = final_flush_s
+
+        self._lock = threading.Lock()
+        self._firing: OrderedDict[str, _Entry] = OrderedDict()
+        self._resolving: OrderedDict[str, _Entry] = OrderedDict()
+        #: ids of cleared alarms (their later firing states are ignored), bounded
+        self._cleared_ids: OrderedDict[str, None] = OrderedDict()
+        self._dirty: dict[str, None] = {}
+        self._offline: set[str] = set()
+        self._counts: dict[str, int] = dict.fromkeys(
+            ("sent", "failed", "dropped", "coalesced", "ignored", "rejected", "restarts"), 0
+        )
+        self._last_success_ts: float | None = None
+        self._probe_ok = False
+        self._delivery_failing = False
+        self._up = False
+        self._dropping = False
+        self._rejecting = False
+        self._am_uptime: str | None = None
+
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._wake_pending = False
+        self._changed: asyncio.Event | None = None
+        self._recovered: asyncio.Event | None = None
+
+    # --- inputs (any thread) ----------------------------------------------------------
+
+    def update(self, event: AlarmEvent) -> None:
+        """Queue the alarm's new state; never blocks (a short lock), never raises."""
+        try:
+            with self._lock:
+                changed = self._apply(event)
+        except Exception:  # a bug here must not reach the caller's data path
+            _logger.exception("alertmanager: cannot queue alarm %s", event.id)
+            return
+        if changed:
+            self._wake()
+
+    def resync(self, active: Iterable[AlarmEvent]) -> None:
+        """The alarms active at start (from the journal): sent as firing at once."""
+        for event in active:
+            self.update(event)
+
+    def set_offline(self, arm: str, offline: bool) -> None:
+        """While offline, the arm's other alerts are held: still firing, annotated ``held``.
+
+        Alertmanager inhibits them through the ``ArmadaArmOffline`` alert and the static
+        ``held_while_offline`` label; this only refreshes their annotations.
+        """
+        with self._lock:
+            if (arm in self._offline) == offline:
+                return
+            if offline:
+                self._offline.add(arm)
+            else:
+                self._offline.discard(arm)
+            for alarm_id, entry in self._firing.items():
+                if entry.event.arm == arm:
+                    self._dirty[alarm_id] = None
+        self._wake()
+
+    @property
+    def health(self) -> AlertmanagerHealth:
+        with self._lock:
+            c = self._counts
+            return AlertmanagerHealth(
+                up=self._up,
+                last_success_ts=self._last_success_ts,
+                sent_total=c["sent"],
+                failed_total=c["failed"],
+                queued=len(self._dirty),
+                tracked=len(self._firing) + len(self._resolving),
+                dropped_total=c["dropped"],
+                coalesced_total=c["coalesced"],
+                ignored_total=c["ignored"],
+                rejected_total=c["rejected"],
+                restarts_seen_total=c["restarts"],
+            )
+
+    def tracked(self) -> list[AlarmEvent]:
+        """The latest state of every alarm tracked (firing, and cleared not yet delivered)."""
+        with self._lock:
+            return [e.event for e in (*self._firing.values(), *self._resolving.values())]
+
+    def _apply(self, event: AlarmEvent) -> bool:
+        """Merge one state into the table (lock held); False when nothing changed."""
+        alarm_id = event.id
+        cleared = event.state == "cleared"
+        if not cleared and alarm_id in self._cleared_ids:
+            self._counts["ignored"] += 1
+            return False
+        entry = self._firing.pop(alarm_id, None) or self._resolving.pop(alarm_id, None)
+        labels = alert_labels(event, self._fleet_id)
+        if entry is None:
+            entry = _Entry(event=event, labels=labels)
+        else:
+            if alarm_id in self._dirty:
+                self._counts["coalesced"] += 1
+            if labels != entry.labels and entry.delivered:
+                ended = event.cleared_at if event.cleared_at is not None else self._clock()
+                entry.retired.append((entry.labels, entry.event.raised_at, ended))
+                del entry.retired[:-RETIRED_MAX]
+                entry.delivered = False
+            entry.event, entry.labels = event, labels
+            entry.version += 1
+        if cleared:
+            self._resolving[alarm_id] = entry
+            self._cleared_ids[alarm_id] = None
+            self._cleared_ids.move_to_end(alarm_id)
+            while len(self._cleared_ids) > self._queue_limit:
+                self._cleared_ids.popitem(last=False)
+        else:
+            self._firing[alarm_id] = entry
+        self._dirty[alarm_id] = None
+        self._evict_over_limit()
+        return True
+
+    def _evict_over_limit(self) -> None:
+        while len(self._firing) + len(self._resolving) > self._queue_limit:
+            table = self._resolving or self._firing
+            alarm_id, _ = table.popitem(last=False)
+            self._dirty.pop(alarm_id, None)
+            self._counts["dropped"] += 1
+            if not self._dropping:
+                self._dropping = True
+                _logger.warning(
+                    "alertmanager: queue full (%d alarms), dropping the oldest",
+                    self._queue_limit,
+                )
+        if self._dropping and len(self._firing) + len(self._resolving) < self._queue_limit:
+            self._dropping = False
+
+    def _wake(self) -> None:
+        with self._lock:
+            loop = self._loop
+            if loop is None or self._wake_pending:
+                return
+            self._wake_pending = True
+        with contextlib.suppress(RuntimeError):  # the loop closed under us
+            loop.call_soon_threadsafe(self._woken)
+
+    def _woken(self) -> None:
+        with self._lock:
+            self._wake_pending = False
+        if self._changed is not None:
+            self._changed.set()
+
+    # --- the loops ----------------------------------------------------------------------
+
+    async def run(self) -> None:
+        """Deliver and re-send until cancelled; on cancel, one bounded last delivery."""
+        self._changed, self._recovered = asyncio.Event(), asyncio.Event()
+        with self._lock:
+            self._loop = asyncio.get_running_loop()
+            self._wake_pending = False
+            if self._dirty:
+                self._changed.set()
+        timeout = httpx.Timeout(self._timeout_s)
+        try:
+            async with (
+                httpx.AsyncClient(timeout=timeout, trust_env=False) as client,
+                asyncio.TaskGroup() as tasks,
+            ):
+                name = f"alertmanager[{self._fleet_id}]"
+                tasks.create_task(self._deliver_loop(client), name=f"{name}.deliver")
+                tasks.create_task(self._probe_loop(client), name=f"{name}.probe")
+        finally:
+            with self._lock:
+                self._loop = None
+
+    async def _deliver_loop(self, client: httpx.AsyncClient) -> None:
+        assert self._changed is not None and self._recovered is not None
+        loop = asyncio.get_running_loop()
+        next_resend = loop.time() + self._resend_interval_s
+        backoff_s = self._backoff_initial_s
+        try:
+            while True:
+                if loop.time() >= next_resend:
+                    self._mark_firing_dirty()
+                    next_resend = loop.time() + self._resend_interval_s
+                self._changed.clear()
+                items = self._take_batch()
+                if not items:
+                    await _wait_any((self._changed, self._recovered), next_resend - loop.time())
+                    continue
+                self._recovered.clear()
+                delivered = await self._post(client, items)
+                del items  # the table holds the latest states; a batch is not kept waiting
+                if delivered:
+                    backoff_s = self._backoff_initial_s
+                    continue
+                delay_s = backoff_s * random.uniform(0.8, 1.0)
+                backoff_s = min(backoff_s * 2, self._backoff_max_s)
+                await _wait_any((self._recovered,), delay_s)
+        except asyncio.CancelledError:
+            with contextlib.suppress(Exception):
+                await asyncio.wait_for(self._flush(client), self._final_flush_s)
+            raise
+
+    async def _flush(self, client: httpx.AsyncClient) -> None:
+        """Deliver what is dirty, batch after batch, until done or a POST fails."""
+        while items := self._take_batch():
+            if not await self._post(client, items):
+                return
+
+    async def _probe_loop(self, client: httpx.AsyncClient) -> None:
+        while True:
+            await self._probe(client)
+            await asyncio.sleep(self._probe_interval_s)
+
+    async def _probe(self, client: httpx.AsyncClient) -> None:
+        try:
+            reply = await client.get(self._status_url)
+            reply.raise_for_status()
+            uptime = str(reply.json().get("uptime", ""))
+        except (httpx.HTTPError, ValueError, AttributeError) as exc:
+            with self._lock:
+                self._probe_ok = False
+                self._set_up(f"status probe failed: {exc!r}")
+            return
+        with self._lock:
+            restarted = self._am_uptime is not None and uptime != self._am_uptime
+            back = not self._probe_ok
+            self._am_uptime, self._probe_ok = uptime, True
+            if restarted:
+                self._counts["restarts"] += 1
+            if restarted or back:
+                self._mark_firing_dirty_locked()
+            self._set_up("")
+        if restarted:
+            _logger.info("alertmanager: restarted (up since %s), re-sending every alert", uptime)
+        if (restarted or back) and self._recovered is not None and self._changed is not None:
+            self._recovered.set()
+            self._changed.set()
+
+    def _mark_firing_dirty(self) -> None:
+        with self._lock:
+            self._mark_firing_dirty_locked()
+
+    def _mark_firing_dirty_locked(self) -> None:
+        for alarm_id in self._firing:
+            self._dirty[alarm_id] = None
+
+    def _take_batch(self) -> list[_Item]:
+        with self._lock:
+            items: list[_Item] = []
+            for alarm_id in self._dirty:
+                entry = self._firing.get(alarm_id) or self._resolving[alarm_id]
+                event = entry.event
+                held = event.held or (event.kind != "arm_offline" and event.arm in self._offline)
+                retired = tuple(entry.retired)
+                items.append(
+                    _Item(alarm_id, entry.version, entry.event, entry.labels, retired, held)
+                )
+                if len(items) >= self._max_batch:
+                    break
+            return items
+
+    # --- one delivery ---------------------------------------------------------------------
+
+    async def _post(self, client: httpx.AsyncClient, items: list[_Item]) -> bool:
+        alerts = self._alerts_body(items)
+        try:
+            reply = await client.post(
+                self._alerts_url,
+                content=_encode(alerts),
+                headers={"content-type": "application/json"},
+            )
+        except httpx.HTTPError as exc:
+            self._failed(f"{type(exc).__name__}: {exc}", unreachable=True)
+            return False
+        if reply.status_code == httpx.codes.BAD_REQUEST:
+            # Alertmanager stores the valid alerts of the batch and names the invalid ones:
+            # sending them again would not help.
+            self._rejected(reply.text[:200])
+        elif not reply.is_success:
+            self._failed(f"HTTP {reply.status_code}: {reply.text[:200]}", unreachable=False)
+            return False
+        self._delivered(items, sent=len(alerts))
+        return True
+
+    def _alerts_body(self, items: list[_Item]) -> list[dict[str, Any]]:
+        ends_firing = self._clock() + ENDS_AT_RESENDS * self._resend_interval_s
+        alerts: list[dict[str, Any]] = []
+        for item in items:
+            event = item.event
+            ends_at = event.cleared_at if event.state == "cleared" else ends_firing
+            notes = alert_annotations(event, held=item.held)
+            alerts.append(
+                {
+                    "labels": item.labels,
+                    "annotations": notes,
+                    "startsAt": _iso(event.raised_at),
+                    "endsAt": _iso(ends_at if ends_at is not None else self._clock()),
+                }
+            )
+            alerts.extend(
+                {
+                    "labels": labels,
+                    "annotations": notes,
+                    "startsAt": _iso(starts),
+                    "endsAt": _iso(ends),
+                }
+                for labels, starts, ends in item.retired
+            )
+        return alerts
+
+    def _delivered(self, items: list[_Item], *, sent: int) -> None:
+        with self._lock:
+            for item in items:
+                entry = self._firing.get(item.alarm_id) or self._resolving.get(item.alarm_id)
+                if entry is None or entry.version != item.version:
+                    continue  # changed (or dropped) while the POST was in flight
+                self._dirty.pop(item.alarm_id, None)
+                entry.delivered = True
+                del entry.retired[: len(item.retired)]
+                if entry.event.state == "cleared":
+                    del self._resolving[item.alarm_id]
+            self._counts["sent"] += sent
+            self._last_success_ts = self._clock()
+            self._delivery_failing = False
+            self._probe_ok = True
+            self._rejecting = False
+            self._set_up("")
+
+    def _failed(self, reason: str, *, unreachable: bool) -> None:
+        with self._lock:
+            self._counts["failed"] += 1
+            self._delivery_failing = True
+            if unreachable:  # the probe's next answer is then a recovery: re-send everything
+                self._probe_ok = False
+            self._set_up(f"cannot deliver to {self._alerts_url}: {reason}")
+
+    def _rejected(self, reason: str) -> None:
+        with self._lock:
+            self._counts["rejected"] += 1
+            first = not self._rejecting
+            self._rejecting = True
+        if first:
+            _logger.warning("alertmanager: rejected some alerts of a batch: %s", reason)
+
+    def _set_up(self, reason: str) -> None:
+        """Recompute ``up`` (lock held); log once per change."""
+        up = self._probe_ok and not self._delivery_failing
+        if up == self._up:
+            return
+        self._up = up
+        if up:
+            _logger.info("alertmanager: reachable at %s", self._alerts_url)
+        else:
+            _logger.warning("alertmanager: down (%s); alerts queue until it is back", reason)
+
+
+def _encode(alerts: list[dict[str, Any]]) -> bytes:
+    try:
+        return orjson.dumps(alerts)
+    except orjson.JSONEncodeError:  # a lone surrogate in some text: escape it instead
+        return json.dumps(alerts).encode()
+
+
+async def _wait_any(events: Iterable[asyncio.Event], timeout_s: float) -> None:
+    """Until one of the events is set, or ``timeout_s`` passed."""
+    waits = [asyncio.ensure_future(event.wait()) for event in events]
+    try:
+        await asyncio.wait(waits, timeout=max(timeout_s, 0.0), return_when=asyncio.FIRST_COMPLETED)
+    finally:
+        for wait in waits:
+            wait.cancel()

@@ -1,0 +1,407 @@
+"""The fleet service's Alertmanager side: the notifier against Debian's real Alertmanager.
+
+Every test that talks to Alertmanager runs the real binary on a free loopback port
+(tests/alertmanager_support.py) and checks the result twice: in Alertmanager's own view
+(``GET /api/v2/alerts``) and in the notifications it posts to a webhook receiver.
+"""
+
+from __future__ import annotations
+
+import subprocess
+import time
+import tracemalloc
+from datetime import datetime
+from pathlib import Path
+from typing import Any, get_args
+
+from alertmanager_support import (
+    SHIPPED_CONFIG,
+    NotifierThread,
+    alarm,
+    alertmanager_with_webhook,
+    require_tool,
+)
+from gateway_support import free_tcp_port, wait_for
+
+from armada.payloads import AlarmKind
+from fleet.alertmanager import (
+    ALERT_NAMES,
+    ENDS_AT_RESENDS,
+    HELD_LABEL,
+    AlertmanagerNotifier,
+    alert_annotations,
+    alert_labels,
+)
+
+DOCS = Path(__file__).parent.parent / "docs" / "fleet.md"
+
+
+def notifier(url: str, **options: Any) -> AlertmanagerNotifier:
+    options.setdefault("resend_interval_s", 60.0)
+    options.setdefault("probe_interval_s", 0.5)
+    return AlertmanagerNotifier(url=url, fleet_id="fleet-test", **options)
+
+
+def ts(text: str) -> float:
+    return datetime.fromisoformat(text.replace("Z", "+00:00")).timestamp()
+
+
+# --- the shipped config and the alert's shape ------------------------------------------
+
+
+def test_shipped_config_passes_amtool_check_config() -> None:
+    amtool = require_tool("amtool")
+    result = subprocess.run(
+        [amtool, "check-config", str(SHIPPED_CONFIG)],
+        capture_output=True,
+        text=True,
+        timeout=30,
+        check=False,
+    )
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert "2 inhibit rules" in result.stdout
+
+
+BACKSTOP_TEST = """\
+rule_files: [rules.yml]
+evaluation_interval: 15s
+tests:
+  - interval: 15s
+    input_series:
+      - series: 'up{job="armada", instance="gw1:9108"}'
+        values: '1x10 0x20'
+      - series: 'up{job="armada", instance="gw2:9108"}'
+        values: '1x30'
+      - series: 'armada_arm_info{job="armada", instance="gw1:9108", arm="a1", dof="7"}'
+        values: '1x10'
+      - series: 'armada_arm_info{job="armada", instance="gw2:9108", arm="b1", dof="6"}'
+        values: '1x30'
+    alert_rule_test:
+      - eval_time: 2m
+        alertname: ArmadaGatewayDown
+        exp_alerts: []
+      - eval_time: 5m
+        alertname: ArmadaGatewayDown
+        exp_alerts:
+          - exp_labels: {severity: critical, instance: "gw1:9108", arm: a1}
+            exp_annotations: {summary: "gateway gw1:9108 of arm a1 is down"}
+"""
+
+
+def documented_backstop_rule() -> str:
+    """The Prometheus rule of docs/fleet.md's Alertmanager section (its first yaml block)."""
+    section = DOCS.read_text().split("## Alertmanager", 1)[1].split("\n## ", 1)[0]
+    return section.split("```yaml\n", 1)[1].split("```", 1)[0]
+
+
+def test_the_documented_gateway_down_backstop_fires_per_arm_with_its_arm_label(
+    tmp_path: Path,
+) -> None:
+    """The inhibit rule needs ``arm`` on ArmadaGatewayDown: the documented rule gives it."""
+    promtool = require_tool("promtool")
+    (tmp_path / "rules.yml").write_text(documented_backstop_rule())
+    (tmp_path / "test.yml").write_text(BACKSTOP_TEST)
+    result = subprocess.run(
+        [promtool, "test", "rules", "test.yml"],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=30,
+        check=False,
+    )
+    assert result.returncode == 0, result.stdout + result.stderr
+
+
+def test_every_alarm_kind_has_its_documented_alert_name() -> None:
+    assert ALERT_NAMES == {
+        "arm_error": "ArmadaArmError",
+        "joint_error": "ArmadaJointError",
+        "joint_overtemp": "ArmadaJointOvertemp",
+        "joint_overtemp_predicted": "ArmadaJointOvertempPredicted",
+        "emergency_stop": "ArmadaEmergencyStop",
+        "arm_offline": "ArmadaArmOffline",
+        "push_conflict": "ArmadaPushConflict",
+        "controller_link_down": "ArmadaControllerLinkDown",
+    }
+    assert set(ALERT_NAMES) == set(get_args(AlarmKind))
+    shipped = SHIPPED_CONFIG.read_text()
+    assert all(name in shipped for name in ALERT_NAMES.values())  # listed for rule writers
+
+
+def test_labels_carry_identity_and_annotations_the_text() -> None:
+    joint = alarm("j1", kind="joint_error", code=8, hex="0x0008", joint=3, text="Over-temperature")
+    assert alert_labels(joint, "f1") == {
+        "alertname": "ArmadaJointError",
+        "arm": "arm1",
+        "kind": "joint_error",
+        "severity": "critical",
+        "fleet": "f1",
+        "alarm_id": "j1",
+        "code": "8",
+        "joint": "3",
+        HELD_LABEL: "true",
+    }
+    offline = alarm("o1", kind="arm_offline", text="no datagram for 2 s")
+    assert "code" not in alert_labels(offline, "f1")
+    assert HELD_LABEL not in alert_labels(offline, "f1")  # the source of the inhibition
+    notes = alert_annotations(
+        joint.model_copy(update={"acked_by": "ana", "acked_at": 1.0}), held=True
+    )
+    assert notes["summary"] == "arm1 joint 3 0x0008: Over-temperature"
+    assert notes["hex"] == "0x0008"
+    assert notes["acked_by"] == "ana"
+    assert notes["held"] == "true"
+    long = alarm("x", text="e" * 5000, detail={"eta_s": 120.0})
+    assert all(len(v) <= 1000 for v in alert_annotations(long, held=False).values())
+    assert alert_annotations(long, held=False)["detail"] == '{"eta_s":120.0}'
+
+
+# --- delivery --------------------------------------------------------------------------
+
+
+def test_firing_then_resolved_reach_the_webhook_with_labels_and_annotations(
+    tmp_path: Path,
+) -> None:
+    with alertmanager_with_webhook(tmp_path) as (manager, webhook):
+        sender = notifier(manager.url, resend_interval_s=10.0)
+        raised = alarm("a1", raised_at=time.time() - 30)
+        with NotifierThread(sender):
+            sender.update(raised)
+            wait_for(lambda: webhook.last_status("a1") == "firing", what="firing at the webhook")
+            got = webhook.alerts("a1")[-1]
+            assert got["labels"] == alert_labels(raised, "fleet-test")
+            assert got["annotations"]["summary"] == "arm1 0x1001: Joint communication error"
+            assert got["annotations"]["hex"] == "0x1001"
+            assert abs(ts(got["startsAt"]) - raised.raised_at) < 0.01
+            stored = manager.stored("a1")
+            assert stored["status"]["state"] == "active"
+            # endsAt is 3 resend intervals ahead: Alertmanager resolves it if we die.
+            ahead_s = ts(stored["endsAt"]) - time.time()
+            assert ENDS_AT_RESENDS * 10.0 - 3 < ahead_s <= ENDS_AT_RESENDS * 10.0
+
+            cleared_at = time.time()
+            sender.update(raised.model_copy(update={"state": "cleared", "cleared_at": cleared_at}))
+            wait_for(lambda: webhook.last_status("a1") == "resolved", what="resolved at webhook")
+            assert abs(ts(webhook.alerts("a1")[-1]["endsAt"]) - cleared_at) < 0.01
+            assert manager.active_ids() == set()
+            wait_for(lambda: sender.health.tracked == 0, what="resolution acknowledged")
+            health = sender.health
+            assert health.up and health.sent_total == 2 and health.failed_total == 0
+            assert health.queued == 0
+
+
+def test_firing_alerts_are_resent_every_resend_interval(tmp_path: Path) -> None:
+    with alertmanager_with_webhook(tmp_path) as (manager, webhook):
+        sender = notifier(manager.url, resend_interval_s=0.5)
+        with NotifierThread(sender):
+            sender.update(alarm("a1"))
+            wait_for(lambda: manager.alert("a1") is not None, what="alert in alertmanager")
+            seen: set[str] = set()
+
+            def ends_at_moved() -> bool:
+                found = manager.alert("a1")
+                if found is not None:
+                    seen.add(found["endsAt"])
+                return len(seen) >= 4
+
+            wait_for(ends_at_moved, timeout_s=5, what="endsAt moved by 3 re-sends")
+            # Alive well past its first endsAt (1.5 s): only the re-sends keep it.
+            assert max(ts(t) for t in seen) - min(ts(t) for t in seen) >= 1.0
+            assert manager.active_ids() == {"a1"}
+            assert len(webhook.alerts("a1", "firing")) == 1  # re-sends do not re-notify
+
+
+def test_a_severity_change_resolves_the_old_label_set_and_fires_the_new(
+    tmp_path: Path,
+) -> None:
+    """Labels are the alert's identity: the warning must not linger beside the critical."""
+    with alertmanager_with_webhook(tmp_path) as (manager, webhook):
+        sender = notifier(manager.url)
+        warm = alarm("t1", kind="joint_overtemp", severity="warning", joint=4, text="61.0 C")
+        with NotifierThread(sender):
+            sender.update(warm)
+            wait_for(lambda: webhook.last_status("t1") == "firing", what="warning firing")
+            sender.update(warm.model_copy(update={"severity": "critical", "text": "71.0 C"}))
+            wait_for(
+                lambda: [a["labels"]["severity"] for a in manager.alerts()] == ["critical"],
+                what="only the critical alert active",
+            )
+            wait_for(
+                lambda: webhook.alerts("t1", "resolved") != [], what="warning resolved at webhook"
+            )
+            assert webhook.alerts("t1", "resolved")[-1]["labels"]["severity"] == "warning"
+            assert manager.stored("t1")["annotations"]["text"] == "71.0 C"
+
+
+def test_a_cleared_alarm_is_delivered_when_the_notifier_stops_right_after(
+    tmp_path: Path,
+) -> None:
+    with alertmanager_with_webhook(tmp_path) as (manager, _webhook):
+        sender = notifier(manager.url)
+        raised = alarm("a1")
+        with NotifierThread(sender) as thread:
+            sender.update(raised)
+            wait_for(lambda: manager.active_ids() == {"a1"}, what="a1 active")
+            sender.update(raised.model_copy(update={"state": "cleared", "cleared_at": time.time()}))
+            thread.stop()  # cancels run(): its last bounded delivery sends the resolution
+        assert manager.active_ids() == set()
+
+
+def test_every_active_alert_is_back_soon_after_alertmanager_restarts(tmp_path: Path) -> None:
+    with alertmanager_with_webhook(tmp_path) as (manager, _webhook):
+        sender = notifier(manager.url, resend_interval_s=60.0, probe_interval_s=0.5)
+        with NotifierThread(sender):
+            sender.resync(alarm(f"a{n}", arm=f"arm{n}") for n in range(3))
+            wait_for(lambda: manager.active_ids() == {"a0", "a1", "a2"}, what="3 alerts")
+            manager.stop()
+            manager.start()  # a fresh process: no alerts (they live only in memory)
+            started = time.monotonic()
+            wait_for(lambda: manager.active_ids() == {"a0", "a1", "a2"}, what="3 alerts again")
+            assert time.monotonic() - started < 5  # not at the next resend (60 s)
+            wait_for(lambda: sender.health.up, what="health up")
+
+
+def test_a_30s_outage_in_which_one_alert_clears_and_another_is_raised(tmp_path: Path) -> None:
+    """The issue's scenario, with its 30 s. Alertmanager restarts with its storage
+    (notification log) as a real one does, so it knows what it notified before."""
+    with alertmanager_with_webhook(tmp_path) as (manager, webhook):
+        sender = notifier(manager.url, resend_interval_s=60.0, probe_interval_s=1.0)
+        stays = alarm("stays", arm="arm2", code=4098, hex="0x1002")
+        clears = alarm("clears", arm="arm1")
+        with NotifierThread(sender):
+            sender.update(stays)
+            sender.update(clears)
+            wait_for(lambda: webhook.last_status("clears") == "firing", what="clears firing")
+            wait_for(lambda: webhook.last_status("stays") == "firing", what="stays firing")
+
+            manager.stop()
+            outage_start = time.monotonic()
+            cleared_at = time.time()
+            sender.update(clears.model_copy(update={"state": "cleared", "cleared_at": cleared_at}))
+            new = alarm("new", arm="arm1", kind="joint_error", code=8, hex="0x0008", joint=2)
+            sender.update(new)
+            wait_for(lambda: sender.health.failed_total >= 1, what="a failed delivery")
+            assert not sender.health.up
+            assert sender.health.queued == 2
+            # The outage itself is the scenario: hold it for 30 s (back-off grows meanwhile).
+            while time.monotonic() - outage_start < 30:
+                time.sleep(0.2)
+            failed_during_outage = sender.health.failed_total
+            assert 3 <= failed_during_outage <= 12  # capped exponential back-off, not a spin
+            manager.start()
+
+            wait_for(lambda: manager.active_ids() == {"stays", "new"}, what="stays + new in AM")
+            wait_for(lambda: webhook.last_status("new") == "firing", what="new at the webhook")
+            wait_for(lambda: webhook.last_status("clears") == "resolved", what="clears resolved")
+            resolved = webhook.alerts("clears", "resolved")[-1]
+            assert abs(ts(resolved["endsAt"]) - cleared_at) < 0.01
+            assert webhook.alerts("new", "firing")[-1]["labels"]["joint"] == "2"
+            assert webhook.last_status("stays") == "firing"
+            # Alertmanager may notify before the notifier has read the POST's reply.
+            wait_for(lambda: sender.health.up and sender.health.queued == 0, what="health up")
+
+
+# --- bounds --------------------------------------------------------------------------------
+
+
+def test_100k_updates_to_a_closed_port_stay_bounded_oldest_resolutions_dropped_first() -> None:
+    limit = 1000
+    sender = notifier(f"http://127.0.0.1:{free_tcp_port()}", queue_limit=limit)
+    with NotifierThread(sender):  # retrying against the closed port all along
+        for n in range(limit // 2):
+            sender.update(alarm(f"early{n}", state="cleared"))
+        tracemalloc.start()
+        try:
+            for n in range(20_000):  # the table now holds only objects made while tracing
+                sender.update(alarm(f"burst{n}"))
+            after_20k, _ = tracemalloc.get_traced_memory()
+            for n in range(20_000, 100_000):
+                sender.update(alarm(f"burst{n}"))
+            after_100k, _ = tracemalloc.get_traced_memory()
+        finally:
+            tracemalloc.stop()
+        wait_for(lambda: sender.health.failed_total >= 1, what="a failed delivery")
+        health = sender.health
+    assert after_100k - after_20k < 256 * 1024, (after_20k, after_100k)
+    assert health.tracked == limit and health.queued == limit
+    assert health.dropped_total == 100_000 + limit // 2 - limit
+    kept = sender.tracked()
+    assert [e.id for e in kept] == [f"burst{n}" for n in range(99_000, 100_000)]
+    assert not health.up
+
+
+def test_updates_coalesce_while_alertmanager_is_down_and_the_latest_state_reaches_it(
+    tmp_path: Path,
+) -> None:
+    """100k updates of 500 alarms against a closed port; then Alertmanager comes up there."""
+    port = free_tcp_port()
+    sender = notifier(f"http://127.0.0.1:{port}", queue_limit=1000, probe_interval_s=0.3)
+    ids = [f"a{n:03d}" for n in range(500)]
+    with NotifierThread(sender):
+        for round_ in range(200):
+            state = "acknowledged" if round_ % 2 else "raised"
+            for alarm_id in ids:
+                sender.update(alarm(alarm_id, state=state, text=f"round {round_}", raised_at=1e9))
+        cleared_at = time.time()
+        for alarm_id in ids[:50]:  # cleared, then a late firing state of the same alarm
+            sender.update(alarm(alarm_id, state="cleared", cleared_at=cleared_at, raised_at=1e9))
+            sender.update(alarm(alarm_id, text="late", raised_at=1e9))
+        health = sender.health
+        assert health.tracked == 500 and health.dropped_total == 0
+        assert health.coalesced_total == 100_000 + 50 - 500
+        assert health.ignored_total == 50
+        latest = {e.id: e for e in sender.tracked()}
+        assert {latest[i].state for i in ids[:50]} == {"cleared"}
+        assert {(latest[i].state, latest[i].text) for i in ids[50:]} == {
+            ("acknowledged", "round 199")
+        }
+
+        with alertmanager_with_webhook(tmp_path, port=port) as (manager, _webhook):
+            wait_for(lambda: manager.active_ids() == set(ids[50:]), what="450 alerts in AM")
+            texts = {a["annotations"]["text"] for a in manager.alerts()}
+            assert texts == {"round 199"}
+            wait_for(lambda: sender.health.tracked == 450, what="resolutions delivered")
+
+
+# --- inhibition ----------------------------------------------------------------------------
+
+
+def test_a_per_arm_alert_is_inhibited_while_its_arm_is_offline_or_its_gateway_down(
+    tmp_path: Path,
+) -> None:
+    with alertmanager_with_webhook(tmp_path) as (manager, webhook):
+        sender = notifier(manager.url)
+        with NotifierThread(sender):
+            offline = alarm("off1", kind="arm_offline", text="no datagram for 2 s")
+            sender.update(offline)
+            sender.set_offline("arm1", True)
+            sender.update(alarm("err1", arm="arm1"))
+            sender.update(alarm("err2", arm="arm2"))
+            wait_for(lambda: len(manager.alerts()) == 3, what="3 alerts in AM")
+
+            def inhibited_by(alarm_id: str) -> list[str]:
+                return list(manager.stored(alarm_id)["status"]["inhibitedBy"])
+
+            source = manager.stored("off1")
+            wait_for(lambda: inhibited_by("err1") == [source["fingerprint"]], what="inhibited")
+            assert manager.stored("err1")["status"]["state"] == "suppressed"
+            assert manager.stored("err1")["annotations"]["held"] == "true"
+            assert inhibited_by("err2") == [] and inhibited_by("off1") == []
+            wait_for(lambda: webhook.last_status("err2") == "firing", what="err2 notified")
+            wait_for(lambda: webhook.last_status("off1") == "firing", what="off1 notified")
+            assert webhook.alerts("err1") == []
+
+            # The arm is back: offline clears, the held alert is notified.
+            sender.set_offline("arm1", False)
+            sender.update(
+                offline.model_copy(update={"state": "cleared", "cleared_at": time.time()})
+            )
+            wait_for(lambda: webhook.last_status("err1") == "firing", what="err1 notified")
+            assert "held" not in manager.stored("err1")["annotations"]
+
+            # Prometheus' backstop: the gateway of arm2 is down; arm2's alerts are inhibited.
+            manager.post_alerts(
+                [{"labels": {"alertname": "ArmadaGatewayDown", "arm": "arm2", "instance": "gw"}}]
+            )
+            wait_for(lambda: inhibited_by("err2") != [], what="err2 inhibited by gateway down")
+            assert inhibited_by("err1") == []
