@@ -463,12 +463,16 @@ class MetricsServer:
         self._loop = asyncio.new_event_loop()
         self._stopping: asyncio.Event | None = None
         self._closed = False
+        self._failed: BaseException | None = None
         ready = threading.Event()
         self._thread = threading.Thread(
             target=self._run, args=(listener, ready), name="armada-metrics", daemon=True
         )
         self._thread.start()
-        ready.wait(timeout=5.0)
+        if not ready.wait(timeout=5.0) or self._failed is not None:
+            self.close()
+            problem = "the server did not start" if self._failed is None else str(self._failed)
+            raise MetricsListenError(host, port, problem) from self._failed
 
     def close(self) -> None:
         """Stop serving, drop open connections and release the port."""
@@ -485,6 +489,11 @@ class MetricsServer:
         asyncio.set_event_loop(self._loop)
         try:
             self._loop.run_until_complete(self._serve(listener, ready))
+        except Exception as exc:  # before ``ready``: reported by the constructor
+            if ready.is_set():
+                _logger.error("metrics: the HTTP server stopped", exc_info=True)
+            self._failed = exc
+            ready.set()
         finally:
             self._loop.close()
             listener.close()
@@ -539,14 +548,14 @@ class MetricsServer:
                     self._connections[writer] = True
                     reply = await self._answer_on_a_render_thread(environ)
             writer.write(reply)
-            await asyncio.wait_for(writer.drain(), limits.write_timeout_s)
+            await asyncio.wait_for(_flush_and_close(writer), limits.write_timeout_s)
         except (TimeoutError, asyncio.IncompleteReadError, ConnectionError, OSError) as exc:
             _logger.debug("metrics: connection dropped (%s)", type(exc).__name__)
         except asyncio.CancelledError:
             pass
         finally:
             self._connections.pop(writer, None)
-            writer.transport.abort()
+            writer.transport.abort()  # no-op after a clean close; else drops what is left
 
     async def _answer_on_a_render_thread(self, environ: dict[str, Any]) -> bytes:
         loop = asyncio.get_running_loop()
@@ -566,6 +575,13 @@ class MetricsServer:
         body = b"".join(self._app(environ, start_response))
         status, headers = reply[0]
         return _response(status, headers, body)
+
+
+async def _flush_and_close(writer: asyncio.StreamWriter) -> None:
+    """Send everything written (``drain`` alone leaves up to its low-water mark) and close."""
+    await writer.drain()
+    writer.close()
+    await writer.wait_closed()
 
 
 def _listen(host: str, port: int, backlog: int) -> socket.socket:

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import pytest
 from gateway_support import free_tcp_port, gateway_config, wait_for
-from prometheus_client import generate_latest
+from prometheus_client import CollectorRegistry, generate_latest
 from prometheus_client.core import GaugeMetricFamily, Metric
 from prometheus_client.openmetrics.exposition import generate_latest as generate_openmetrics
 from prometheus_client.openmetrics.parser import text_string_to_metric_families
@@ -453,3 +453,36 @@ def test_the_server_serves_any_collector() -> None:
     assert status == 200 and "fleet_example_up 1.0" in body
     with pytest.raises(ConnectionRefusedError):
         socket.create_connection(("127.0.0.1", server.port), 1).close()
+
+
+class _Big(Collector):
+    """About 2 MB of exposition: far more than a socket's send buffer."""
+
+    def collect(self) -> Iterator[Metric]:
+        family = GaugeMetricFamily("big_series", "Many samples", labels=["n"])
+        for n in range(40_000):
+            family.add_metric([f"{n:08d}"], float(n))
+        yield family
+
+
+def test_a_large_response_arrives_whole() -> None:
+    registry = CollectorRegistry(auto_describe=False)
+    registry.register(_Big())
+    expected = generate_latest(registry).decode()
+    server = serve_collector(registry, host="127.0.0.1", port=0)
+    try:
+        fast = scrape(server.port, timeout_s=20.0)
+        with socket.socket() as sock:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 65536)  # a small window
+            sock.settimeout(20)
+            sock.connect(("127.0.0.1", server.port))
+            sock.sendall(b"GET /metrics HTTP/1.1\r\nHost: x\r\n\r\n")
+            time.sleep(0.5)  # a slow reader: the server's buffers fill up first
+            reply = b""
+            while chunk := sock.recv(65536):
+                reply += chunk
+    finally:
+        server.close()
+    assert len(expected) > 1_000_000
+    assert fast[0] == 200 and fast[1] == expected
+    assert reply.partition(b"\r\n\r\n")[2].decode() == expected
