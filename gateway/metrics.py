@@ -10,6 +10,10 @@ Value series (temperatures, positions, errors, status, force, lift, expand) exis
 while the arm is fresh; when it goes stale they vanish instead of freezing, and
 ``armada_arm_up`` drops to 0. Identity, link and counter series stay. Every metric is
 documented in docs/metrics.md: they are the product's interface.
+
+``MetricsServer`` serves any registry over HTTP within ``HttpLimits`` (idle and slow
+connections are closed, connections and render threads are bounded); ``serve_collector``
+lets another service (the fleet's) reuse it with its own collector.
 """
 
 from __future__ import annotations
