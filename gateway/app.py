@@ -2,8 +2,14 @@
 
     per arm:  ArmReceiver (UDP)  --decode-->  ArmMonitor  -->  ArmPublisher (Zenoh)
               PushOwner (TCP)  keeps the controller pushing to the receiver's port
-    shared:   the Zenoh session, one ReliableSender thread, a freshness ticker (100 ms)
-              and a periodic publisher (1 s)
+              EventSender thread: the arm's reliable puts (errors, status, link, thermal)
+    shared:   the Zenoh session, a freshness ticker (100 ms) and a periodic publisher (1 s)
+
+Failure stays with its arm: a push owner catches whatever its link throws, counts it and
+backs off; the shared loops guard each arm separately. A stop (``stop()``, SIGTERM) ends
+``run`` within ``STOP_GRACE_S`` in every state, start-up included: blocking steps (opening
+the Zenoh session, resolving host names) run on daemon threads that are abandoned if
+the stop comes first.
 
 Nothing imports this module except the CLI and the tests.
 """
@@ -15,26 +21,33 @@ import contextlib
 import logging
 import socket
 import threading
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, replace
+from typing import TypeVar
 
 import zenoh
 
 from gateway.config import ArmConfig, GatewayConfig
 from gateway.errors import GatewayError
+from gateway.faults import FaultLatch
 from gateway.metrics import MetricsServer, start_metrics_server
 from gateway.monitor import ArmMonitor, PushState
-from gateway.publisher import ArmPublisher, ReliableSender
+from gateway.publisher import CLOSE_FLUSH_S, ArmPublisher
 from gateway.push import PushOwner, PushPolicy, PushRequest
 from gateway.receiver import ArmReceiver
-from gateway.session import open_session
+from gateway.session import ZenohSessionError, describe_endpoints, open_session
 
 _logger = logging.getLogger(__name__)
 
 FRESHNESS_TICK_S = 0.1
 PERIODIC_PUBLISH_S = 1.0
+#: How long ``run`` waits for its tasks to finish after a stop before it closes anyway.
+STOP_GRACE_S = 1.0
 #: The receive socket listens on every local address; the controller only knows report_ip.
 UDP_BIND_HOST = "0.0.0.0"
+
+_T = TypeVar("_T")
 
 
 @dataclass
@@ -45,6 +58,8 @@ class ArmRuntime:
     receiver: ArmReceiver
     udp_port: int
     owner: PushOwner
+    #: failures of this arm in the shared loops, logged once per change
+    faults: FaultLatch
 
 
 def _policy_from(config: GatewayConfig, base: PushPolicy | None) -> PushPolicy:
@@ -57,15 +72,57 @@ def _policy_from(config: GatewayConfig, base: PushPolicy | None) -> PushPolicy:
     )
 
 
+async def in_daemon_thread(
+    work: Callable[[], _T], *, name: str, abandoned: Callable[[_T], None] | None = None
+) -> _T:
+    """Run blocking ``work`` on a daemon thread; cancelling the await abandons it.
+
+    Unlike ``asyncio.to_thread``, an abandoned call holds up neither the event loop's
+    shutdown nor the interpreter's exit. ``abandoned`` receives a result that arrived
+    after the caller gave up (e.g. to close a session nobody will use).
+    """
+    loop = asyncio.get_running_loop()
+    future: asyncio.Future[_T] = loop.create_future()
+
+    def deliver_result(value: _T) -> None:
+        if future.done():
+            if abandoned is not None:
+                abandoned(value)
+        else:
+            future.set_result(value)
+
+    def deliver_error(exc: BaseException) -> None:
+        if not future.done():
+            future.set_exception(exc)
+
+    def target() -> None:
+        try:
+            value = work()
+        except BaseException as exc:
+            with contextlib.suppress(RuntimeError):  # the loop is gone: nobody waits
+                loop.call_soon_threadsafe(deliver_error, exc)
+            return
+        try:
+            loop.call_soon_threadsafe(deliver_result, value)
+        except RuntimeError:
+            if abandoned is not None:
+                abandoned(value)
+
+    threading.Thread(target=target, name=name, daemon=True).start()
+    return await future
+
+
 async def _resolve_sources(host: str) -> set[str]:
     """The addresses datagrams from this controller may come from (IPv4).
 
     A name that does not resolve now is not fatal: the push owner adds the address of
     the TCP link to the controller once it connects.
     """
-    loop = asyncio.get_running_loop()
     try:
-        infos = await loop.getaddrinfo(host, None, family=socket.AF_INET, type=socket.SOCK_DGRAM)
+        infos = await in_daemon_thread(
+            lambda: socket.getaddrinfo(host, None, family=socket.AF_INET, type=socket.SOCK_DGRAM),
+            name=f"armada.resolve[{host}]",
+        )
     except OSError as exc:
         _logger.warning("cannot resolve %s yet (%s); accepting its TCP peer address", host, exc)
         return set()
@@ -85,35 +142,69 @@ class Gateway:
         self._metrics: MetricsServer | None = None
         #: The bound Prometheus port (``[metrics] listen`` may ask for 0), once ready.
         self.metrics_port: int | None = None
+        #: set when a stop was asked for before ``run`` had its loop
+        self._stop_early = threading.Event()
 
     def stop(self) -> None:
         """Thread-safe: ask ``run`` to finish."""
+        self._stop_early.set()
         loop, stop = self._loop, self._stop
         if loop is not None and stop is not None:
-            loop.call_soon_threadsafe(stop.set)
+            with contextlib.suppress(RuntimeError):  # the loop already closed
+                loop.call_soon_threadsafe(stop.set)
 
     async def run(self) -> None:
+        """Serve until stopped; a stop ends this within ``STOP_GRACE_S`` plus closing."""
         self._loop = asyncio.get_running_loop()
         self._stop = asyncio.Event()
-        session = await asyncio.to_thread(open_session, self.config.zenoh)
-        sender = ReliableSender()
+        if self._stop_early.is_set():
+            self._stop.set()
+        main = asyncio.create_task(self._run_until_cancelled(), name="armada.gateway")
+        stopped = asyncio.create_task(self._stop.wait(), name="armada.stop")
         try:
-            await self._serve(session, sender)
+            await asyncio.wait({main, stopped}, return_when=asyncio.FIRST_COMPLETED)
         finally:
-            if self._metrics is not None:
-                self._metrics.close()
-            for arm in self.arms.values():
-                arm.receiver.close()
-                with contextlib.suppress(zenoh.ZError):
-                    arm.publisher.close()
-            sender.close()
-            session.close()
-            _logger.info("gateway %s stopped", self.config.gateway.id)
+            stopped.cancel()
+            await _cancel_within(main, STOP_GRACE_S)
+        if not main.cancelled() and main.exception() is not None:
+            raise main.exception()  # type: ignore[misc]
 
-    async def _serve(self, session: zenoh.Session, sender: ReliableSender) -> None:
-        assert self._loop is not None and self._stop is not None
+    async def _run_until_cancelled(self) -> None:
+        try:
+            session = await in_daemon_thread(
+                lambda: open_session(self.config.zenoh, stopping=self._stop_early),
+                name="armada.zenoh-open",
+                abandoned=lambda late: late.close(),
+            )
+        except ZenohSessionError:
+            if self._stop_early.is_set():  # stopped while waiting for the router: not a failure
+                _logger.info("gateway %s stopped before Zenoh opened", self.config.gateway.id)
+                return
+            raise
+        _logger.info("zenoh %s", describe_endpoints(self.config.zenoh))
+        try:
+            await self._serve(session)
+        finally:
+            self._close(session)
+
+    def _close(self, session: zenoh.Session) -> None:
+        if self._metrics is not None:
+            self._metrics.close()
+        for arm in self.arms.values():
+            arm.receiver.close()
+            with contextlib.suppress(zenoh.ZError):
+                arm.publisher.request_close()
+        deadline = time.monotonic() + CLOSE_FLUSH_S
+        for arm in self.arms.values():
+            with contextlib.suppress(zenoh.ZError):
+                arm.publisher.close(max(0.0, deadline - time.monotonic()))
+        session.close()
+        _logger.info("gateway %s stopped", self.config.gateway.id)
+
+    async def _serve(self, session: zenoh.Session) -> None:
+        assert self._loop is not None
         for arm_config in self.config.arms:
-            self.arms[arm_config.id] = await self._start_arm(arm_config, session, sender)
+            self.arms[arm_config.id] = await self._start_arm(arm_config, session)
         metrics = self.config.metrics
         self._metrics = start_metrics_server(
             [arm.monitor for arm in self.arms.values()],
@@ -129,19 +220,12 @@ class Gateway:
         )
         self.ready.set()
         async with asyncio.TaskGroup() as tasks:
-            runners = [
+            for arm_id, arm in self.arms.items():
                 tasks.create_task(arm.owner.run(), name=f"armada[{arm_id}].push_owner")
-                for arm_id, arm in self.arms.items()
-            ]
-            runners.append(tasks.create_task(self._freshness_loop(), name="armada.freshness"))
-            runners.append(tasks.create_task(self._periodic_loop(), name="armada.periodic"))
-            await self._stop.wait()
-            for task in runners:
-                task.cancel()
+            tasks.create_task(self._freshness_loop(), name="armada.freshness")
+            tasks.create_task(self._periodic_loop(), name="armada.periodic")
 
-    async def _start_arm(
-        self, cfg: ArmConfig, session: zenoh.Session, sender: ReliableSender
-    ) -> ArmRuntime:
+    async def _start_arm(self, cfg: ArmConfig, session: zenoh.Session) -> ArmRuntime:
         assert self._loop is not None
         monitor = ArmMonitor(
             arm_id=cfg.id,
@@ -155,7 +239,6 @@ class Gateway:
             key_prefix=self.config.zenoh.key_prefix,
             express=self.config.zenoh.express,
             monitor=monitor,
-            sender=sender,
             loop=self._loop,
         )
         receiver = ArmReceiver(
@@ -166,6 +249,8 @@ class Gateway:
         try:
             udp_port = receiver.open(bind_host=UDP_BIND_HOST, port=cfg.udp_port)
         except OSError as exc:
+            publisher.request_close()
+            publisher.close(0.0)
             raise GatewayError(
                 f"arm {cfg.id}: cannot receive on UDP port {cfg.udp_port}: {exc.strerror or exc}"
             ) from exc
@@ -179,14 +264,21 @@ class Gateway:
             custom=dict(cfg.custom),
         )
         owner = PushOwner(monitor=monitor, request=request, policy=self.policy)
-        monitor.on_transition(self._on_transition(publisher))
-        return ArmRuntime(cfg, monitor, publisher, receiver, udp_port, owner)
+        faults = FaultLatch(_logger, f"arm {cfg.id}: link publishing")
+        monitor.on_transition(self._on_transition(publisher, faults))
+        return ArmRuntime(cfg, monitor, publisher, receiver, udp_port, owner, faults)
 
     @staticmethod
-    def _on_transition(publisher: ArmPublisher) -> Callable[[ArmMonitor, PushState, str], None]:
+    def _on_transition(
+        publisher: ArmPublisher, faults: FaultLatch
+    ) -> Callable[[ArmMonitor, PushState, str], None]:
         def changed(monitor: ArmMonitor, old: PushState, reason: str) -> None:
-            publisher.set_alive(monitor.push_state == "streaming")
-            publisher.publish_link()
+            try:
+                publisher.set_alive(monitor.push_state == "streaming")
+                publisher.publish_link()
+            except Exception as exc:  # never into the receive path or the push owner
+                monitor.counters.publish_errors += 1
+                faults.failed(exc)
 
         return changed
 
@@ -194,14 +286,45 @@ class Gateway:
         while True:
             await asyncio.sleep(FRESHNESS_TICK_S)
             for arm in self.arms.values():
-                arm.monitor.refresh(f"no datagram for {arm.monitor.stale_after_s:g}s")
+                _guarded(arm, _refresh)
 
     async def _periodic_loop(self) -> None:
         while True:
             await asyncio.sleep(PERIODIC_PUBLISH_S)
             for arm in self.arms.values():
-                arm.monitor.sample_rate()
-                arm.publisher.publish_periodic()
+                _guarded(arm, _publish_periodic)
+
+
+def _guarded(arm: ArmRuntime, step: Callable[[ArmRuntime], object]) -> None:
+    """One arm's share of a shared loop: its failure is counted and logged once."""
+    try:
+        step(arm)
+    except Exception as exc:
+        arm.monitor.counters.publish_errors += 1
+        arm.faults.failed(exc)
+    else:
+        arm.faults.ok()
+
+
+def _refresh(arm: ArmRuntime) -> None:
+    arm.monitor.refresh(f"no datagram for {arm.monitor.stale_after_s:g}s")
+
+
+def _publish_periodic(arm: ArmRuntime) -> None:
+    arm.monitor.sample_rate()
+    arm.publisher.publish_periodic()
+
+
+async def _cancel_within(task: asyncio.Task[None], grace_s: float) -> None:
+    """Cancel ``task`` and wait up to ``grace_s``, cancelling again if a cancel was lost."""
+    deadline = time.monotonic() + grace_s
+    while not task.done():
+        task.cancel()
+        remaining = deadline - time.monotonic()
+        if remaining <= 0:
+            _logger.error("gateway tasks did not stop within %.1fs", grace_s)
+            return
+        await asyncio.wait({task}, timeout=min(0.1, remaining))
 
 
 class GatewayThread:

@@ -69,20 +69,27 @@ class ControllerLink:
         self._reply_timeout_s = reply_timeout_s
         self._framer = LineFramer()
         self._pending: list[bytes] = []
-        self.local_ip: str = writer.get_extra_info("sockname")[0]
-        self.peer_ip: str = writer.get_extra_info("peername")[0]
+        sockname = writer.get_extra_info("sockname")
+        peername = writer.get_extra_info("peername")
+        if not sockname or not peername:  # reset between accept and here
+            raise ControllerError(arm_id, "connection reset as soon as it was accepted")
+        self.local_ip: str = sockname[0]
+        self.peer_ip: str = peername[0]
 
     @classmethod
     async def open(
         cls, arm_id: str, host: str, port: int, *, connect_timeout_s: float, reply_timeout_s: float
     ) -> ControllerLink:
         try:
-            reader, writer = await asyncio.wait_for(
-                asyncio.open_connection(host, port, limit=_READ_SIZE), connect_timeout_s
-            )
+            async with asyncio.timeout(connect_timeout_s):
+                reader, writer = await asyncio.open_connection(host, port, limit=_READ_SIZE)
         except (OSError, TimeoutError) as exc:
             raise ControllerError(arm_id, f"cannot connect to {host}:{port}: {exc!r}") from exc
-        return cls(arm_id, reader, writer, reply_timeout_s=reply_timeout_s)
+        try:
+            return cls(arm_id, reader, writer, reply_timeout_s=reply_timeout_s)
+        except ControllerError:
+            writer.close()
+            raise
 
     async def request(self, command: dict[str, Any]) -> dict[str, Any]:
         """Send one allowed command; return the first reply that names it."""
@@ -90,9 +97,10 @@ class ControllerLink:
         if not isinstance(name, str) or name not in ALLOWED_COMMANDS:
             raise CommandNotAllowedError(str(name))
         try:
-            self._writer.write(encode_line(orjson.dumps(command)))
-            await self._writer.drain()
-            return await asyncio.wait_for(self._reply_to(name), self._reply_timeout_s)
+            async with asyncio.timeout(self._reply_timeout_s):
+                self._writer.write(encode_line(orjson.dumps(command)))
+                await self._writer.drain()
+                return await self._reply_to(name)
         except TimeoutError as exc:
             raise ControllerError(self.arm_id, f"no reply to {name}") from exc
         except (OSError, EOFError) as exc:

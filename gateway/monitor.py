@@ -78,6 +78,12 @@ class LinkCounters:
     )
     tcp_lines_too_long: int = 0
     takeovers: int = 0
+    #: reliable payloads replaced by a newer one of the same key before they were sent
+    events_coalesced: int = 0
+    #: Zenoh puts or publish steps that failed (the datagram itself was accepted)
+    publish_errors: int = 0
+    #: unexpected errors in this arm's link handling, caught so that other arms go on
+    internal_errors: int = 0
 
 
 class ArmMonitor:

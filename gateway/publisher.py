@@ -1,12 +1,15 @@
-"""Republishing one arm on Zenoh.
+"""Republishing one arm on Zenoh (key names from ``armada.keys``, bodies as ``armada.payloads``).
 
     <prefix>arm/<id>/state, joints, pose, force, lift, expand, hand, aloha, plus
         every datagram; congestion control DROP (a late sample is worthless); batched
         by Zenoh unless ``[zenoh] express`` (batching measured cheaper and lossless)
-    <prefix>arm/<id>/errors, status, link
+    <prefix>arm/<id>/errors, status, link, thermal
         on change and once a second; reliable, BLOCK, high priority (never dropped).
-        These puts run on one ``ReliableSender`` thread so that a blocked queue
-        can never stall the event loop that receives datagrams.
+        These puts run on the arm's own ``EventSender`` thread, so that a put blocked by
+        a slow subscriber stalls neither the event loop that receives datagrams nor
+        any other arm; while one waits, a newer payload of the same key replaces the
+        unsent one (the latest errors/status/link is what matters), so an arm queues at
+        most one payload per key.
     <prefix>arm/<id>/alive   liveliness token while the arm streams
     <prefix>arm/<id>/**      queryable: the latest sample of every key
 
@@ -18,7 +21,6 @@ from __future__ import annotations
 
 import asyncio
 import logging
-import queue
 import threading
 import time
 from typing import Any
@@ -26,40 +28,74 @@ from typing import Any
 import orjson
 import zenoh
 
+from armada import keys
 from armada.protocol import ArmState
 from gateway import payloads
+from gateway.faults import FaultLatch
 from gateway.monitor import ArmMonitor
 
 _logger = logging.getLogger(__name__)
 
-TELEMETRY_KEYS = ("state", "joints", "pose", "force", "lift", "expand", "hand", "aloha", "plus")
-EVENT_KEYS = ("errors", "status", "link")
 _JSON = zenoh.Encoding.APPLICATION_JSON
+#: How long closing waits for the senders to flush what they hold, all arms together.
+CLOSE_FLUSH_S = 1.0
 
 
-class ReliableSender:
-    """One thread that performs the reliable (BLOCK) puts, in order."""
+class EventSender:
+    """One arm's reliable (BLOCK) puts, on a thread of their own, coalesced per key."""
 
-    def __init__(self) -> None:
-        self._queue: queue.SimpleQueue[tuple[zenoh.Publisher, bytes] | None] = queue.SimpleQueue()
-        self._thread = threading.Thread(target=self._run, name="armada-reliable-put", daemon=True)
+    def __init__(self, arm_id: str, monitor: ArmMonitor) -> None:
+        self._arm_id = arm_id
+        self._monitor = monitor
+        self._cond = threading.Condition()
+        self._pending: dict[str, tuple[zenoh.Publisher, bytes]] = {}
+        self._closing = False
+        self._thread: threading.Thread | None = None
+        self._faults = FaultLatch(_logger, f"arm {arm_id}: reliable put")
+
+    def start(self) -> None:
+        self._thread = threading.Thread(
+            target=self._run, name=f"armada[{self._arm_id}].events", daemon=True
+        )
         self._thread.start()
 
-    def put(self, publisher: zenoh.Publisher, payload: bytes) -> None:
-        self._queue.put((publisher, payload))
+    def put(self, name: str, publisher: zenoh.Publisher, payload: bytes) -> None:
+        """Queue ``payload``; it replaces an unsent payload of the same key."""
+        with self._cond:
+            if name in self._pending:
+                self._monitor.counters.events_coalesced += 1
+            self._pending[name] = (publisher, payload)
+            self._cond.notify()
 
     def _run(self) -> None:
-        while (item := self._queue.get()) is not None:
-            publisher, payload = item
-            try:
-                publisher.put(payload)
-            except zenoh.ZError as exc:  # session closing, or a transport failure
-                _logger.warning("reliable put on %s failed: %s", publisher.key_expr, exc)
+        while True:
+            with self._cond:
+                while not self._pending and not self._closing:
+                    self._cond.wait()
+                if not self._pending:
+                    return
+                batch, self._pending = self._pending, {}
+            for publisher, payload in batch.values():
+                try:
+                    publisher.put(payload)
+                except zenoh.ZError as exc:  # session closing, or a transport failure
+                    self._monitor.counters.publish_errors += 1
+                    self._faults.failed(exc)
+                else:
+                    self._faults.ok()
 
-    def close(self, timeout_s: float = 1.0) -> None:
-        """Send what is queued, then stop."""
-        self._queue.put(None)
-        self._thread.join(timeout_s)
+    def request_close(self) -> None:
+        """Send what is pending, then stop (does not wait)."""
+        with self._cond:
+            self._closing = True
+            self._cond.notify()
+
+    def join(self, timeout_s: float) -> bool:
+        """Wait for the flush; False when a put is still blocked after ``timeout_s``."""
+        if self._thread is not None:
+            self._thread.join(timeout_s)
+            return not self._thread.is_alive()
+        return True
 
 
 def _error_signature(raw: Any) -> tuple[Any, ...]:
@@ -91,28 +127,29 @@ class ArmPublisher:
         key_prefix: str,
         express: bool,
         monitor: ArmMonitor,
-        sender: ReliableSender,
         loop: asyncio.AbstractEventLoop,
     ) -> None:
         self._session = session
         self._monitor = monitor
-        self._sender = sender
         self._loop = loop
         self._arm = monitor.arm_id
-        base = f"{key_prefix}/arm/{self._arm}" if key_prefix else f"arm/{self._arm}"
-        self.base_key = base
-        self.keys = {name: f"{base}/{name}" for name in TELEMETRY_KEYS + EVENT_KEYS}
+        self._prefix = key_prefix
+        self.base_key = keys.arm_base(self._arm, key_prefix)
+        self.keys: dict[str, str] = {
+            name: keys.arm_key(self._arm, name, key_prefix) for name in keys.ARM_KEYS
+        }
+        self._sender = EventSender(self._arm, monitor)
         self._publishers: dict[str, zenoh.Publisher] = {}
-        for name in TELEMETRY_KEYS:
-            self._publishers[name] = session.declare_publisher(
-                self.keys[name],
+        for telemetry in keys.TELEMETRY_KEYS:
+            self._publishers[telemetry] = session.declare_publisher(
+                self.keys[telemetry],
                 encoding=_JSON,
                 congestion_control=zenoh.CongestionControl.DROP,
                 express=express,
             )
-        for name in EVENT_KEYS:
-            self._publishers[name] = session.declare_publisher(
-                self.keys[name],
+        for event in keys.EVENT_KEYS:
+            self._publishers[event] = session.declare_publisher(
+                self.keys[event],
                 encoding=_JSON,
                 congestion_control=zenoh.CongestionControl.BLOCK,
                 priority=zenoh.Priority.INTERACTIVE_HIGH,
@@ -126,7 +163,8 @@ class ArmPublisher:
         self._summary_key: tuple[int, str, str | None] | None = None
         self._summary = b""
         self._token: zenoh.LivelinessToken | None = None
-        self._queryable = session.declare_queryable(f"{base}/**", self._on_query)
+        self._queryable = session.declare_queryable(f"{self.base_key}/**", self._on_query)
+        self._sender.start()
 
     # --- per datagram (event loop) ------------------------------------------------------
 
@@ -172,18 +210,20 @@ class ArmPublisher:
 
     def _put_event(self, name: str, payload: bytes) -> None:
         self.latest[name] = payload
-        self._sender.put(self._publishers[name], payload)
+        self._sender.put(name, self._publishers[name], payload)
 
     # --- once a second and on link changes (event loop) ---------------------------------
 
     def publish_periodic(self) -> None:
-        """errors, status and link, whether they changed or not."""
+        """errors, status, thermal and link, whether they changed or not."""
         monitor = self._monitor
         state = monitor.latest
         if state is not None and monitor.fresh:
             header = {"arm": self._arm, "ts": monitor.last_datagram_ts, "seq": monitor.seq}
             self._put_event("errors", orjson.dumps({**header, **payloads.errors_body(state)}))
             self._put_event("status", orjson.dumps({**header, "status": state.status}))
+            thermal = {**header, "temperature_c": state.joints.temperature_c}
+            self._put_event("thermal", orjson.dumps(thermal))
         self.publish_link()
 
     def publish_link(self) -> None:
@@ -195,7 +235,9 @@ class ArmPublisher:
     def set_alive(self, alive: bool) -> None:
         """Hold the liveliness token ``<base>/alive`` exactly while the arm streams."""
         if alive and self._token is None:
-            self._token = self._session.liveliness().declare_token(f"{self.base_key}/alive")
+            self._token = self._session.liveliness().declare_token(
+                keys.alive_key(self._arm, self._prefix)
+            )
         elif not alive and self._token is not None:
             self._token.undeclare()
             self._token = None
@@ -218,8 +260,21 @@ class ArmPublisher:
         finally:
             query.drop()
 
-    def close(self) -> None:
+    def request_close(self) -> None:
+        """Withdraw liveliness and the queryable; the sender flushes what it holds."""
         self.set_alive(False)
         self._queryable.undeclare()
-        for publisher in self._publishers.values():
-            publisher.undeclare()
+        self._sender.request_close()
+
+    def close(self, flush_timeout_s: float) -> None:
+        """After ``request_close``: wait for the flush, then undeclare the publishers.
+
+        A sender still blocked in a put keeps its publishers (undeclaring one in use from
+        another thread fails); closing the session ends them.
+        """
+        flushed = self._sender.join(flush_timeout_s)
+        if not flushed:
+            _logger.warning("arm %s: reliable samples still blocked at close", self._arm)
+        for name, publisher in self._publishers.items():
+            if flushed or name in keys.TELEMETRY_KEYS:
+                publisher.undeclare()

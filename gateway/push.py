@@ -28,6 +28,7 @@ from typing import Any
 from armada.protocol.errors import FrameTooLongError
 from armada.protocol.wire import PushCustom, RealtimePushConfig, SetRealtimePush
 from gateway.controller import ControllerError, ControllerLink
+from gateway.faults import FaultLatch
 from gateway.monitor import ArmMonitor, PushState, ReassertReason
 
 _logger = logging.getLogger(__name__)
@@ -93,6 +94,7 @@ class PushOwner:
         self._target = ""
         self._ours = False  # the last config read from the controller named us
         self._ours_once = False  # a push was asserted in an earlier session
+        self._faults = FaultLatch(_logger, f"arm {monitor.arm_id}: push owner")
         monitor.on_transition(self._on_transition)
 
     def _on_transition(self, monitor: ArmMonitor, old: PushState, reason: str) -> None:
@@ -100,10 +102,18 @@ class PushOwner:
             self._went_stale.set()
 
     async def run(self) -> None:
+        """Until cancelled; nothing that one controller does ends it."""
         while True:
             if self._monitor.phase != "down":  # retries while down stay "down": no flapping
                 self._monitor.set_phase("connecting", f"connecting to {self._address}")
-            reason = await self._session(reassert_reason="reconnect" if self._ours_once else None)
+            try:
+                reason = await self._session(
+                    reassert_reason="reconnect" if self._ours_once else None
+                )
+            except Exception as exc:  # a bug or an unforeseen reply: this arm only
+                self._monitor.counters.internal_errors += 1
+                self._faults.failed(exc)
+                reason = f"internal error: {type(exc).__name__}: {exc}"
             self._monitor.set_phase("down", reason)
             delay = self._backoff.next_delay()
             _logger.debug("arm %s: reconnecting in %.2fs", self._monitor.arm_id, delay)
@@ -147,6 +157,7 @@ class PushOwner:
             self._target = link.local_ip
         await self._assert(link, reassert_reason)
         self._backoff.reset()
+        self._faults.ok()
         while True:
             await self._wait_for_check()
             await self._check(link)
@@ -232,8 +243,11 @@ class PushOwner:
         if self._monitor.push_state == "stale":
             timeout = min(timeout, self._policy.stale_reassert_interval_s)
         self._went_stale.clear()
+        # asyncio.timeout, not wait_for: Python 3.11's wait_for can swallow a cancellation
+        # that lands as the wait ends, and a lost cancel is a gateway that never stops.
         with contextlib.suppress(TimeoutError):
-            await asyncio.wait_for(self._went_stale.wait(), timeout)
+            async with asyncio.timeout(timeout):
+                await self._went_stale.wait()
 
     async def _check(self, link: ControllerLink) -> None:
         config = await self._get_config(link)

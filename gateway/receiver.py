@@ -10,12 +10,16 @@ stays thin: no awaits, no logging per datagram, no tasks. A refused datagram is 
 from __future__ import annotations
 
 import asyncio
+import logging
 import socket
 import time
 from typing import Protocol
 
 from armada.protocol import ArmState, DecodeError, decode_datagram
+from gateway.faults import FaultLatch
 from gateway.monitor import ArmMonitor
+
+_logger = logging.getLogger(__name__)
 
 #: Kernel receive buffer asked for (Linux doubles it): ~1 s of 1.7 KB datagrams every
 #: 5 ms with the kernel's per-datagram overhead, enough for pauses like a metrics scrape,
@@ -46,6 +50,7 @@ class ArmReceiver:
         self._relays = relays
         self._sock: socket.socket | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
+        self._faults = FaultLatch(_logger, f"arm {monitor.arm_id}: publishing a datagram")
 
     def open(self, *, bind_host: str, port: int) -> int:
         """Bind the arm's socket and start reading; return the bound port."""
@@ -96,7 +101,14 @@ class ArmReceiver:
             monitor.reject_undecodable(data, exc)
             return
         monitor.accept(state, ts)
-        self._sink.publish_datagram(monitor, state, ts)
+        try:
+            self._sink.publish_datagram(monitor, state, ts)
+        except Exception as exc:  # counted and logged once; the next datagram tries again
+            monitor.counters.publish_errors += 1
+            self._faults.failed(exc)
+        else:
+            if self._faults.failing:
+                self._faults.ok()
 
     def _relay(self, data: bytes) -> None:
         sock = self._sock

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 import logging
-import time
+import threading
 
 import zenoh
 
@@ -18,10 +18,17 @@ class ZenohSessionError(GatewayError):
     """The Zenoh session could not be opened."""
 
 
+#: Client mode: delay between attempts to reach the router, doubling up to the cap.
+OPEN_RETRY_INITIAL_S = 0.2
+OPEN_RETRY_MAX_S = 5.0
+
+
 def build_zenoh_config(cfg: ZenohConfig) -> zenoh.Config:
     """The session config: the optional file, then our keys over it.
 
-    Multicast scouting is always off: peers are connected by explicit endpoints.
+    Multicast scouting is always off: peers are connected by explicit endpoints. A peer
+    listens only where ``listen`` (or the config file) says: nowhere by default, instead
+    of Zenoh's own default of every interface.
     """
     conf = zenoh.Config.from_file(str(cfg.config_file)) if cfg.config_file else zenoh.Config()
     if cfg.config_file and conf.get_json("scouting/multicast/enabled") == "true":
@@ -29,25 +36,62 @@ def build_zenoh_config(cfg: ZenohConfig) -> zenoh.Config:
             "%s enables multicast scouting; Armada turns it off and connects by endpoints",
             cfg.config_file,
         )
+    file_listens = cfg.config_file is not None and _file_sets(conf, "listen/endpoints")
     conf.insert_json5("mode", json.dumps(cfg.mode))
     conf.insert_json5("scouting/multicast/enabled", "false")
     if cfg.connect:
         conf.insert_json5("connect/endpoints", json.dumps(cfg.connect))
-    if cfg.listen:
+    if cfg.listen or not file_listens:
         conf.insert_json5("listen/endpoints", json.dumps(cfg.listen))
     return conf
 
 
-def open_session(cfg: ZenohConfig, *, attempts: int = 30, delay_s: float = 0.5) -> zenoh.Session:
-    """Open the session; a client retries while its router is not up yet."""
-    last: Exception | None = None
-    for attempt in range(1, attempts + 1):
+def _file_sets(conf: zenoh.Config, path: str) -> bool:
+    """The config file gave ``path`` a value other than Zenoh's default."""
+    return bool(conf.get_json(path) != zenoh.Config().get_json(path))
+
+
+def describe_endpoints(cfg: ZenohConfig) -> str:
+    """What the session listens on and connects to, for the start-up log."""
+    conf = build_zenoh_config(cfg)
+    listen = json.loads(conf.get_json("listen/endpoints"))
+    connect = json.loads(conf.get_json("connect/endpoints"))
+    return (
+        f"{cfg.mode}: listening on {_endpoint_list(listen)}, "
+        f"connecting to {_endpoint_list(connect)}"
+    )
+
+
+def _endpoint_list(value: object) -> str:
+    if isinstance(value, list):
+        return ", ".join(map(str, value)) if value else "nothing"
+    return json.dumps(value)  # the per-mode form: {"router": [...], "peer": [...]}
+
+
+def open_session(cfg: ZenohConfig, *, stopping: threading.Event | None = None) -> zenoh.Session:
+    """Open the session; a client retries, with back-off, until its router is up.
+
+    A peer that cannot open (e.g. its listen port is taken) fails at once. ``stopping``
+    ends the retries (``ZenohSessionError``).
+    """
+    stopping = stopping or threading.Event()
+    delay_s = OPEN_RETRY_INITIAL_S
+    failures = 0
+    while True:
         try:
-            return zenoh.open(build_zenoh_config(cfg))
+            session = zenoh.open(build_zenoh_config(cfg))
         except zenoh.ZError as exc:
-            last = exc
             if cfg.mode != "client":
-                break
-            _logger.info("zenoh router not reachable yet (attempt %d): %s", attempt, exc)
-            time.sleep(delay_s)
-    raise ZenohSessionError(f"cannot open the Zenoh session: {last}") from last
+                raise ZenohSessionError(f"cannot open the Zenoh session: {exc}") from exc
+            failures += 1
+            if failures == 1:
+                _logger.warning("zenoh router not reachable yet, retrying: %s", exc)
+            else:
+                _logger.debug("zenoh router still not reachable (attempt %d): %s", failures, exc)
+            if stopping.wait(delay_s):
+                raise ZenohSessionError("stopped while waiting for the Zenoh router") from exc
+            delay_s = min(delay_s * 2, OPEN_RETRY_MAX_S)
+            continue
+        if failures:
+            _logger.info("zenoh router reached after %d failed attempt(s)", failures)
+        return session
