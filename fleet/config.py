@@ -65,6 +65,9 @@ GATEWAY_PERIOD_S: Final = 1.0
 MIN_OFFLINE_AFTER_S: Final = 1.5 * GATEWAY_PERIOD_S
 DEFAULT_METRICS_LISTEN: Final = HostPort("127.0.0.1", 9109)
 
+#: Arm ids longer than this are refused (alarm keys and labels are built from them).
+MAX_ARM_ID_CHARS: Final = 64
+
 _FLEET_ID = re.compile(r"[A-Za-z0-9_.-]{1,64}")
 _ARM_ID_ADAPTER: Final = TypeAdapter(ArmId)
 
@@ -74,6 +77,21 @@ class _Section(BaseModel):
 
 
 # --- single values ---------------------------------------------------------------------
+
+
+def valid_arm_id(arm_id: str) -> bool:
+    """An arm id as the gateway's config accepts it, at most ``MAX_ARM_ID_CHARS`` long."""
+    return not _arm_id_problems(arm_id)
+
+
+def _arm_id_problems(arm_id: str) -> list[str]:
+    if len(arm_id) > MAX_ARM_ID_CHARS:
+        return [f"arm id longer than {MAX_ARM_ID_CHARS} characters"]
+    try:
+        _ARM_ID_ADAPTER.validate_python(arm_id)
+    except ValidationError as exc:
+        return [_describe(detail) for detail in exc.errors(include_url=False)]
+    return []
 
 
 def _check_fleet_id(value: str) -> str:
@@ -233,11 +251,7 @@ class RulesConfig(ArmRules):
 
 
 def _arm_id_findings(arm_id: str, loc: Loc) -> list[tuple[Loc, str]]:
-    try:
-        _ARM_ID_ADAPTER.validate_python(arm_id)
-    except ValidationError as exc:
-        return [(loc, _describe(detail)) for detail in exc.errors(include_url=False)]
-    return []
+    return [(loc, problem) for problem in _arm_id_problems(arm_id)]
 
 
 def _validate_rules(
@@ -312,6 +326,7 @@ def parse_fleet_config(
 __all__ = [
     "DEFAULT_METRICS_LISTEN",
     "GATEWAY_PERIOD_S",
+    "MAX_ARM_ID_CHARS",
     "MIN_OFFLINE_AFTER_S",
     "AlertmanagerConfig",
     "ArmId",
@@ -323,4 +338,5 @@ __all__ = [
     "RulesConfig",
     "load_fleet_config",
     "parse_fleet_config",
+    "valid_arm_id",
 ]

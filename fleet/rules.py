@@ -1,0 +1,412 @@
+"""The alarm engine: the gateways' messages in, alarm transitions out. Pure logic.
+
+No I/O, no threads, no clock of its own (``clock`` is injected, wall-clock seconds). The
+service feeds it every ``errors``, ``status``, ``link`` and ``thermal`` message and every
+liveliness change, calls :meth:`AlarmEngine.tick` about ten times a second, and after each
+call takes the transitions with :meth:`AlarmEngine.drain` (journal, then Zenoh). What each
+kind is about and says is in :mod:`fleet.conditions`; ``docs/fleet.md`` has the rules.
+
+- A condition is *observed* on a message: present, absent, or unknown (no change).
+  Present with no alarm: raised at once (``controller_link_down`` once present for
+  ``offline_after``). Absent: the alarm clears once the condition has been observed absent
+  on messages spanning ``clear_after``, with no present in between. A flapping condition
+  stays one alarm, and an arm that falls silent clears nothing.
+- An arm is offline when its liveliness token is withdrawn or no errors/status/thermal
+  came for ``offline_after``. Its alarms of ``HELD_KINDS`` are then held: its data does not
+  change them, and a pending clear starts afresh once it is back.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import secrets
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from typing import Any, Final
+
+from armada import payloads
+from armada.payloads import AlarmEvent, AlarmKind, ArmSummary, Severity
+from fleet import conditions
+from fleet.conditions import HELD_KINDS, Key, Spec, event_key, joint_key
+from fleet.config import ArmRules, RulesConfig, valid_arm_id
+from fleet.errors import UnknownAlarmError
+from fleet.trend import ThermalTrend
+
+_logger = logging.getLogger(__name__)
+
+#: Arms tracked at most; messages of further arms are ignored (counted, logged once).
+MAX_ARMS: Final = 1000
+#: Active alarms of HELD_KINDS per arm at most; further conditions are not raised (counted,
+#: logged once). arm_offline and the two link kinds, one each, are always raised.
+MAX_ALARMS_PER_ARM: Final = 256
+#: ``acked_by`` is cut to this many characters.
+MAX_ACKED_BY_CHARS: Final = 64
+#: A raised prediction clears only once crit is further away than horizon x this.
+PREDICT_CLEAR_FACTOR: Final = 1.25
+
+
+@dataclass(slots=True)
+class _Alarm:
+    event: AlarmEvent
+    #: first observation of the condition absent since it was last present
+    absent_since: float | None = None
+    #: restored from the journal and not observed since
+    restored: bool = False
+
+
+@dataclass(slots=True)
+class _Arm:
+    id: str
+    rules: ArmRules
+    first_seen: float
+    trend: ThermalTrend
+    #: our clock at the last errors/status/thermal message (each means fresh datagrams)
+    last_datagram: float | None = None
+    #: the liveliness token; None until told
+    token: bool | None = None
+    offline: bool = False
+    status: str | None = None
+    push_state: payloads.PushState | None = None
+    hottest: tuple[int, float] | None = None
+    alarms: dict[Key, _Alarm] = field(default_factory=dict)
+    #: conditions seen present but not yet confirmed (kinds raised after a delay)
+    present_since: dict[Key, float] = field(default_factory=dict)
+    #: (ts, seq) of the last message per key: the same sample again is not new data
+    last_sample: dict[str, tuple[float, int]] = field(default_factory=dict)
+    refused_logged: bool = False
+
+
+@dataclass(slots=True)
+class EngineStats:
+    """What the engine refused (bounds) or ignored."""
+
+    arms_refused: int = 0
+    alarms_refused: int = 0
+    duplicates_ignored: int = 0
+
+
+class AlarmEngine:
+    """Every arm's conditions and alarms; transitions queue until :meth:`drain`."""
+
+    def __init__(
+        self, *, rules: RulesConfig, fleet_id: str, clock: Callable[[], float] = time.time
+    ) -> None:
+        self._rules = rules
+        self._fleet_id = fleet_id
+        self._clock = clock
+        self._arms: dict[str, _Arm] = {}
+        self._by_id: dict[str, tuple[str, Key]] = {}
+        self._pending: list[AlarmEvent] = []
+        self._arms_refused_logged = False
+        self.stats = EngineStats()
+
+    # --- inputs ---------------------------------------------------------------------------
+
+    def restore(self, active: Iterable[AlarmEvent]) -> None:
+        """Alarms active at the last stop, held until the live stream shows their condition.
+
+        Present: the alarm goes on, not raised again. Absent: it clears as any alarm does
+        (one transition). An arm that stays silent goes offline after ``offline_after``.
+        """
+        for event in sorted(active, key=lambda e: e.raised_at):
+            if event.state == "cleared" or (arm := self._arm(event.arm)) is None:
+                continue
+            key = event_key(event)
+            if (older := arm.alarms.get(key)) is not None:
+                self._clear(arm, key, older, reason="a newer alarm of the same condition")
+            arm.alarms[key] = _Alarm(event, restored=True)
+            self._by_id[event.id] = (arm.id, key)
+
+    def on_errors(self, msg: payloads.Errors) -> None:
+        arm = self._datagram(msg, "errors")
+        if arm is None or arm.offline:
+            return
+        present: dict[Key, Spec] = {}
+        for entry in msg.errors:
+            spec = conditions.error_spec(entry)
+            present.setdefault(spec.key, spec)
+        self._observe_family(arm, ("arm_error", "joint_error"), present)
+
+    def on_status(self, msg: payloads.Status) -> None:
+        arm = self._datagram(msg, "status")
+        if arm is None:
+            return
+        arm.status = msg.status
+        if arm.offline or msg.status is None:  # not pushed: unknown, not absent
+            return
+        self._observe_single(arm, "emergency_stop", conditions.emergency_stop(msg.status))
+
+    def on_thermal(self, msg: payloads.Thermal) -> None:
+        arm = self._datagram(msg, "thermal")
+        if arm is None:
+            return
+        arm.hottest = msg.hottest()
+        arm.trend.add(msg.ts, msg.temperature_c)
+        if arm.offline:
+            return
+        self._observe_overtemp(arm, msg.temperature_c)
+        self._observe_predicted(arm, len(msg.temperature_c))
+
+    def on_link(self, msg: payloads.Link) -> None:
+        arm = self._arm(msg.arm)
+        if arm is None:
+            return
+        arm.push_state = msg.push_state
+        self._observe_single(arm, "push_conflict", conditions.push_conflict(msg))
+        link_down = conditions.controller_link_down(msg)
+        # a link that is changing state passes through these for a moment: confirm
+        confirm_s = arm.rules.offline_after_s
+        self._observe_single(arm, "controller_link_down", link_down, confirm_s=confirm_s)
+
+    def on_alive(self, arm: str, alive: bool) -> None:
+        """The gateway declared (True) or withdrew (False) the arm's liveliness token."""
+        state = self._arm(arm)
+        if state is None:
+            return
+        state.token = alive
+        self._check_offline(state, self._clock())
+
+    def tick(self) -> None:
+        """Time-driven work: arms that went silent go offline."""
+        now = self._clock()
+        for arm in self._arms.values():
+            self._check_offline(arm, now)
+
+    def ack(self, alarm_id: str, by: str) -> AlarmEvent:
+        """Acknowledge an active alarm; the transition is queued for :meth:`drain`.
+
+        An acknowledged alarm stays as it is (no second transition) and is returned.
+        ``by`` is stripped and cut to ``MAX_ACKED_BY_CHARS`` (empty: ``anonymous``).
+        """
+        found = self._by_id.get(alarm_id)
+        if found is None:
+            raise UnknownAlarmError(alarm_id)
+        arm = self._arms[found[0]]
+        alarm = arm.alarms[found[1]]
+        if alarm.event.state != "acknowledged":
+            by = by.strip()[:MAX_ACKED_BY_CHARS] or "anonymous"
+            self._transition(arm, alarm, state="acknowledged", acked_at=self._clock(), acked_by=by)
+        return self._view(arm, alarm)
+
+    # --- outputs --------------------------------------------------------------------------
+
+    def drain(self) -> list[AlarmEvent]:
+        """The transitions since the last drain, in order (``seq`` 0: the journal sets it)."""
+        events, self._pending = self._pending, []
+        return events
+
+    def active(self) -> list[AlarmEvent]:
+        """Every alarm not cleared, as it is now (``held`` set where it applies)."""
+        found = [self._view(arm, a) for arm in self._arms.values() for a in arm.alarms.values()]
+        return sorted(found, key=lambda e: (e.raised_at, e.id))
+
+    def arms(self) -> list[ArmSummary]:
+        return [
+            ArmSummary(
+                arm=arm.id,
+                online=not arm.offline,
+                status=arm.status,
+                push_state=arm.push_state,
+                active_alarms=len(arm.alarms),
+                hottest_joint=arm.hottest[0] if arm.hottest else None,
+                hottest_c=arm.hottest[1] if arm.hottest else None,
+                last_seen=arm.last_datagram,
+            )
+            for arm in sorted(self._arms.values(), key=lambda a: a.id)
+        ]
+
+    # --- arms and freshness ---------------------------------------------------------------
+
+    def _arm(self, arm_id: str) -> _Arm | None:
+        arm = self._arms.get(arm_id)
+        if arm is not None:
+            return arm
+        if not valid_arm_id(arm_id):
+            self.stats.arms_refused += 1
+            return None
+        if len(self._arms) >= MAX_ARMS:
+            self.stats.arms_refused += 1
+            if not self._arms_refused_logged:
+                _logger.warning("tracking %d arms; ignoring arm %r and more", MAX_ARMS, arm_id)
+                self._arms_refused_logged = True
+            return None
+        rules = self._rules.for_arm(arm_id)
+        arm = _Arm(arm_id, rules, self._clock(), ThermalTrend(window_s=rules.predict_window_s))
+        self._arms[arm_id] = arm
+        return arm
+
+    def _datagram(self, msg: payloads.Sample, name: str) -> _Arm | None:
+        """An errors/status/thermal message: the arm's datagrams are fresh (is it back?)."""
+        arm = self._arm(msg.arm)
+        if arm is None:
+            return None
+        sample = (msg.ts, msg.seq)
+        if arm.last_sample.get(name) == sample:  # a replay, e.g. a late query reply
+            self.stats.duplicates_ignored += 1
+            return None
+        arm.last_sample[name] = sample
+        now = self._clock()
+        arm.last_datagram = now
+        if arm.token is not False:
+            self._check_offline(arm, now)
+            self._observe_absent(arm, ("arm_offline", ""))
+        return arm
+
+    def _check_offline(self, arm: _Arm, now: float) -> None:
+        silent = now - (arm.last_datagram or arm.first_seen) > arm.rules.offline_after_s
+        offline = arm.token is False or silent
+        if offline and not arm.offline:
+            for alarm in arm.alarms.values():
+                if alarm.event.kind in HELD_KINDS:
+                    alarm.absent_since = None  # once back, it must be seen gone afresh
+        arm.offline = offline
+        if offline:
+            spec = conditions.arm_offline(arm.rules, silent=silent, last_seen=arm.last_datagram)
+            self._observe_present(arm, spec)
+
+    # --- conditions -----------------------------------------------------------------------
+
+    def _observe_overtemp(self, arm: _Arm, temperature_c: list[float]) -> None:
+        """Warning and critical per joint; an alarm holds down to threshold - hysteresis."""
+        rules = arm.rules
+        thresholds: tuple[tuple[Severity, float], ...] = (
+            ("warning", rules.overtemp_warn_c),
+            ("critical", rules.overtemp_crit_c),
+        )
+        present: dict[Key, Spec] = {}
+        unknown: set[Key] = set()
+        for joint, value in enumerate(temperature_c, start=1):
+            for severity, threshold in thresholds:
+                key = joint_key("joint_overtemp", joint, severity)
+                if not math.isfinite(value):
+                    unknown.add(key)
+                elif value >= threshold or (
+                    key in arm.alarms and value >= threshold - rules.hysteresis_c
+                ):
+                    present[key] = conditions.overtemp(joint, value, severity, threshold, rules)
+        self._observe_family(arm, ("joint_overtemp",), present, unknown)
+
+    def _observe_predicted(self, arm: _Arm, joints: int) -> None:
+        """Crit within the horizon at the fitted rate; superseded by a critical alarm."""
+        rules = arm.rules
+        for joint in range(1, joints + 1):
+            key = joint_key("joint_overtemp_predicted", joint)
+            alarm = arm.alarms.get(key)
+            if joint_key("joint_overtemp", joint, "critical") in arm.alarms:
+                if alarm is not None:
+                    self._clear(arm, key, alarm, reason="joint_overtemp critical is raised")
+                continue
+            fit = arm.trend.fit(joint)
+            if fit is None:
+                continue  # too few samples yet: unknown
+            in_s = fit.seconds_to(rules.overtemp_crit_c)
+            horizon_s = rules.predict_horizon_s * (PREDICT_CLEAR_FACTOR if alarm else 1.0)
+            if in_s is None or in_s > horizon_s:
+                self._observe_absent(arm, key)
+            else:
+                now = self._clock()
+                self._observe_present(
+                    arm, conditions.overtemp_predicted(joint, fit, in_s, rules, now)
+                )
+
+    def _observe_family(
+        self,
+        arm: _Arm,
+        kinds: tuple[AlarmKind, ...],
+        present: dict[Key, Spec],
+        unknown: set[Key] | None = None,
+    ) -> None:
+        """The conditions in ``present`` are present, the others of ``kinds`` absent."""
+        for spec in present.values():
+            self._observe_present(arm, spec)
+        gone = [k for k in arm.alarms if k[0] in kinds and k not in present]
+        for key in gone:
+            if unknown is None or key not in unknown:
+                self._observe_absent(arm, key)
+
+    def _observe_single(
+        self, arm: _Arm, kind: AlarmKind, spec: Spec | None, *, confirm_s: float = 0.0
+    ) -> None:
+        """A kind with one condition per arm: present when there is a spec."""
+        if spec is None:
+            arm.present_since.pop((kind, ""), None)
+            self._observe_absent(arm, (kind, ""))
+        else:
+            self._observe_present(arm, spec, confirm_s=confirm_s)
+
+    def _observe_present(self, arm: _Arm, spec: Spec, *, confirm_s: float = 0.0) -> None:
+        """Raise, unless already raised; ``confirm_s``: only once present that long."""
+        key = spec.key
+        alarm = arm.alarms.get(key)
+        if alarm is not None:
+            alarm.absent_since = None
+            alarm.restored = False
+            return
+        now = self._clock()
+        if confirm_s > 0 and now - arm.present_since.setdefault(key, now) < confirm_s:
+            return
+        if spec.kind in HELD_KINDS and len(arm.alarms) >= MAX_ALARMS_PER_ARM:
+            self.stats.alarms_refused += 1
+            if not arm.refused_logged:
+                _logger.warning(
+                    "arm %s: %d active alarms; raising no more", arm.id, len(arm.alarms)
+                )
+                arm.refused_logged = True
+            return
+        arm.present_since.pop(key, None)
+        self._raise(arm, spec)
+
+    def _observe_absent(self, arm: _Arm, key: Key) -> None:
+        alarm = arm.alarms.get(key)
+        if alarm is None:
+            return
+        alarm.restored = False
+        now = self._clock()
+        if alarm.absent_since is None:
+            alarm.absent_since = now
+        if now - alarm.absent_since >= arm.rules.clear_after_s:
+            self._clear(arm, key, alarm)
+
+    # --- transitions ----------------------------------------------------------------------
+
+    def _raise(self, arm: _Arm, spec: Spec) -> None:
+        event = AlarmEvent(
+            id=secrets.token_hex(8),
+            arm=arm.id,
+            kind=spec.kind,
+            state="raised",
+            severity=spec.severity,
+            code=spec.code,
+            hex=spec.hex,
+            joint=spec.joint,
+            text=spec.text,
+            raised_at=self._clock(),
+            fleet=self._fleet_id,
+            detail=spec.detail,
+        )
+        arm.alarms[spec.key] = alarm = _Alarm(event)
+        arm.refused_logged = False
+        self._by_id[event.id] = (arm.id, spec.key)
+        self._pending.append(self._view(arm, alarm))
+
+    def _clear(self, arm: _Arm, key: Key, alarm: _Alarm, *, reason: str | None = None) -> None:
+        changes: dict[str, Any] = {"state": "cleared", "cleared_at": self._clock()}
+        if reason is not None:
+            changes["detail"] = {**(alarm.event.detail or {}), "cleared_because": reason}
+        self._transition(arm, alarm, **changes)
+        del arm.alarms[key]
+        del self._by_id[alarm.event.id]
+
+    def _transition(self, arm: _Arm, alarm: _Alarm, **changes: Any) -> None:
+        alarm.event = alarm.event.model_copy(update={**changes, "seq": 0, "fleet": self._fleet_id})
+        self._pending.append(self._view(arm, alarm))
+
+    def _view(self, arm: _Arm, alarm: _Alarm) -> AlarmEvent:
+        """The alarm as it is now: ``held`` while restored and unseen, or its arm offline."""
+        event = alarm.event
+        held = event.state != "cleared" and (
+            alarm.restored or (arm.offline and event.kind in HELD_KINDS)
+        )
+        return event if event.held == held else event.model_copy(update={"held": held})
