@@ -279,20 +279,29 @@ def _usage_error(message: str) -> int:
 def run_cli(args: argparse.Namespace) -> int:
     """``armada sim``: build the arms from the options, run until interrupted."""
     try:
-        spec = ArmSpec(
-            dof=args.dof,
-            model=args.model,
-            firmware=args.firmware,
-            force=args.force,
-            motion=not args.static,
-            sections=args.sections,
-        )
-        if args.base_port and args.base_port + args.arms - 1 > 65535:
+        if args.arm_models:
+            specs = [
+                ArmSpec(
+                    model=model, firmware=firmware, motion=not args.static, sections=args.sections
+                )
+                for model, firmware in args.arm_models
+            ]
+        else:
+            spec = ArmSpec(
+                dof=args.dof,
+                model=args.model,
+                firmware=args.firmware,
+                force=args.force,
+                motion=not args.static,
+                sections=args.sections,
+            )
+            specs = [spec] * args.arms
+        if args.base_port and args.base_port + len(specs) - 1 > 65535:
             return _usage_error(
-                f"--base-port {args.base_port} + {args.arms} arms exceeds port 65535"
+                f"--base-port {args.base_port} + {len(specs)} arms exceeds port 65535"
             )
         simulator = Simulator(
-            [spec] * args.arms,
+            specs,
             host=args.host,
             base_port=args.base_port,
             control_port=args.control_port,

@@ -31,6 +31,19 @@ def _port(text: str) -> int:
     return value
 
 
+def _arm_option(text: str) -> tuple[str, str]:
+    """``MODEL`` or ``MODEL:FIRMWARE`` (e.g. ``RM65-B:legacy``)."""
+    model, _, firmware = text.partition(":")
+    firmware = firmware or "current"
+    if not model:
+        raise argparse.ArgumentTypeError(f"expected MODEL[:FIRMWARE], got {text!r}")
+    if firmware not in ("current", "legacy"):
+        raise argparse.ArgumentTypeError(
+            f"firmware must be 'current' or 'legacy', got {firmware!r} in {text!r}"
+        )
+    return model, firmware
+
+
 def _sections(text: str) -> frozenset[str]:
     names = {part.strip().lower() for part in text.split(",") if part.strip()}
     if names == {"all"}:
@@ -78,6 +91,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="product model, e.g. RM65-B, RM75-ZF, GEN72-6F: the family gives "
         "the DOF (RM65 6, RM75 7, GEN72 7), the suffix the force sensor "
         "(-B none, -ZF one-axis, -6F six-axis) (default: from --dof/--force)",
+    )
+    parser.add_argument(
+        "--arm",
+        dest="arm_models",
+        action="append",
+        type=_arm_option,
+        metavar="MODEL[:FIRMWARE]",
+        help="one arm of this model (and firmware, default current); repeat for a mixed "
+        "fleet, e.g. --arm RM75-6F --arm RM65-B:legacy (replaces --arms/--model/--firmware)",
     )
     parser.add_argument(
         "--dof",

@@ -1,0 +1,376 @@
+"""``armada watch``: a live view of any running deployment, read over Zenoh.
+
+    Zenoh subscribers  arm/*/link|status|errors|thermal, fleet/alarms/*/*
+        (Zenoh's threads only append raw samples to a bounded inbox)
+    --> Board.feed: decode with armada.payloads, keep the latest per arm and the alarm feed
+    --> every 0.25 s: a rich table (a terminal) or plain lines (a pipe or a file)
+
+At start the view asks the gateways' and the fleet service's queryables for the current
+state, so it is complete at once instead of after the first periodic round.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import json
+import logging
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from datetime import datetime
+from typing import Any, TextIO
+
+from pydantic import ValidationError
+
+from armada import keys, payloads
+
+_logger = logging.getLogger(__name__)
+
+DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
+#: Samples waiting to be decoded at most; older ones are dropped (the view shows the latest).
+INBOX_LIMIT = 10_000
+#: Alarm transitions the feed shows.
+FEED_LIMIT = 12
+#: Arms the view tracks at most (a bound on what the bus can make it hold).
+MAX_ARMS = 1000
+REFRESH_S = 0.25
+#: Plain mode: one summary line per arm this often (alarm transitions print at once).
+PLAIN_SUMMARY_S = 5.0
+OPEN_ATTEMPTS = 50
+OPEN_RETRY_S = 0.2
+_EVENT_NAMES: tuple[keys.EventKey, ...] = ("link", "status", "errors", "thermal")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--connect",
+        action="append",
+        metavar="ENDPOINT",
+        help=f"Zenoh endpoint of a router or gateway peer, repeatable (default: {DEFAULT_CONNECT})",
+    )
+    parser.add_argument("--prefix", default="", help="the deployment's key_prefix (default: none)")
+    parser.add_argument(
+        "--plain", action="store_true", help="plain lines even on a terminal (default: auto)"
+    )
+    parser.add_argument(
+        "--duration", type=float, metavar="S", help="stop after S seconds (default: Ctrl-C)"
+    )
+
+
+@dataclass
+class ArmRow:
+    """What the view knows of one arm."""
+
+    arm: str
+    link: payloads.Link | None = None
+    status: str | None = None
+    errors: list[payloads.ErrorEntry] = field(default_factory=list)
+    thermal: payloads.Thermal | None = None
+
+
+@dataclass
+class Board:
+    """The latest of every arm and the alarm feed; fed from decoded samples."""
+
+    prefix: str = ""
+    arms: dict[str, ArmRow] = field(default_factory=dict)
+    active: dict[str, payloads.AlarmEvent] = field(default_factory=dict)
+    feed: collections.deque[payloads.AlarmEvent] = field(
+        default_factory=lambda: collections.deque(maxlen=FEED_LIMIT)
+    )
+    bad_samples: int = 0
+
+    def feed_sample(self, key: str, data: bytes) -> payloads.AlarmEvent | None:
+        """Take one sample; returns it when it is an alarm transition (for plain mode)."""
+        try:
+            if key.startswith(keys.fleet_alarms_key(self.prefix) + "/"):
+                event = payloads.AlarmEvent.decode(data)
+                self.take_alarm(event)
+                return event
+            parsed = keys.parse_arm_key(key, self.prefix)
+            if parsed is not None:
+                self._take_arm(*parsed, data)
+        except ValidationError:
+            self.bad_samples += 1
+        return None
+
+    def take_alarm(self, event: payloads.AlarmEvent, *, announce: bool = True) -> None:
+        if event.state == "cleared":
+            self.active.pop(event.id, None)
+        else:
+            self.active[event.id] = event
+        if announce:
+            self.feed.append(event)
+
+    def _take_arm(self, arm: str, name: str, data: bytes) -> None:
+        row = self.arms.get(arm)
+        if row is None:
+            if len(self.arms) >= MAX_ARMS:
+                return
+            row = self.arms[arm] = ArmRow(arm)
+        if name == "link":
+            row.link = payloads.Link.decode(data)
+        elif name == "status":
+            row.status = payloads.Status.decode(data).status
+        elif name == "errors":
+            row.errors = payloads.Errors.decode(data).errors
+        elif name == "thermal":
+            row.thermal = payloads.Thermal.decode(data)
+
+    def alarms_of(self, arm: str) -> list[payloads.AlarmEvent]:
+        return [a for a in self.active.values() if a.arm == arm]
+
+
+# --- what a row says -----------------------------------------------------------------------
+
+
+def hottest_text(row: ArmRow) -> str:
+    hottest = row.thermal.hottest() if row.thermal else None
+    return f"J{hottest[0]} {hottest[1]:.1f}°C" if hottest else "-"
+
+
+def errors_text(row: ArmRow) -> str:
+    if not row.errors:
+        return "none"
+    return "; ".join(f"{e.source}{e.joint or ''} {e.hex} {e.text}" for e in row.errors[:3]) + (
+        f" (+{len(row.errors) - 3})" if len(row.errors) > 3 else ""
+    )
+
+
+def alarms_text(alarms: list[payloads.AlarmEvent]) -> str:
+    if not alarms:
+        return "none"
+    critical = sum(a.severity == "critical" for a in alarms)
+    kinds = ", ".join(sorted({a.kind for a in alarms}))
+    return f"{len(alarms)} ({critical} critical): {kinds}"
+
+
+def event_line(event: payloads.AlarmEvent) -> str:
+    at = _event_time(event)
+    joint = f" J{event.joint}" if event.joint else ""
+    code = f" {event.hex}" if event.hex else ""
+    who = f" by {event.acked_by}" if event.state == "acknowledged" and event.acked_by else ""
+    return (
+        f"{_clock(at)} {event.state.upper():12} {event.arm} {event.kind}{joint}{code} "
+        f"[{event.severity}] {event.text}{who}"
+    )
+
+
+def summary_line(row: ArmRow, alarms: list[payloads.AlarmEvent]) -> str:
+    link = row.link
+    push = link.push_state if link else "?"
+    rate = f"{link.rate_hz:.0f}Hz" if link else "-"
+    return (
+        f"{row.arm}: status {row.status or '-'}, push {push} {rate}, hottest "
+        f"{hottest_text(row)}, errors {errors_text(row)}, alarms {alarms_text(alarms)}"
+    )
+
+
+def _event_time(event: payloads.AlarmEvent) -> float:
+    if event.state == "cleared" and event.cleared_at:
+        return event.cleared_at
+    if event.state == "acknowledged" and event.acked_at:
+        return event.acked_at
+    return event.raised_at
+
+
+def _clock(ts: float) -> str:
+    return datetime.fromtimestamp(ts).strftime("%H:%M:%S")
+
+
+# --- rendering -----------------------------------------------------------------------------
+
+
+def render(board: Board) -> Any:
+    """A rich renderable of the whole board."""
+    from rich.console import Group  # noqa: PLC0415 - rich loads only for a terminal view
+    from rich.table import Table  # noqa: PLC0415
+
+    arms = Table(title="Arms", expand=True)
+    for column in ("arm", "status", "push", "rate", "hottest", "errors", "alarms"):
+        arms.add_column(column)
+    for arm, row in sorted(board.arms.items()):
+        link = row.link
+        push = link.push_state if link else "?"
+        style = "green" if push == "streaming" else "yellow" if push == "configuring" else "red"
+        alarms = board.alarms_of(arm)
+        arms.add_row(
+            arm,
+            row.status or "-",
+            f"[{style}]{push}[/]",
+            f"{link.rate_hz:.0f}/s" if link else "-",
+            hottest_text(row),
+            errors_text(row),
+            f"[red]{alarms_text(alarms)}[/]" if alarms else "none",
+        )
+    feed = Table(title="Alarm feed", expand=True)
+    for column in ("time", "state", "arm", "kind", "severity", "text"):
+        feed.add_column(column)
+    for event in reversed(board.feed):
+        color = {"raised": "red", "acknowledged": "yellow", "cleared": "green"}[event.state]
+        joint = f" J{event.joint}" if event.joint else ""
+        feed.add_row(
+            _clock(_event_time(event)),
+            f"[{color}]{event.state}[/]",
+            event.arm,
+            event.kind + joint,
+            event.severity,
+            event.text,
+        )
+    return Group(arms, feed)
+
+
+# --- Zenoh ---------------------------------------------------------------------------------
+
+
+class Inbox:
+    """Raw samples handed over by Zenoh's threads (bounded: the oldest go first)."""
+
+    def __init__(self) -> None:
+        self._items: collections.deque[tuple[str, bytes]] = collections.deque(maxlen=INBOX_LIMIT)
+        self._lock = threading.Lock()
+
+    def __call__(self, sample: Any) -> None:  # a Zenoh callback: append and return
+        with self._lock:
+            self._items.append((str(sample.key_expr), sample.payload.to_bytes()))
+
+    def drain(self) -> list[tuple[str, bytes]]:
+        with self._lock:
+            items = list(self._items)
+            self._items.clear()
+        return items
+
+
+def client_config(endpoints: list[str]) -> Any:
+    import zenoh  # noqa: PLC0415 - the CLI parser must not import Zenoh
+
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"client"')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("connect/endpoints", json.dumps(endpoints))
+    return conf
+
+
+def open_client(endpoints: list[str]) -> Any:
+    """A Zenoh client session; retries while the router is not up yet."""
+    import zenoh  # noqa: PLC0415
+
+    for attempt in range(OPEN_ATTEMPTS):
+        try:
+            return zenoh.open(client_config(endpoints))
+        except zenoh.ZError:
+            if attempt == OPEN_ATTEMPTS - 1:
+                raise
+            time.sleep(OPEN_RETRY_S)
+    raise AssertionError("unreachable")
+
+
+@contextmanager
+def watching(session: Any, board: Board, inbox: Inbox) -> Iterator[None]:
+    """Subscribe the inbox to every watched key; fill the board from the queryables first."""
+    prefix = board.prefix
+    selectors = [keys.arm_selector(name, prefix=prefix) for name in _EVENT_NAMES]
+    selectors.append(keys.fleet_alarm_selector(prefix=prefix))
+    subscribers = [session.declare_subscriber(sel, inbox) for sel in selectors]
+    try:
+        for selector in selectors[:-1]:
+            for reply in session.get(selector, timeout=2.0):
+                if reply.ok is not None:
+                    board.feed_sample(str(reply.ok.key_expr), reply.ok.payload.to_bytes())
+        for reply in session.get(keys.fleet_alarms_key(prefix), timeout=2.0):
+            if reply.ok is not None:
+                _take_active(board, reply.ok.payload.to_bytes())
+        yield
+    finally:
+        for subscriber in subscribers:
+            subscriber.undeclare()
+
+
+def _take_active(board: Board, data: bytes) -> None:
+    try:
+        items = json.loads(data)
+    except ValueError:
+        board.bad_samples += 1
+        return
+    for item in items if isinstance(items, list) else []:
+        try:
+            board.take_alarm(payloads.AlarmEvent.model_validate(item), announce=False)
+        except ValidationError:
+            board.bad_samples += 1
+
+
+# --- the loop ------------------------------------------------------------------------------
+
+
+def view_loop(
+    board: Board,
+    inbox: Inbox,
+    *,
+    out: TextIO,
+    plain: bool,
+    until: Callable[[], bool],
+) -> None:
+    """Drain, decode and show until ``until()``; plain lines or a rich live table."""
+    if plain:
+        _plain_loop(board, inbox, out=out, until=until)
+        return
+    from rich.console import Console  # noqa: PLC0415
+    from rich.live import Live  # noqa: PLC0415
+
+    with Live(render(board), console=Console(file=out), refresh_per_second=4) as live:
+        while not until():
+            time.sleep(REFRESH_S)
+            for key, data in inbox.drain():
+                board.feed_sample(key, data)
+            live.update(render(board))
+
+
+def _plain_loop(board: Board, inbox: Inbox, *, out: TextIO, until: Callable[[], bool]) -> None:
+    next_summary = 0.0
+    while not until():
+        for key, data in inbox.drain():
+            event = board.feed_sample(key, data)
+            if event is not None:
+                print(event_line(event), file=out, flush=True)
+        now = time.monotonic()
+        if now >= next_summary:
+            next_summary = now + PLAIN_SUMMARY_S
+            for arm, row in sorted(board.arms.items()):
+                print(summary_line(row, board.alarms_of(arm)), file=out, flush=True)
+        time.sleep(REFRESH_S)
+
+
+def run(args: argparse.Namespace) -> int:
+    import zenoh  # noqa: PLC0415
+
+    endpoints = args.connect or [DEFAULT_CONNECT]
+    try:
+        session = open_client(endpoints)
+    except zenoh.ZError as exc:
+        print(f"armada watch: cannot reach {', '.join(endpoints)}: {exc}", file=sys.stderr)
+        return 1
+    board = Board(prefix=args.prefix)
+    inbox = Inbox()
+    started = time.monotonic()
+
+    def until() -> bool:
+        return args.duration is not None and time.monotonic() - started >= args.duration
+
+    try:
+        with watching(session, board, inbox):
+            view_loop(
+                board,
+                inbox,
+                out=sys.stdout,
+                plain=args.plain or not sys.stdout.isatty(),
+                until=until,
+            )
+    except KeyboardInterrupt:
+        pass
+    finally:
+        session.close()
+    return 0
