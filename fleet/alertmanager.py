@@ -386,12 +386,13 @@ class AlertmanagerNotifier:
                 if loop.time() >= next_resend:
                     self._mark_firing_dirty()
                     next_resend = loop.time() + self._resend_interval_s
+                # Both wake-ups are consumed here: the batch below sees what they announced.
                 self._changed.clear()
+                self._recovered.clear()
                 items = self._take_batch()
                 if not items:
                     await _wait_any((self._changed, self._recovered), next_resend - loop.time())
                     continue
-                self._recovered.clear()
                 delivered = await self._post(client, items)
                 del items  # the table holds the latest states; a batch is not kept waiting
                 if delivered:

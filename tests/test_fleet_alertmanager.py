@@ -247,6 +247,20 @@ def test_a_cleared_alarm_is_delivered_when_the_notifier_stops_right_after(
         assert manager.active_ids() == set()
 
 
+def test_an_idle_notifier_sleeps(tmp_path: Path) -> None:
+    """Nothing to send, Alertmanager up and probed: the loops wait, they do not spin."""
+    with alertmanager_with_webhook(tmp_path) as (manager, _webhook):
+        sender = notifier(manager.url, probe_interval_s=0.1)
+        with NotifierThread(sender):
+            wait_for(lambda: sender.health.up, what="probe saw alertmanager")
+            cpu_s, wall_s = time.process_time(), time.monotonic()
+            while time.monotonic() - wall_s < 1.5:  # the window the CPU is measured over
+                time.sleep(0.1)
+            used_s = time.process_time() - cpu_s
+        assert used_s < 0.3, f"{used_s:.2f} s of CPU in 1.5 s idle"
+        assert sender.health.sent_total == 0
+
+
 def test_every_active_alert_is_back_soon_after_alertmanager_restarts(tmp_path: Path) -> None:
     with alertmanager_with_webhook(tmp_path) as (manager, _webhook):
         sender = notifier(manager.url, resend_interval_s=60.0, probe_interval_s=0.5)
