@@ -33,6 +33,9 @@ from gateway.monitor import ArmMonitor, PushState, ReassertReason
 
 _logger = logging.getLogger(__name__)
 
+#: The controller's ``Product_version`` is kept up to this many characters.
+MAX_MODEL_CHARS = 64
+
 
 @dataclass(frozen=True, slots=True)
 class PushPolicy:
@@ -170,7 +173,7 @@ class PushOwner:
             return
         model = reply.get("Product_version")
         if isinstance(model, str):
-            self._monitor.info.model = model
+            self._monitor.info.model = model[:MAX_MODEL_CHARS]
 
     def _set_command(self) -> dict[str, Any]:
         req = self._request
