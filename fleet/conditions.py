@@ -7,6 +7,7 @@ vendor's, as the gateway's error entries carry them (``armada.protocol.codes``).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any, Final
@@ -152,18 +153,22 @@ def overtemp_predicted(joint: int, fit: Fit, in_s: float, rules: ArmRules, now: 
     rate_c_per_min = fit.rate_c_per_s * 60
     text = (
         f"joint {joint} will reach {crit:g} °C in {in_s / 60:.1f} min "
-        f"at {rate_c_per_min:+.2f} °C/min (now {fit.fitted_c:.1f} °C)"
+        f"at {rate_c_per_min:+.2f} °C/min (now {_now_c(fit):.1f} °C)"
     )
     detail = {
         "predicted_at": now + in_s,
         "in_s": round(in_s, 1),
         "rate_c_per_min": round(rate_c_per_min, 3),
-        "temperature_c": round(fit.fitted_c, 2),
+        "temperature_c": round(_now_c(fit), 2),
         "threshold_c": crit,
         "samples": fit.samples,
         "window_s": rules.predict_window_s,
     }
     return Spec("joint_overtemp_predicted", "warning", text, joint=joint, detail=detail)
+
+
+def _now_c(fit: Fit) -> float:
+    return fit.fitted_c if math.isnan(fit.latest_c) else fit.latest_c
 
 
 # --- from silence -----------------------------------------------------------------------

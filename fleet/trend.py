@@ -19,8 +19,13 @@ from typing import Final
 MAX_SAMPLES: Final = 600
 #: A fit needs at least this many samples ...
 MIN_SAMPLES: Final = 5
-#: ... spread over at least this fraction of the window.
+#: ... spread over at least this fraction of the window, or MIN_SPAN_S, whichever is less
+#: (a ramp must be seen within seconds, not only after half a minute).
 MIN_SPAN_FRACTION: Final = 0.5
+MIN_SPAN_S: Final = 8.0
+#: The newest samples over this long must be rising too: a joint that has turned and
+#: cools is not predicted to overheat because the older part of the window rose.
+RECENT_S: Final = 6.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -34,17 +39,24 @@ class Fit:
     #: gateway time of the newest sample
     ts: float
     samples: int
+    #: the newest measured value
+    latest_c: float = math.nan
+    #: the rate over the newest RECENT_S alone (None with too few samples there)
+    recent_rate_c_per_s: float | None = None
 
     def seconds_to(self, threshold_c: float) -> float | None:
-        """Seconds from the newest sample until the line reaches ``threshold_c``.
+        """Seconds from the newest sample until ``threshold_c`` at the fitted rate.
 
-        ``0.0`` when it is already there, ``None`` when it is not rising towards it.
+        From the newest measured value (the line's, where there is none). ``0.0`` when it
+        is already there, ``None`` when it is not rising towards it, now or recently.
         """
-        if self.fitted_c >= threshold_c:
+        now_c = self.fitted_c if math.isnan(self.latest_c) else self.latest_c
+        if now_c >= threshold_c:
             return 0.0
-        if self.rate_c_per_s <= 0:
+        recent = self.recent_rate_c_per_s
+        if self.rate_c_per_s <= 0 or (recent is not None and recent <= 0):
             return None
-        return (threshold_c - self.fitted_c) / self.rate_c_per_s
+        return (threshold_c - now_c) / self.rate_c_per_s
 
 
 class ThermalTrend:
@@ -81,21 +93,40 @@ class ThermalTrend:
         if n < MIN_SAMPLES:
             return None
         t0, t_last = series[0][0], series[-1][0]
-        if t_last - t0 < self.window_s * MIN_SPAN_FRACTION:
+        if t_last - t0 < min(self.window_s * MIN_SPAN_FRACTION, MIN_SPAN_S):
             return None
-        sum_t = sum_y = sum_tt = sum_ty = 0.0
-        for t, y in series:
-            dt = t - t0
-            sum_t += dt
-            sum_y += y
-            sum_tt += dt * dt
-            sum_ty += dt * y
-        denominator = n * sum_tt - sum_t * sum_t
-        if denominator <= 0:
+        line = _least_squares(series)
+        if line is None:
             return None
-        rate = (n * sum_ty - sum_t * sum_y) / denominator
-        intercept = (sum_y - rate * sum_t) / n
-        return Fit(rate, intercept + rate * (t_last - t0), t_last, n)
+        rate, intercept = line
+        recent = [(t, y) for t, y in series if t >= t_last - RECENT_S]
+        recent_line = _least_squares(recent) if len(recent) >= 3 else None
+        return Fit(
+            rate,
+            intercept + rate * (t_last - t0),
+            t_last,
+            n,
+            latest_c=series[-1][1],
+            recent_rate_c_per_s=None if recent_line is None else recent_line[0],
+        )
 
     def clear(self) -> None:
         self._joints = []
+
+
+def _least_squares(series: Sequence[tuple[float, float]]) -> tuple[float, float] | None:
+    """(rate, value at the first sample) of the line through ``series``."""
+    n = len(series)
+    t0 = series[0][0]
+    sum_t = sum_y = sum_tt = sum_ty = 0.0
+    for t, y in series:
+        dt = t - t0
+        sum_t += dt
+        sum_y += y
+        sum_tt += dt * dt
+        sum_ty += dt * y
+    denominator = n * sum_tt - sum_t * sum_t
+    if denominator <= 0:
+        return None
+    rate = (n * sum_ty - sum_t * sum_y) / denominator
+    return rate, (sum_y - rate * sum_t) / n

@@ -331,13 +331,14 @@ def test_overtemp_warning_and_critical_are_two_alarms_with_hysteresis() -> None:
     ]
     for value, expected in steps:
         set_temp(arm, 3, value)
-        events = site.run(3)
-        assert [(e.kind, e.severity, e.state) for e in events] == expected, value
+        events = [e for e in site.run(3) if e.kind == "joint_overtemp"]  # steps rise fast:
+        assert [(e.kind, e.severity, e.state) for e in events] == expected, value  # predicted too
         assert all(e.joint == 3 for e in events)
-    warning = site.events[0]
+    overtemp = [e for e in site.events if e.kind == "joint_overtemp"]
+    warning = overtemp[0]
     assert warning.text == "joint 3 at 60.0 °C, at or above the warning threshold 60 °C"
     assert warning.detail == {"temperature_c": 60.0, "threshold_c": 60.0, "clears_below_c": 57.0}
-    critical = site.events[1]
+    critical = overtemp[1]
     assert critical.id != warning.id
 
 
@@ -371,8 +372,8 @@ def ramp(site: Site, joint: int, start_c: float, rate_c_per_s: float) -> Callabl
 
 def test_a_rising_joint_is_predicted_with_when_then_superseded_by_critical() -> None:
     site = Site("arm1")  # window 60 s, horizon 300 s, crit 70
-    events = site.run(25, ramp(site, 4, 45.0, 0.1))  # 6 °C/min
-    assert events == []  # a fit needs half the window
+    events = site.run(6, ramp(site, 4, 45.0, 0.1))  # 6 °C/min
+    assert events == []  # a fit needs MIN_SPAN_S of samples
     events = site.run(10, ramp(site, 4, 45.0, 0.1))
     predicted = only(events)
     assert (predicted.kind, predicted.severity, predicted.joint) == (
@@ -388,7 +389,7 @@ def test_a_rising_joint_is_predicted_with_when_then_superseded_by_critical() -> 
     assert predicted.text.startswith("joint 4 will reach 70 °C in ")
     assert "+6.00 °C/min" in predicted.text
 
-    events = site.run(260, ramp(site, 4, 45.0, 0.1))  # to 71 °C
+    events = site.run(279, ramp(site, 4, 45.0, 0.1))  # to 71 °C
     assert [(e.kind, e.severity, e.state) for e in events] == [
         ("joint_overtemp", "warning", "raised"),
         ("joint_overtemp", "critical", "raised"),
@@ -895,6 +896,18 @@ def test_each_input_costs_microseconds() -> None:
 # --- the fit -----------------------------------------------------------------------------
 
 
+def test_a_joint_that_turned_and_cools_is_not_predicted() -> None:
+    trend = ThermalTrend(window_s=60)
+    for second in range(40):  # rising 1 °C/s for 40 s, then cooling for 8 s
+        trend.add(START + second, [30.0 + second])
+    for second in range(40, 48):
+        trend.add(START + second, [69.0 - 2 * (second - 39)])
+    fit = trend.fit(1)
+    assert fit is not None and fit.rate_c_per_s > 0  # the window as a whole still rose
+    assert fit.recent_rate_c_per_s is not None and fit.recent_rate_c_per_s < 0
+    assert fit.seconds_to(70) is None
+
+
 def test_the_fit_is_least_squares_over_the_window() -> None:
     trend = ThermalTrend(window_s=60)
     for second in range(100):
@@ -905,7 +918,8 @@ def test_the_fit_is_least_squares_over_the_window() -> None:
     assert fit.samples == 61  # the last 60 s, both ends in
     assert fit.rate_c_per_s == pytest.approx(0.2, abs=0.002)
     assert fit.fitted_c == pytest.approx(40 + 0.2 * 99, abs=0.1)
-    assert fit.seconds_to(70) == pytest.approx((70 - fit.fitted_c) / fit.rate_c_per_s)
+    assert fit.latest_c == 40 + 0.2 * 99 + 0.5  # from the newest measured value
+    assert fit.seconds_to(70) == pytest.approx((70 - fit.latest_c) / fit.rate_c_per_s)
     assert trend.fit(2) is None  # never a finite sample
     flat = trend.fit(3)
     assert flat is not None and flat.rate_c_per_s == 0 and flat.seconds_to(70) is None
@@ -915,12 +929,12 @@ def test_the_fit_is_least_squares_over_the_window() -> None:
     assert trend.fit(1) is None
 
 
-def test_the_fit_waits_for_half_a_window_and_thins_a_fast_feed() -> None:
+def test_the_fit_waits_for_a_few_seconds_of_samples_and_thins_a_fast_feed() -> None:
     trend = ThermalTrend(window_s=60)
-    for tenth in range(290):
+    for tenth in range(79):
         trend.add(START + tenth / 10, [30.0 + tenth / 100])
-    assert trend.fit(1) is None  # 28.9 s of samples
-    for tenth in range(290, 2000):
+    assert trend.fit(1) is None  # 7.8 s of samples, under MIN_SPAN_S
+    for tenth in range(79, 2000):
         trend.add(START + tenth / 10, [30.0 + tenth / 100])
     fit = trend.fit(1)
     assert fit is not None and fit.samples <= MAX_SAMPLES
