@@ -23,6 +23,9 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "gateway": ("gateway.cli", "own each arm's realtime push and republish it on Zenoh"),
     "demo": ("armada.demo", "run simulated arms and a gateway on 127.0.0.1 with a live printout"),
     "router": ("armada.router", "run a Zenoh router for gateways, the fleet service and the CLI"),
+    "fleet": ("fleet.cli:fleet", "watch every arm's stream on Zenoh and raise alarms"),
+    "alarms": ("fleet.cli:alarms", "list the fleet service's alarms (active or history)"),
+    "ack": ("fleet.cli:ack", "acknowledge an alarm of the fleet service"),
 }
 
 

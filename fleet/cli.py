@@ -1,0 +1,383 @@
+"""``armada fleet``, ``armada alarms``, ``armada ack``: arguments, and the small Zenoh client.
+
+``armada fleet --config FILE`` runs the fleet service. ``armada alarms`` and ``armada ack``
+talk to a running one over Zenoh as a client of any endpoint that reaches it (the site's
+router, or the service's own listen endpoint), through its queryables ``fleet/alarms`` and
+``fleet/ack`` (``armada.keys``). Building the parser imports neither Zenoh nor the service.
+
+Exit status: 0 success; 1 the service refused (an unknown alarm) or failed; 2 bad arguments
+or configuration; 3 no Zenoh router, or no fleet service, reachable within ``--timeout``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import getpass
+import json
+import re
+import sys
+import time
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
+from datetime import datetime
+from pathlib import Path
+from typing import TYPE_CHECKING, NamedTuple
+
+from armada import keys, payloads
+
+if TYPE_CHECKING:
+    import zenoh
+
+EXIT_REFUSED = 1
+EXIT_CONFIG = 2
+EXIT_UNREACHABLE = 3
+DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
+DEFAULT_TIMEOUT_S = 3.0
+#: Pause between two attempts to open the client session while the router is not up.
+RETRY_DELAY_S = 0.2
+#: How often the querier's matching status is polled while the service is not seen yet.
+MATCH_POLL_S = 0.02
+#: Characters that would split a selector's parameters (``id=..;by=..``).
+_SELECTOR_SEPARATORS = frozenset(";=&#")
+_SECONDS_AGO = re.compile(r"(\d+(?:\.\d*)?)\s*([smhd]?)")
+_UNIT_S = {"": 1.0, "s": 1.0, "m": 60.0, "h": 3600.0, "d": 86400.0}
+
+
+class Subcommand(NamedTuple):
+    """What ``armada.cli`` needs of a subcommand."""
+
+    add_arguments: Callable[[argparse.ArgumentParser], None]
+    run: Callable[[argparse.Namespace], int]
+
+
+class UnreachableError(Exception):
+    """No router, or no fleet service, answered within the timeout."""
+
+
+class RefusedError(Exception):
+    """The fleet service answered with an error."""
+
+
+# --- armada fleet --------------------------------------------------------------------------
+
+
+def _add_fleet_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--config", required=True, type=Path, metavar="FILE", help="fleet configuration (TOML)"
+    )
+    parser.add_argument(
+        "--check",
+        action="store_true",
+        help="validate the configuration, print a summary and exit (0 valid, 2 invalid)",
+    )
+
+
+def _run_fleet(args: argparse.Namespace) -> int:
+    from fleet.config import load_fleet_config  # noqa: PLC0415
+    from gateway.errors import ConfigError  # noqa: PLC0415
+
+    try:
+        config = load_fleet_config(args.config)
+    except ConfigError as exc:
+        print(f"armada fleet: invalid configuration\n{exc}", file=sys.stderr)
+        return EXIT_CONFIG
+    if args.check:
+        zenoh_cfg = config.zenoh
+        endpoints = ", ".join([*zenoh_cfg.connect, *zenoh_cfg.listen]) or "no endpoints"
+        alertmanager = config.alertmanager.url or "no Alertmanager"
+        print(
+            f"{args.config}: valid; fleet {config.fleet.id}; zenoh {zenoh_cfg.mode} "
+            f"({endpoints}); journal {config.journal.path}; {alertmanager}"
+        )
+        return 0
+    from fleet.runner import run_until_signalled  # noqa: PLC0415
+
+    return run_until_signalled(config)
+
+
+fleet = Subcommand(_add_fleet_arguments, _run_fleet)
+
+
+# --- arguments of armada alarms / armada ack -----------------------------------------------
+
+
+def parse_since(text: str, *, now: Callable[[], float] = time.time) -> float:
+    """``--since``: ISO 8601 (local time without an offset) or seconds ago -> Unix seconds."""
+    ago = _SECONDS_AGO.fullmatch(text.strip())
+    if ago:
+        return now() - float(ago[1]) * _UNIT_S[ago[2]]
+    try:
+        moment = datetime.fromisoformat(text.strip())
+    except ValueError:
+        raise ValueError(
+            f"{text!r} is neither ISO 8601 (2025-06-01T08:00:00) nor seconds ago (90, 15m, 2h, 1d)"
+        ) from None
+    if moment.tzinfo is None:
+        moment = moment.astimezone()  # a naive time is the local time
+    return moment.timestamp()
+
+
+def _since_argument(text: str) -> float:
+    try:
+        return parse_since(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from exc
+
+
+def _parameter_argument(text: str) -> str:
+    """An id or name that travels as a selector parameter: no separators, not empty."""
+    if not text or _SELECTOR_SEPARATORS & set(text):
+        raise argparse.ArgumentTypeError(f"{text!r}: must not be empty or contain ; = & #")
+    return text
+
+
+def _add_connection_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--connect",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help=f"Zenoh endpoint that reaches the fleet service, repeatable "
+        f"(default: {DEFAULT_CONNECT})",
+    )
+    parser.add_argument(
+        "--prefix", default="", metavar="P", help="the service's [zenoh] key_prefix (default: none)"
+    )
+    parser.add_argument(
+        "--timeout",
+        type=float,
+        default=DEFAULT_TIMEOUT_S,
+        metavar="SECONDS",
+        help="how long to look for the router and the service (default: %(default)s)",
+    )
+
+
+def _add_alarms_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--active", action="store_true", help="only alarms not cleared (default: cleared ones too)"
+    )
+    parser.add_argument("--arm", type=_parameter_argument, metavar="ID", help="only this arm")
+    parser.add_argument(
+        "--since",
+        type=_since_argument,
+        metavar="T",
+        help="only alarms with a transition since T: an ISO 8601 time (2025-06-01T08:00, local "
+        "unless it has an offset or Z) or seconds ago (90; or 90s, 15m, 2h, 1d)",
+    )
+    parser.add_argument("--json", action="store_true", help="print a JSON list, not a table")
+    _add_connection_arguments(parser)
+
+
+def _add_ack_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "alarm_id", type=_parameter_argument, metavar="ALARM_ID", help="as `armada alarms` shows it"
+    )
+    parser.add_argument(
+        "--by", type=_parameter_argument, metavar="NAME", help="who acknowledges (default: $USER)"
+    )
+    _add_connection_arguments(parser)
+
+
+# --- the client ----------------------------------------------------------------------------
+
+
+def _client_config(connect: Sequence[str]) -> zenoh.Config:
+    import zenoh  # noqa: PLC0415
+
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"client"')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    return conf
+
+
+@contextmanager
+def client_session(connect: Sequence[str], deadline: float) -> Iterator[zenoh.Session]:
+    """A Zenoh client of ``connect``, retried until ``deadline`` (monotonic) while it is down."""
+    import zenoh  # noqa: PLC0415
+
+    from armada.router import zenoh_error_text  # noqa: PLC0415
+
+    conf = _client_config(connect)  # a bad endpoint fails here, once
+    while True:
+        try:
+            session = zenoh.open(conf)
+            break
+        except zenoh.ZError as exc:
+            if time.monotonic() + RETRY_DELAY_S >= deadline:
+                raise UnreachableError(
+                    f"no Zenoh router reachable at {', '.join(connect)}: {zenoh_error_text(exc)}"
+                ) from exc
+            time.sleep(RETRY_DELAY_S)
+    try:
+        yield session
+    finally:
+        session.close()
+
+
+def ask(
+    session: zenoh.Session, key: str, parameters: dict[str, str], deadline: float
+) -> list[bytes]:
+    """Every fleet service's answer to one query; UnreachableError when none answers."""
+    import zenoh  # noqa: PLC0415
+
+    querier = session.declare_querier(
+        key,
+        target=zenoh.QueryTarget.ALL,
+        consolidation=zenoh.ConsolidationMode.NONE,
+        timeout=max(0.1, deadline - time.monotonic()),
+    )
+    try:
+        while not querier.matching_status:  # declarations reach a new client after a moment
+            if time.monotonic() >= deadline:
+                raise UnreachableError(f"no fleet service answered on {key}")
+            time.sleep(MATCH_POLL_S)
+        answers: list[bytes] = []
+        errors: list[str] = []
+        for reply in querier.get(parameters=parameters):
+            if reply.ok is not None:
+                answers.append(reply.ok.payload.to_bytes())
+            elif reply.err is not None:
+                errors.append(reply.err.payload.to_string())
+    finally:
+        querier.undeclare()
+    if not answers and errors:
+        raise RefusedError("; ".join(errors))
+    if not answers:
+        raise UnreachableError(f"no fleet service answered on {key} in time")
+    return answers
+
+
+def _latest_per_alarm(events: Sequence[payloads.AlarmEvent]) -> list[payloads.AlarmEvent]:
+    """One row per alarm: its newest transition (by seq, then by order), oldest alarm first."""
+    latest: dict[str, payloads.AlarmEvent] = {}
+    for event in events:
+        known = latest.get(event.id)
+        if known is None or event.seq >= known.seq:
+            latest[event.id] = event
+    return sorted(latest.values(), key=lambda e: (e.raised_at, e.id))
+
+
+def _when(ts: float | None) -> str:
+    return "-" if ts is None else datetime.fromtimestamp(ts).strftime("%Y-%m-%d %H:%M:%S")
+
+
+def format_table(alarms: Sequence[payloads.AlarmEvent]) -> str:
+    """A fixed-width table, one alarm per line; the text last (it is the longest)."""
+    if not alarms:
+        return "no alarms"
+    header = ("ID", "ARM", "KIND", "SEVERITY", "STATE", "RAISED", "CLEARED", "CODE", "JOINT")
+    rows = [
+        (
+            a.id,
+            a.arm,
+            a.kind,
+            a.severity,
+            f"{a.state} by {a.acked_by}" if a.state == "acknowledged" and a.acked_by else a.state,
+            _when(a.raised_at),
+            _when(a.cleared_at),
+            a.hex or ("-" if a.code is None else str(a.code)),
+            "-" if a.joint is None else str(a.joint),
+        )
+        for a in alarms
+    ]
+    widths = [max(len(row[i]) for row in (header, *rows)) for i in range(len(header))]
+    lines = ["  ".join(c.ljust(w) for c, w in zip(header, widths, strict=True)) + "  TEXT"]
+    lines.extend(
+        "  ".join(c.ljust(w) for c, w in zip(row, widths, strict=True)) + f"  {alarm.text}"
+        for row, alarm in zip(rows, alarms, strict=True)
+    )
+    return "\n".join(lines)
+
+
+def list_alarms(
+    *,
+    connect: Sequence[str],
+    prefix: str,
+    timeout_s: float,
+    active: bool,
+    arm: str | None,
+    since: float | None,
+    as_json: bool,
+) -> int:
+    parameters: dict[str, str] = {}
+    if not active:
+        parameters["all"] = "true"
+    if arm:
+        parameters["arm"] = arm
+    if since is not None:
+        parameters["since"] = f"{since:.3f}"
+    deadline = time.monotonic() + timeout_s
+    try:
+        with client_session(connect, deadline) as session:
+            answers = ask(session, keys.fleet_alarms_key(prefix), parameters, deadline)
+        events = [payloads.AlarmEvent.model_validate(e) for a in answers for e in json.loads(a)]
+    except UnreachableError as exc:
+        print(f"armada alarms: {exc}", file=sys.stderr)
+        return EXIT_UNREACHABLE
+    except (RefusedError, ValueError) as exc:  # ValueError: an answer that does not decode
+        print(f"armada alarms: {exc}", file=sys.stderr)
+        return EXIT_REFUSED
+    rows = _latest_per_alarm(events)
+    if as_json:
+        print(json.dumps([row.model_dump(mode="json", exclude_none=True) for row in rows]))
+    else:
+        print(format_table(rows))
+    return 0
+
+
+def acknowledge(
+    alarm_id: str, *, by: str, connect: Sequence[str], prefix: str, timeout_s: float
+) -> int:
+    deadline = time.monotonic() + timeout_s
+    try:
+        with client_session(connect, deadline) as session:
+            answers = ask(session, keys.fleet_ack_key(prefix), {"id": alarm_id, "by": by}, deadline)
+        replies = [payloads.AckReply.decode(answer) for answer in answers]
+    except UnreachableError as exc:
+        print(f"armada ack: {exc}", file=sys.stderr)
+        return EXIT_UNREACHABLE
+    except (RefusedError, ValueError) as exc:
+        print(f"armada ack: {exc}", file=sys.stderr)
+        return EXIT_REFUSED
+    for reply in replies:
+        if reply.ok and reply.alarm is not None:
+            a = reply.alarm
+            print(f"acknowledged {a.id} by {by}: {a.arm} {a.kind} ({a.severity}): {a.text}")
+            return 0
+    errors = "; ".join(r.error or "refused" for r in replies)
+    print(f"armada ack: {alarm_id}: {errors}", file=sys.stderr)
+    return EXIT_REFUSED
+
+
+def _default_user() -> str:
+    try:
+        return getpass.getuser()
+    except (KeyError, OSError):
+        return "unknown"
+
+
+def _run_alarms(args: argparse.Namespace) -> int:
+    return list_alarms(
+        connect=args.connect or [DEFAULT_CONNECT],
+        prefix=args.prefix,
+        timeout_s=args.timeout,
+        active=args.active,
+        arm=args.arm,
+        since=args.since,
+        as_json=args.json,
+    )
+
+
+def _run_ack(args: argparse.Namespace) -> int:
+    return acknowledge(
+        args.alarm_id,
+        by=args.by or _default_user(),
+        connect=args.connect or [DEFAULT_CONNECT],
+        prefix=args.prefix,
+        timeout_s=args.timeout,
+    )
+
+
+alarms = Subcommand(_add_alarms_arguments, _run_alarms)
+ack = Subcommand(_add_ack_arguments, _run_ack)

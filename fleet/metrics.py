@@ -1,0 +1,158 @@
+"""The fleet service's Prometheus metrics, read from a snapshot of its state at scrape time.
+
+``FleetCollector.collect`` asks the service for a :class:`FleetSnapshot` (taken on the
+service's event loop, so it is consistent) and builds fresh metric families from it;
+nothing is updated per sample or per transition for metrics. A scrape while the service is
+starting or stopping (no snapshot) exports only ``armada_fleet_up 0``.
+
+Metrics (all documented in docs/fleet.md, section Metrics):
+
+    armada_fleet_up                                  1 while the service runs
+    armada_fleet_alarms_active{arm,kind,severity}    active (not cleared) alarms
+    armada_fleet_arms                                arms the service knows
+    armada_fleet_arms_online                         of them, online
+    armada_fleet_alarm_transitions_total{kind,state} transitions since start
+    armada_fleet_bad_payloads_total{key}             payloads that did not decode
+    armada_fleet_journal_up                          1 while the journal takes writes
+    armada_fleet_journal_write_errors_total          failed appends / marks
+    armada_fleet_publish_errors_total                failed Zenoh publications
+    armada_fleet_alertmanager_*                      the notifier's health (when configured)
+"""
+
+from __future__ import annotations
+
+import logging
+from collections import Counter
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from dataclasses import dataclass
+
+from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, Metric
+from prometheus_client.registry import Collector
+
+from armada.payloads import AlarmEvent, ArmSummary
+from fleet.alertmanager import AlertmanagerHealth
+from gateway.metrics import MetricsServer, serve_collector
+
+_logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class FleetSnapshot:
+    """The service's state at one moment, as the metrics read it."""
+
+    active: Sequence[AlarmEvent]
+    arms: Sequence[ArmSummary]
+    #: (kind, state) -> transitions published since start
+    transitions: Mapping[tuple[str, str], int]
+    #: key expression -> payloads refused (bounded: see fleet.service.MAX_TRACKED_KEYS)
+    bad_payloads: Mapping[str, int]
+    journal_up: bool
+    journal_write_errors: int
+    publish_errors: int
+    alertmanager: AlertmanagerHealth | None = None
+
+
+class FleetCollector(Collector):
+    """Builds the fleet metrics from ``source()`` each scrape (None: service not running)."""
+
+    def __init__(self, source: Callable[[], FleetSnapshot | None]) -> None:
+        self._source = source
+
+    def collect(self) -> Iterator[Metric]:
+        try:
+            snapshot = self._source()
+        except Exception:
+            _logger.warning("metrics: cannot take the fleet snapshot", exc_info=True)
+            snapshot = None
+        up = GaugeMetricFamily("armada_fleet_up", "1 while the fleet service runs")
+        up.add_metric([], 0.0 if snapshot is None else 1.0)
+        yield up
+        if snapshot is not None:
+            yield from _families(snapshot)
+
+
+def _families(s: FleetSnapshot) -> Iterator[Metric]:
+    active = GaugeMetricFamily(
+        "armada_fleet_alarms_active",
+        "Active (raised or acknowledged, not cleared) alarms",
+        labels=["arm", "kind", "severity"],
+    )
+    for (arm, kind, severity), count in sorted(
+        Counter((a.arm, a.kind, a.severity) for a in s.active).items()
+    ):
+        active.add_metric([arm, kind, severity], count)
+    yield active
+    arms = GaugeMetricFamily("armada_fleet_arms", "Arms the fleet service knows")
+    arms.add_metric([], len(s.arms))
+    yield arms
+    online = GaugeMetricFamily("armada_fleet_arms_online", "Arms online (streaming, not silent)")
+    online.add_metric([], sum(1 for a in s.arms if a.online))
+    yield online
+    transitions = CounterMetricFamily(
+        "armada_fleet_alarm_transitions",
+        "Alarm transitions committed and published since the service started",
+        labels=["kind", "state"],
+    )
+    for (alarm_kind, state), count in sorted(s.transitions.items()):
+        transitions.add_metric([alarm_kind, state], count)
+    yield transitions
+    bad = CounterMetricFamily(
+        "armada_fleet_bad_payloads",
+        "Payloads on the watched keys that did not decode or did not fit (never alarmed on)",
+        labels=["key"],
+    )
+    for key, count in sorted(s.bad_payloads.items()):
+        bad.add_metric([key], count)
+    yield bad
+    yield _gauge("armada_fleet_journal_up", "1 while the journal takes writes", s.journal_up)
+    yield _counter(
+        "armada_fleet_journal_write_errors",
+        "Journal appends or publish marks that failed",
+        s.journal_write_errors,
+    )
+    yield _counter(
+        "armada_fleet_publish_errors", "Alarm events Zenoh refused to publish", s.publish_errors
+    )
+    if s.alertmanager is not None:
+        yield from _alertmanager_families(s.alertmanager)
+
+
+def _alertmanager_families(h: AlertmanagerHealth) -> Iterator[Metric]:
+    yield _gauge(
+        "armada_fleet_alertmanager_up", "1 while Alertmanager answers and takes alerts", h.up
+    )
+    if h.last_success_ts is not None:
+        yield _gauge(
+            "armada_fleet_alertmanager_last_success_timestamp_seconds",
+            "Time (Unix) of the last successful POST to Alertmanager",
+            h.last_success_ts,
+        )
+    yield _counter("armada_fleet_alertmanager_sent", "Alerts delivered", h.sent_total)
+    yield _counter("armada_fleet_alertmanager_failed", "Failed POSTs", h.failed_total)
+    yield _counter(
+        "armada_fleet_alertmanager_dropped", "Alarms dropped from the full queue", h.dropped_total
+    )
+    yield _gauge("armada_fleet_alertmanager_queued", "Alarm states waiting for delivery", h.queued)
+
+
+def _gauge(name: str, documentation: str, value: float) -> GaugeMetricFamily:
+    family = GaugeMetricFamily(name, documentation)
+    family.add_metric([], float(value))
+    return family
+
+
+def _counter(name: str, documentation: str, value: float) -> CounterMetricFamily:
+    family = CounterMetricFamily(name, documentation)
+    family.add_metric([], float(value))
+    return family
+
+
+def start_metrics_server(
+    source: Callable[[], FleetSnapshot | None], *, host: str, port: int
+) -> MetricsServer:
+    """Serve the fleet metrics on host:port (0: a free port) with the gateway's hardened
+    HTTP server (timeouts, bounded connections); ``MetricsListenError`` when it cannot bind.
+    """
+    server = serve_collector(FleetCollector(source), host=host, port=port)
+    _logger.info("fleet metrics on http://%s:%d/metrics", host, server.port)
+    return server

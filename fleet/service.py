@@ -1,0 +1,651 @@
+"""The fleet service: every arm's stream in, alarm transitions out. The composition root.
+
+    Zenoh subscribers  arm/*/errors|status|link|thermal, liveliness arm/*/alive (with history)
+        --loop.call_soon_threadsafe-->  PayloadInputs.decode (bounded, counted, never raises)
+        -->  AlarmEngine.on_*   and, 10 times a second, AlarmEngine.tick
+    AlarmEngine.drain  -->  Journal.append (committed first)  -->  AlarmPublisher.put
+                       -->  Journal.mark_published  -->  AlertmanagerNotifier.update
+    queryables fleet/alarms, fleet/arms, fleet/ack  --call_soon_threadsafe-->  answered on the loop
+    /metrics  -->  FleetCollector  -->  snapshot() taken on the loop
+
+Everything that touches the engine or the journal runs on the event loop's thread; Zenoh's
+threads only hand samples and queries over. Nothing imports this module except the CLI's
+runner and the tests.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import concurrent.futures
+import contextlib
+import logging
+import threading
+import time
+from collections import Counter
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from typing import Any, Final, get_args
+
+import zenoh
+from pydantic import ValidationError
+from zenoh import ext
+
+from armada import keys, payloads
+from fleet.alertmanager import AlertmanagerNotifier
+from fleet.config import FleetConfig
+from fleet.errors import FleetError, JournalError, UnknownAlarmError
+from fleet.journal import Journal
+from fleet.metrics import FleetSnapshot, start_metrics_server
+from fleet.rules import AlarmEngine
+from gateway.errors import GatewayError
+from gateway.metrics import MetricsServer
+from gateway.session import build_zenoh_config
+
+_logger = logging.getLogger(__name__)
+
+#: How often the engine's time-driven work runs (offline, clear_after, predictions).
+TICK_S: Final = 0.1
+#: The gateway keys the service reads (never the 200 Hz telemetry keys).
+WATCHED_KEYS: Final[tuple[keys.EventKey, ...]] = keys.EVENT_KEYS
+#: Bounds on what comes from outside.
+MAX_PAYLOAD_BYTES: Final = 64 * 1024
+MAX_ARMS: Final = 1000
+MAX_TRACKED_KEYS: Final = 1024
+OTHER_KEYS: Final = "<other>"
+MAX_HISTORY_ROWS: Final = 1000
+MAX_ALARM_ID_CHARS: Final = 128
+MAX_ACKED_BY_CHARS: Final = 64
+#: Transitions each (arm, kind) publisher keeps for late joiners (zenoh.ext cache).
+CACHE_SAMPLES: Final = 32
+#: Period of the advanced publishers' sporadic heartbeat (sample-miss detection).
+HEARTBEAT_S: Final = 1.0
+#: Pause between two attempts to open a client session while its router is down.
+OPEN_RETRY_S: Final = 0.5
+SNAPSHOT_TIMEOUT_S: Final = 2.0
+JSON: Final = zenoh.Encoding.APPLICATION_JSON
+_KINDS: Final = frozenset(get_args(payloads.AlarmKind))
+
+
+class _BadQueryError(Exception):
+    """A query's parameters do not make sense; the message is the error reply."""
+
+
+class PayloadInputs:
+    """Decodes what arrives on the watched keys; refuses and counts what does not fit.
+
+    A refused payload is counted under its key (at most ``MAX_TRACKED_KEYS`` keys, then
+    ``<other>``) and logged once when its key goes from good to bad, once when it recovers.
+    """
+
+    def __init__(self, *, prefix: str) -> None:
+        self._prefix = prefix
+        self._models: dict[str, type[payloads.Sample]] = {
+            name: payloads.ARM_PAYLOADS[name] for name in WATCHED_KEYS
+        }
+        self.bad_total: Counter[str] = Counter()
+        self._failing: dict[str, str] = {}  # key -> reason, while its last payload was bad
+        self._arms: set[str] = set()
+
+    def decode(self, name: str, key: str, data: bytes) -> payloads.Sample | None:
+        """The payload as its model, or None (counted) when it is malformed or unexpected."""
+        checked = self._check(name, key, data)
+        if isinstance(checked, str):
+            self._refuse(key, checked)
+            return None
+        if key in self._failing:
+            del self._failing[key]
+            _logger.info("%s: payloads decode again", key)
+        return checked
+
+    def _check(self, name: str, key: str, data: bytes) -> payloads.Sample | str:
+        """The decoded payload, or why it is refused."""
+        parsed = keys.parse_arm_key(key, self._prefix)
+        if parsed is None or parsed[1] != name:
+            return "not a gateway key"
+        arm = parsed[0]
+        if len(data) > MAX_PAYLOAD_BYTES:
+            return f"{len(data)} bytes, over {MAX_PAYLOAD_BYTES}"
+        try:
+            message = self._models[name].decode(data)
+        except ValidationError as exc:
+            first = exc.errors(include_url=False)[0]
+            where = ".".join(str(p) for p in first["loc"]) or "payload"
+            return f"{where}: {first['msg']}"
+        if message.arm != arm:
+            return f"arm {message.arm!r} in the payload of {arm!r}"
+        if not self.admit(arm):
+            return f"over {MAX_ARMS} arms"
+        return message
+
+    def admit(self, arm: str) -> bool:
+        """Whether this arm may be tracked (a known one, or room for a new one)."""
+        if arm in self._arms:
+            return True
+        if len(self._arms) >= MAX_ARMS:
+            return False
+        self._arms.add(arm)
+        return True
+
+    def _refuse(self, key: str, reason: str) -> None:
+        counted = key if key in self.bad_total or len(self.bad_total) < MAX_TRACKED_KEYS else None
+        self.bad_total[counted or OTHER_KEYS] += 1
+        if counted is not None and key not in self._failing:
+            if len(self._failing) < MAX_TRACKED_KEYS:
+                self._failing[key] = reason
+            _logger.warning("%s: payload refused (%s); counting, not alarming", key, reason)
+
+
+class AlarmPublisher:
+    """One zenoh.ext advanced publisher per (arm, kind), declared on first use.
+
+    Reliable, BLOCK, INTERACTIVE_HIGH; a cache of ``CACHE_SAMPLES`` transitions for late
+    joiners, publisher detection, and a sporadic heartbeat so subscribers detect a missed
+    last sample. At most ``MAX_ARMS`` x 8 publishers (arms are bounded by PayloadInputs).
+    """
+
+    def __init__(self, *, session: zenoh.Session, prefix: str) -> None:
+        self._session = session
+        self._prefix = prefix
+        self._publishers: dict[tuple[str, str], ext.AdvancedPublisher] = {}
+
+    def put(self, event: payloads.AlarmEvent) -> None:
+        """Publish one transition; zenoh.ZError when Zenoh refuses."""
+        publisher = self._publishers.get((event.arm, event.kind))
+        if publisher is None:
+            publisher = ext.declare_advanced_publisher(
+                self._session,
+                keys.fleet_alarm_key(event.arm, event.kind, self._prefix),
+                encoding=JSON,
+                congestion_control=zenoh.CongestionControl.BLOCK,
+                priority=zenoh.Priority.INTERACTIVE_HIGH,
+                reliability=zenoh.Reliability.RELIABLE,
+                cache=ext.CacheConfig(CACHE_SAMPLES),
+                sample_miss_detection=ext.MissDetectionConfig(
+                    heartbeat=None, sporadic_heartbeat=HEARTBEAT_S
+                ),
+                publisher_detection=True,
+            )
+            self._publishers[(event.arm, event.kind)] = publisher
+        publisher.put(event.encode())
+
+    def close(self) -> None:
+        for publisher in self._publishers.values():
+            with contextlib.suppress(zenoh.ZError):
+                publisher.undeclare()
+        self._publishers.clear()
+
+
+@dataclass
+class _Health:
+    """Failures counted on the loop and logged once per change of state."""
+
+    journal_up: bool = True
+    journal_write_errors: int = 0
+    publish_errors: int = 0
+    publishing: bool = True
+    engine_failing: bool = False
+
+
+class FleetService:
+    """Runs until ``stop()``; ``ready`` is set once it watches the stream."""
+
+    def __init__(self, config: FleetConfig, *, clock: Callable[[], float] = time.time) -> None:
+        self.config = config
+        self.ready = threading.Event()
+        #: The bound Prometheus port (``[metrics] listen`` may ask for 0), once ready.
+        self.metrics_port: int | None = None
+        self._clock = clock
+        self._prefix = config.zenoh.key_prefix
+        self._inputs = PayloadInputs(prefix=self._prefix)
+        self._health = _Health()
+        self._transitions: Counter[tuple[str, str]] = Counter()
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._stop: asyncio.Event | None = None
+        self._engine: AlarmEngine | None = None
+        self._journal: Journal | None = None
+        self._publisher: AlarmPublisher | None = None
+        self._notifier: AlertmanagerNotifier | None = None
+        #: True between set-up and tear-down: handed-over work runs only then
+        self._serving = False
+
+    # --- lifecycle -------------------------------------------------------------------------
+
+    def stop(self) -> None:
+        """Thread-safe: ask ``run`` to finish."""
+        loop, stop = self._loop, self._stop
+        if loop is not None and stop is not None:
+            with contextlib.suppress(RuntimeError):  # the loop already closed
+                loop.call_soon_threadsafe(stop.set)
+
+    async def run(self) -> None:
+        self._loop = asyncio.get_running_loop()
+        self._stop = asyncio.Event()
+        cfg = self.config
+        with contextlib.ExitStack() as stack:
+            journal = Journal.open(cfg.journal.path, max_rows=cfg.journal.max_rows)
+            stack.callback(journal.close)
+            self._journal = journal
+            self._engine = AlarmEngine(rules=cfg.rules, fleet_id=cfg.fleet.id, clock=self._clock)
+            session = await self._open_session()
+            if session is None:
+                return  # stopped while waiting for the router
+            stack.callback(session.close)
+            self._publisher = AlarmPublisher(session=session, prefix=self._prefix)
+            stack.callback(self._publisher.close)
+            if cfg.alertmanager.url:
+                self._notifier = AlertmanagerNotifier(
+                    url=cfg.alertmanager.url,
+                    fleet_id=cfg.fleet.id,
+                    resend_interval_s=cfg.alertmanager.resend_interval_s,
+                    timeout_s=cfg.alertmanager.timeout_s,
+                    queue_limit=cfg.alertmanager.queue_limit,
+                    clock=self._clock,
+                )
+            self._restore(journal)
+            self._serving = True  # before the inputs: the liveliness history comes at once
+            stack.callback(self._end_serving)
+            stack.enter_context(self._declare_inputs(session))
+            metrics = self._start_metrics()
+            stack.callback(metrics.close)
+            _logger.info(
+                "fleet %s watching %s (zenoh %s); journal %s",
+                cfg.fleet.id,
+                keys.arm_selector("{" + ",".join(WATCHED_KEYS) + "}", prefix=self._prefix),
+                cfg.zenoh.mode,
+                cfg.journal.path,
+            )
+            self.ready.set()
+            await self._serve()
+        _logger.info("fleet %s stopped", cfg.fleet.id)
+
+    def _end_serving(self) -> None:
+        self._serving = False  # what Zenoh still hands over is dropped from now on
+
+    async def _open_session(self) -> zenoh.Session | None:
+        """The Zenoh session; a client waits (interruptibly) until its router is up."""
+        assert self._stop is not None
+        cfg = self.config.zenoh
+        attempt = 0
+        while not self._stop.is_set():
+            attempt += 1
+            try:
+                return await asyncio.to_thread(zenoh.open, build_zenoh_config(cfg))
+            except zenoh.ZError as exc:
+                if cfg.mode != "client":
+                    raise FleetServiceError(f"cannot open the Zenoh session: {exc}") from exc
+                level = logging.WARNING if attempt == 1 else logging.DEBUG
+                _logger.log(level, "zenoh router not reachable yet (attempt %d): %s", attempt, exc)
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(self._stop.wait(), OPEN_RETRY_S)
+        return None
+
+    def _restore(self, journal: Journal) -> None:
+        """Publish what the last run committed but did not publish; hand the engine its alarms."""
+        assert self._engine is not None
+        for event in self._journal_read(journal.unpublished, []):
+            self._publish(event)
+            self._mark_published(event)
+        active = self._journal_read(journal.active, [])
+        self._engine.restore(active)
+        for event in active:
+            self._inputs.admit(event.arm)
+        if self._notifier is not None:
+            self._notifier.resync(active)
+            for event in active:
+                if event.kind == "arm_offline":
+                    self._notifier.set_offline(event.arm, True)
+        if active:
+            _logger.info("restored %d active alarm(s) from the journal", len(active))
+
+    @contextlib.contextmanager
+    def _declare_inputs(self, session: zenoh.Session) -> Iterator[None]:
+        """Subscribers, the liveliness subscriber and the queryables, undeclared on exit."""
+        declared: list[Any] = []
+        try:
+            for name in WATCHED_KEYS:
+                selector = keys.arm_selector(name, prefix=self._prefix)
+                declared.append(session.declare_subscriber(selector, self._sample_handler(name)))
+            declared.append(
+                session.liveliness().declare_subscriber(
+                    keys.alive_selector(self._prefix), self._on_alive_sample, history=True
+                )
+            )
+            for key, answer in (
+                (keys.fleet_alarms_key(self._prefix), self._answer_alarms),
+                (keys.fleet_arms_key(self._prefix), self._answer_arms),
+                (keys.fleet_ack_key(self._prefix), self._answer_ack),
+            ):
+                declared.append(
+                    session.declare_queryable(key, self._query_handler(key, answer), complete=True)
+                )
+            yield
+        finally:
+            for entity in reversed(declared):
+                with contextlib.suppress(zenoh.ZError):
+                    entity.undeclare()
+
+    def _start_metrics(self) -> MetricsServer:
+        m = self.config.metrics
+        try:
+            server = start_metrics_server(self.snapshot, host=m.listen_host, port=m.listen_port)
+        except GatewayError as exc:
+            raise FleetServiceError(str(exc)) from exc
+        self.metrics_port = server.port
+        return server
+
+    async def _serve(self) -> None:
+        assert self._stop is not None
+        async with asyncio.TaskGroup() as tasks:
+            runners = [tasks.create_task(self._tick_loop(), name="armada.fleet.tick")]
+            if self._notifier is not None:
+                runners.append(
+                    tasks.create_task(self._notifier.run(), name="armada.fleet.alertmanager")
+                )
+            await self._stop.wait()
+            for task in runners:
+                task.cancel()
+
+    # --- inputs (Zenoh threads hand over; the loop decodes and feeds the engine) -------------
+
+    def _hand_over(self, handler: Callable[..., None], *args: Any) -> None:
+        loop = self._loop
+        if loop is not None:
+            with contextlib.suppress(RuntimeError):  # the loop closed while Zenoh still delivered
+                loop.call_soon_threadsafe(self._run_handed_over, handler, args)
+
+    def _run_handed_over(self, handler: Callable[..., None], args: tuple[Any, ...]) -> None:
+        if self._serving:
+            handler(*args)
+        else:  # set-up not done or torn down: a query still gets its final answer (none)
+            for arg in args:
+                if isinstance(arg, zenoh.Query):
+                    with contextlib.suppress(zenoh.ZError):
+                        arg.drop()
+
+    def _sample_handler(self, name: str) -> Callable[[zenoh.Sample], None]:
+        def on_sample(sample: zenoh.Sample) -> None:
+            self._hand_over(self._on_payload, name, str(sample.key_expr), sample.payload.to_bytes())
+
+        return on_sample
+
+    def _on_alive_sample(self, sample: zenoh.Sample) -> None:
+        alive = sample.kind == zenoh.SampleKind.PUT
+        self._hand_over(self._on_alive, str(sample.key_expr), alive)
+
+    def _on_payload(self, name: str, key: str, data: bytes) -> None:
+        message = self._inputs.decode(name, key, data)
+        if message is None:
+            return
+        engine = self._engine
+        assert engine is not None
+        feed: dict[str, Callable[[Any], None]] = {
+            "errors": engine.on_errors,
+            "status": engine.on_status,
+            "link": engine.on_link,
+            "thermal": engine.on_thermal,
+        }
+        self._guarded(feed[name], message)
+        self._flush()
+
+    def _on_alive(self, key: str, alive: bool) -> None:
+        parsed = keys.parse_arm_key(key, self._prefix)
+        if parsed is None or parsed[1] != keys.ALIVE or not self._inputs.admit(parsed[0]):
+            return
+        assert self._engine is not None
+        self._guarded(self._engine.on_alive, parsed[0], alive)
+        self._flush()
+
+    def _guarded(self, step: Callable[..., None], *args: Any) -> None:
+        """Run one engine step; an exception is logged once per change of state, not raised."""
+        try:
+            step(*args)
+        except Exception:
+            if not self._health.engine_failing:
+                _logger.exception("alarm engine failed in %s; going on", step.__name__)
+            self._health.engine_failing = True
+        else:
+            self._health.engine_failing = False
+
+    async def _tick_loop(self) -> None:
+        assert self._engine is not None
+        while True:
+            await asyncio.sleep(TICK_S)
+            self._guarded(self._engine.tick)
+            self._flush()
+
+    # --- outputs ------------------------------------------------------------------------------
+
+    def _flush(self) -> None:
+        """Commit, publish and notify every transition the engine has made."""
+        assert self._engine is not None
+        for event in self._engine.drain():
+            self._commit(event)
+
+    def _commit(self, event: payloads.AlarmEvent) -> payloads.AlarmEvent:
+        assert self._journal is not None
+        try:
+            event = self._journal.append(event)
+        except JournalError as exc:
+            self._journal_failed(exc)
+        else:
+            self._journal_ok()
+        self._publish(event)
+        if event.seq:
+            self._mark_published(event)
+        self._transitions[(event.kind, event.state)] += 1
+        if self._notifier is not None:
+            self._notifier.update(event)
+            if event.kind == "arm_offline":
+                self._notifier.set_offline(event.arm, event.state != "cleared")
+        _logger.info(
+            "alarm %s %s: %s %s (%s) %s",
+            event.id,
+            event.state,
+            event.arm,
+            event.kind,
+            event.severity,
+            event.text,
+        )
+        return event
+
+    def _publish(self, event: payloads.AlarmEvent) -> None:
+        assert self._publisher is not None
+        try:
+            self._publisher.put(event)
+        except zenoh.ZError as exc:
+            self._health.publish_errors += 1
+            if self._health.publishing:
+                _logger.error("cannot publish alarm %s: %s", event.id, exc)
+            self._health.publishing = False
+        else:
+            if not self._health.publishing:
+                _logger.info("alarm events publish again")
+            self._health.publishing = True
+
+    def _mark_published(self, event: payloads.AlarmEvent) -> None:
+        assert self._journal is not None
+        try:
+            self._journal.mark_published(event.seq)
+        except JournalError as exc:
+            self._journal_failed(exc)
+
+    def _journal_failed(self, exc: JournalError) -> None:
+        self._health.journal_write_errors += 1
+        if self._health.journal_up:
+            _logger.error("%s; events are still published", exc)
+        self._health.journal_up = False
+
+    def _journal_ok(self) -> None:
+        if not self._health.journal_up:
+            _logger.info("journal %s takes writes again", self.config.journal.path)
+        self._health.journal_up = True
+
+    def _journal_read(self, read: Callable[[], list[payloads.AlarmEvent]], default: Any) -> Any:
+        try:
+            return read()
+        except JournalError as exc:
+            _logger.error("%s", exc)
+            return default
+
+    # --- queryables (answered on the loop) ----------------------------------------------------
+
+    def _query_handler(
+        self, key: str, answer: Callable[[zenoh.Parameters], bytes]
+    ) -> Callable[[zenoh.Query], None]:
+        def on_query(query: zenoh.Query) -> None:
+            self._hand_over(self._reply, key, answer, query)
+
+        return on_query
+
+    def _reply(
+        self, key: str, answer: Callable[[zenoh.Parameters], bytes], query: zenoh.Query
+    ) -> None:
+        try:
+            with query:
+                try:
+                    body = answer(query.parameters)
+                except _BadQueryError as exc:
+                    query.reply_err(str(exc))
+                else:
+                    query.reply(key, body, encoding=JSON)
+        except zenoh.ZError as exc:  # the querier went away
+            _logger.debug("cannot reply on %s: %s", key, exc)
+
+    def _answer_alarms(self, parameters: zenoh.Parameters) -> bytes:
+        """``fleet/alarms[?arm=ID][;since=UNIX_S][;all][;limit=N]``."""
+        assert self._engine is not None and self._journal is not None
+        arm = parameters.get("arm") or None
+        since = _float_parameter(parameters, "since")
+        limit = int(_float_parameter(parameters, "limit") or MAX_HISTORY_ROWS)
+        if not 1 <= limit <= MAX_HISTORY_ROWS:
+            raise _BadQueryError(f"limit must be 1..{MAX_HISTORY_ROWS}")
+        if "all" in parameters:
+            try:
+                events = self._journal.history(arm=arm, since=since, limit=limit)
+            except JournalError as exc:
+                raise _BadQueryError(str(exc)) from exc
+        else:
+            events = [
+                a
+                for a in self._engine.active()
+                if (arm is None or a.arm == arm) and (since is None or _last_change(a) >= since)
+            ][:limit]
+        return _json_list(events)
+
+    def _answer_arms(self, parameters: zenoh.Parameters) -> bytes:
+        assert self._engine is not None
+        return _json_list(self._engine.arms())
+
+    def _answer_ack(self, parameters: zenoh.Parameters) -> bytes:
+        """``fleet/ack?id=<alarm id>;by=<name>``: an AckReply, ok or not."""
+        assert self._engine is not None
+        alarm_id = parameters.get("id") or ""
+        by = parameters.get("by") or "unknown"
+        if not alarm_id or len(alarm_id) > MAX_ALARM_ID_CHARS or len(by) > MAX_ACKED_BY_CHARS:
+            raise _BadQueryError(
+                f"need id (1..{MAX_ALARM_ID_CHARS} chars) and by (up to {MAX_ACKED_BY_CHARS})"
+            )
+        try:
+            acked = self._engine.ack(alarm_id, by)
+        except UnknownAlarmError as exc:
+            return payloads.AckReply(ok=False, error=str(exc)).encode()
+        committed = [self._commit(e) for e in self._engine.drain()]
+        mine = [e for e in committed if e.id == acked.id and e.state == "acknowledged"]
+        return payloads.AckReply(ok=True, alarm=mine[-1] if mine else acked).encode()
+
+    # --- metrics --------------------------------------------------------------------------
+
+    def snapshot(self) -> FleetSnapshot | None:
+        """The service's state, from any thread (taken on the loop, waited for a bounded time).
+
+        None while the service is not running (or its loop does not answer in time).
+        """
+        loop = self._loop
+        if loop is None or loop.is_closed() or not self.ready.is_set():
+            return None
+        try:
+            if asyncio.get_running_loop() is loop:
+                return self._snapshot_now()
+        except RuntimeError:
+            pass  # no loop in this thread
+        future: concurrent.futures.Future[FleetSnapshot | None] = concurrent.futures.Future()
+
+        def take() -> None:
+            try:
+                future.set_result(self._snapshot_now())
+            except Exception as exc:
+                future.set_exception(exc)
+
+        try:
+            loop.call_soon_threadsafe(take)
+            return future.result(SNAPSHOT_TIMEOUT_S)
+        except (RuntimeError, concurrent.futures.TimeoutError):
+            return None
+
+    def _snapshot_now(self) -> FleetSnapshot | None:
+        engine = self._engine
+        if engine is None:
+            return None
+        h = self._health
+        return FleetSnapshot(
+            active=engine.active(),
+            arms=engine.arms(),
+            transitions=dict(self._transitions),
+            bad_payloads=dict(self._inputs.bad_total),
+            journal_up=h.journal_up,
+            journal_write_errors=h.journal_write_errors,
+            publish_errors=h.publish_errors,
+            alertmanager=None if self._notifier is None else self._notifier.health,
+        )
+
+
+class FleetServiceError(FleetError):
+    """The service cannot start (Zenoh, metrics listen address)."""
+
+
+def _float_parameter(parameters: zenoh.Parameters, name: str) -> float | None:
+    text = parameters.get(name)
+    if not text:
+        return None
+    try:
+        return float(text)
+    except ValueError:
+        raise _BadQueryError(f"{name} must be a number, got {text!r}") from None
+
+
+def _last_change(alarm: payloads.AlarmEvent) -> float:
+    return max(t for t in (alarm.raised_at, alarm.acked_at, alarm.cleared_at) if t is not None)
+
+
+def _json_list(items: list[Any]) -> bytes:
+    return b"[" + b",".join(item.encode() for item in items) + b"]"
+
+
+class FleetThread:
+    """Runs a FleetService on its own event loop in a background thread (tests)."""
+
+    def __init__(self, config: FleetConfig, *, clock: Callable[[], float] = time.time) -> None:
+        self.service = FleetService(config, clock=clock)
+        self._thread = threading.Thread(target=self._run, name="armada-fleet", daemon=True)
+        self._error: BaseException | None = None
+
+    def _run(self) -> None:
+        try:
+            asyncio.run(self.service.run())
+        except BaseException as exc:  # reported by __enter__/__exit__
+            self._error = exc
+            self.service.ready.set()
+
+    def __enter__(self) -> FleetService:
+        self._thread.start()
+        if not self.service.ready.wait(15):
+            raise TimeoutError("fleet service did not start within 15 s")
+        if self._error is not None:
+            raise self._error
+        return self.service
+
+    def __exit__(self, *exc: object) -> None:
+        self.service.stop()
+        self._thread.join(5)
+        if self._error is not None:
+            raise self._error

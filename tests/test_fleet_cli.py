@@ -1,0 +1,224 @@
+"""``armada fleet``, ``armada alarms``, ``armada ack`` as processes, against a running service."""
+
+from __future__ import annotations
+
+import json
+import signal
+import time
+from collections.abc import Iterator
+from datetime import UTC, datetime, timedelta, timezone
+from pathlib import Path
+
+import pytest
+from fleet_support import (
+    ArmadaProcess,
+    RouterProcess,
+    SyntheticArms,
+    alarm_watcher,
+    fleet_config,
+    fleet_raw_config,
+    router_process,
+    run_armada,
+    wait_until,
+    write_toml,
+    zenoh_clients,
+)
+from gateway_support import free_tcp_port
+
+from armada import payloads
+from fleet.cli import EXIT_CONFIG, EXIT_REFUSED, EXIT_UNREACHABLE, format_table, parse_since
+from fleet.service import FleetService, FleetThread
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+# --- armada fleet ----------------------------------------------------------------------------
+
+
+def test_check_accepts_the_documented_example() -> None:
+    done = run_armada("fleet", "--check", "--config", str(REPO / "config/fleet.example.toml"))
+    assert done.returncode == 0, done.stderr
+    assert "valid" in done.stdout and "fleet1" in done.stdout
+
+
+@pytest.mark.parametrize(
+    ("rules", "key"),
+    [
+        ({"hysteresis_c": "3"}, "rules.hysteresis_c"),
+        ({"arms": {"a1": {"offline_after": 0.1}}}, "rules.arms.a1.offline_after"),
+        ({"offline_afterr": 2}, "rules.offline_afterr"),
+    ],
+    ids=["wrong-type", "per-arm-range", "unknown-key"],
+)
+@pytest.mark.parametrize("check", [True, False], ids=["check", "run"])
+def test_a_bad_config_exits_2_naming_the_key(
+    tmp_path: Path, rules: dict[str, object], key: str, check: bool
+) -> None:
+    raw = fleet_raw_config(tmp_path / "journal.sqlite3", connect=["tcp/127.0.0.1:1"])
+    raw["rules"].update(rules)
+    config = write_toml(tmp_path / "fleet.toml", raw)
+    done = run_armada("fleet", "--config", str(config), *(["--check"] if check else []))
+    assert done.returncode == EXIT_CONFIG
+    assert key in done.stderr and str(config) in done.stderr
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
+def test_the_service_stops_on_a_signal_within_2s(tmp_path: Path, sig: signal.Signals) -> None:
+    port = free_tcp_port()
+    raw = fleet_raw_config(
+        tmp_path / "journal.sqlite3", mode="peer", listen=[f"tcp/127.0.0.1:{port}"]
+    )
+    config = write_toml(tmp_path / "fleet.toml", raw)
+    fleet = ArmadaProcess(["fleet", "--config", str(config)])
+    try:
+        fleet.stderr.wait_for("watching")
+        started = time.monotonic()
+        assert fleet.stop(sig) == 0, fleet.stderr.text()
+        assert time.monotonic() - started < 2.0
+        assert "stopped" in fleet.stderr.text()
+    finally:
+        fleet.kill()
+
+
+# --- armada alarms / armada ack: arguments ----------------------------------------------------
+
+
+def test_since_takes_seconds_ago_with_units_or_iso_8601() -> None:
+    now = 1_750_000_000.0
+    assert parse_since("90", now=lambda: now) == now - 90
+    assert parse_since("1.5", now=lambda: now) == now - 1.5
+    assert parse_since("15m", now=lambda: now) == now - 900
+    assert parse_since("2h", now=lambda: now) == now - 7200
+    assert parse_since("1d", now=lambda: now) == now - 86400
+    assert (
+        parse_since("2025-06-15T15:06:40Z")
+        == datetime(2025, 6, 15, 15, 6, 40, tzinfo=UTC).timestamp()
+    )
+    plus2 = timezone(timedelta(hours=2))
+    assert (
+        parse_since("2025-06-15T17:06:40+02:00")
+        == datetime(2025, 6, 15, 17, 6, 40, tzinfo=plus2).timestamp()
+    )
+    local = datetime(2025, 6, 15, 8, 0).astimezone().timestamp()
+    assert parse_since("2025-06-15T08:00") == local
+    with pytest.raises(ValueError, match="neither ISO 8601"):
+        parse_since("yesterday")
+
+
+def test_bad_since_and_separators_in_names_are_usage_errors() -> None:
+    done = run_armada("alarms", "--since", "yesterday")
+    assert done.returncode == 2 and "neither ISO 8601" in done.stderr
+    done = run_armada("ack", "a;b")
+    assert done.returncode == 2 and "must not" in done.stderr
+
+
+def test_table_lists_one_alarm_per_line_with_its_text() -> None:
+    alarm = payloads.AlarmEvent(
+        id="a1.arm_error.1",
+        arm="a1",
+        kind="arm_error",
+        state="acknowledged",
+        severity="critical",
+        code=0x100D,
+        hex="0x100D",
+        text="collision detected",
+        raised_at=1_750_000_000.0,
+        acked_at=1_750_000_010.0,
+        acked_by="alice",
+    )
+    lines = format_table([alarm]).splitlines()
+    assert lines[0].split() == [
+        "ID", "ARM", "KIND", "SEVERITY", "STATE", "RAISED", "CLEARED", "CODE", "JOINT", "TEXT",
+    ]  # fmt: skip
+    assert "acknowledged by alice" in lines[1]
+    assert lines[1].startswith("a1.arm_error.1") and lines[1].endswith("collision detected")
+    assert format_table([]) == "no alarms"
+
+
+# --- armada alarms / armada ack: unreachable ---------------------------------------------------
+
+
+def test_no_router_is_exit_3_within_the_timeout() -> None:
+    port = free_tcp_port()  # nothing listens there
+    started = time.monotonic()
+    done = run_armada("ack", "x", "--connect", f"tcp/127.0.0.1:{port}", "--timeout", "1")
+    assert done.returncode == EXIT_UNREACHABLE
+    assert "no Zenoh router reachable" in done.stderr
+    assert time.monotonic() - started < 10
+
+
+def test_a_router_without_a_service_is_exit_3() -> None:
+    port = free_tcp_port()
+    with router_process(port) as router:
+        done = run_armada("alarms", "--connect", router.endpoint, "--timeout", "1")
+    assert done.returncode == EXIT_UNREACHABLE
+    assert "no fleet service answered on fleet/alarms" in done.stderr
+
+
+# --- against a running service ------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def router() -> Iterator[RouterProcess]:
+    with router_process(free_tcp_port()) as running:
+        yield running
+
+
+@pytest.fixture
+def service(tmp_path: Path, router: RouterProcess) -> Iterator[FleetService]:
+    config = fleet_config(tmp_path / "journal.sqlite3", connect=[router.endpoint])
+    with FleetThread(config) as running:
+        yield running
+
+
+def alarms_cli(router: RouterProcess, *args: str) -> list[dict[str, object]]:
+    done = run_armada("alarms", "--json", "--connect", router.endpoint, *args)
+    assert done.returncode == 0, done.stderr
+    found: list[dict[str, object]] = json.loads(done.stdout)
+    return found
+
+
+def test_alarms_and_ack_against_the_service(router: RouterProcess, service: FleetService) -> None:
+    with (
+        zenoh_clients(router.endpoint) as (session,),
+        alarm_watcher(session) as watcher,
+        SyntheticArms(session, ["c1", "c2"], period_s=0.5) as arms,
+    ):
+        arms.set_errors("c1", 0x100D)
+        raised = watcher.wait_for("c1", "arm_error", "raised")
+        arms.set_errors("c2", 0x1001)
+        watcher.wait_for("c2", "arm_error", "raised")
+        arms.set_errors("c2")
+        watcher.wait_for("c2", "arm_error", "cleared")
+
+        active = alarms_cli(router, "--active")
+        assert [(a["arm"], a["text"]) for a in active] == [("c1", "collision detected")]
+        history = alarms_cli(router)
+        assert {(a["arm"], a["state"]) for a in history} == {("c1", "raised"), ("c2", "cleared")}
+        assert [a["arm"] for a in alarms_cli(router, "--arm", "c2")] == ["c2"]
+        assert alarms_cli(router, "--since", "2025-01-01T00:00:00Z", "--arm", "c1")
+        assert not alarms_cli(router, "--since", "0", "--active")  # 0 seconds ago: nothing since
+
+        table = run_armada("alarms", "--active", "--connect", router.endpoint)
+        assert table.returncode == 0, table.stderr
+        assert raised.id in table.stdout and "collision detected" in table.stdout
+
+        done = run_armada("ack", raised.id, "--by", "alice", "--connect", router.endpoint)
+        assert done.returncode == 0, done.stderr
+        assert f"acknowledged {raised.id} by alice" in done.stdout
+        acked = watcher.wait_for("c1", "arm_error", "acknowledged")
+        assert acked.id == raised.id and acked.acked_by == "alice"
+        assert [a["state"] for a in alarms_cli(router, "--active")] == ["acknowledged"]
+
+        unknown = run_armada("ack", "no-such-alarm", "--connect", router.endpoint)
+        assert unknown.returncode == EXIT_REFUSED
+        assert "no-such-alarm" in unknown.stderr
+
+
+def test_a_late_cli_gets_the_state_from_the_queryable(
+    router: RouterProcess, service: FleetService
+) -> None:
+    with zenoh_clients(router.endpoint) as (session,), SyntheticArms(session, ["l1"]) as arms:
+        arms.set_errors("l1", 0x5003)
+        wait_until(lambda: alarms_cli(router, "--active", "--arm", "l1"), what="the alarm")
+    assert alarms_cli(router, "--active", "--arm", "l1")[0]["text"] == "controller over-temperature"

@@ -1,0 +1,421 @@
+"""The fleet service end to end: simulator -> gateway -> ``armada router`` -> fleet service.
+
+One stack per module (a router process, simulated arms, a gateway and a fleet service in
+threads, all Zenoh clients of the router); each test works on its own arm, so the tests do
+not see each other's alarms. The rules are short (offline after 1.5 s, clear after 0.3 s).
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import time
+from collections import Counter
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import httpx
+import pytest
+import zenoh
+from fleet_support import (
+    AlarmWatcher,
+    ArmadaProcess,
+    RouterProcess,
+    active_alarms,
+    alarm_watcher,
+    fleet_config,
+    fleet_raw_config,
+    measure_fleet_cpu,
+    query,
+    router_process,
+    run_armada,
+    wait_until,
+    write_toml,
+    zenoh_clients,
+)
+from gateway_support import free_tcp_port
+from prometheus_client.parser import text_string_to_metric_families
+
+from armada import keys, payloads
+from fleet.journal import Journal
+from fleet.service import FleetService, FleetThread
+from gateway.app import GatewayThread
+from gateway.config import parse_config
+from gateway.push import PushPolicy
+from simulator import ArmSpec, SimulatorThread
+
+FAST_PUSH = PushPolicy(check_interval_s=0.5, backoff_initial_s=0.1, backoff_max_s=0.5)
+#: Push every 10 x 5 ms: enough for the fleet service, light on a shared machine.
+CYCLE = 10
+THREAD_FLEET = "fleet-test"
+
+
+@dataclass(frozen=True)
+class Fault:
+    """One injected fault and the alarm it must raise."""
+
+    arm: str
+    spec: ArmSpec
+    inject: dict[str, Any]
+    kind: str
+    text: str
+    code: int | None = None
+    joint: int | None = None
+    severity: str = "critical"
+    clear: dict[str, Any] = field(default_factory=lambda: {"fault": "clear"})
+    #: other conditions the same fault is (also one alarm each, raised and cleared with it)
+    also: tuple[str, ...] = ()
+
+
+STILL = {"motion": False}
+FAULTS = [
+    Fault(
+        "e1",
+        ArmSpec(firmware="current", **STILL),  # type: ignore[arg-type]
+        {"fault": "arm_err", "code": 0x100D},
+        "arm_error",
+        "collision detected",
+        code=0x100D,
+    ),
+    Fault(
+        "s1",
+        ArmSpec(firmware="legacy", **STILL),  # type: ignore[arg-type]
+        {"fault": "sys_err", "code": 0x5003},
+        "arm_error",
+        "controller over-temperature",
+        code=0x5003,
+    ),
+    Fault(
+        "l1",
+        ArmSpec(firmware="current", **STILL),  # type: ignore[arg-type]
+        {"fault": "err", "codes": [0x2003]},
+        "arm_error",
+        "six-axis force sensor error",
+        code=0x2003,
+    ),
+    Fault(
+        "j1",
+        ArmSpec(dof=7, **STILL),  # type: ignore[arg-type]
+        {"fault": "joint_err", "joint": 3, "bits": 0x0008},
+        "joint_error",
+        "over-temperature",
+        code=0x0008,
+        joint=3,
+    ),
+    Fault(
+        "t1",
+        ArmSpec(**STILL),  # type: ignore[arg-type]
+        {"fault": "temp_ramp", "joint": 2, "to_c": 65.0, "over_s": 0.5},
+        "joint_overtemp",
+        "",
+        joint=2,
+        severity="warning",
+    ),
+    Fault("x1", ArmSpec(), {"fault": "estop"}, "emergency_stop", ""),
+    Fault(
+        "q1",
+        ArmSpec(**STILL),  # type: ignore[arg-type]
+        {"fault": "stop_push"},
+        "arm_offline",
+        "",
+        clear={"fault": "resume_push"},
+        # the gateway's TCP link is up while no data arrives: "the reverse" of a lost link
+        also=("controller_link_down",),
+    ),
+]
+#: Arms for the other tests: ack, metrics, bad payloads, restarts.
+OTHER_ARMS = ["k1", "m1", "b1", "r1", "r2"]
+ARMS = [f.arm for f in FAULTS] + OTHER_ARMS
+SPECS = [f.spec for f in FAULTS] + [ArmSpec(motion=False)] * len(OTHER_ARMS)
+#: The temperature arm raises on its threshold, not on a prediction (ramps are fast here).
+RULES = {"arms": {"t1": {"predict_horizon": 0.001}}}
+
+
+@dataclass
+class Stack:
+    sim: SimulatorThread
+    router: RouterProcess
+    fleet: FleetService
+    journal_path: Path
+    session: zenoh.Session
+    watcher: AlarmWatcher
+
+    def inject(self, arm: str, request: dict[str, Any]) -> None:
+        params = dict(request)
+        self.sim.inject(ARMS.index(arm), params.pop("fault"), **params)
+
+    def events(self, arm: str) -> list[payloads.AlarmEvent]:
+        return [e for e in self.watcher.of(arm) if e.fleet == THREAD_FLEET]
+
+    def journal(self, arm: str) -> list[payloads.AlarmEvent]:
+        """The journal's transitions of this arm, read by the service (it locks the file)."""
+        return [e for e in active_alarms(self.session, f"all;arm={arm}") if e.fleet == THREAD_FLEET]
+
+    def seen_after(self, arm: str, ts: float) -> bool:
+        """Whether the service has a datagram-borne sample of the arm newer than ``ts``."""
+        for body in query(self.session, keys.fleet_arms_key()):
+            for row in body:
+                if row["arm"] == arm and (row.get("last_seen") or 0) > ts:
+                    return True
+        return False
+
+
+@pytest.fixture(scope="module")
+def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
+    tmp = tmp_path_factory.mktemp("fleet")
+    with router_process(free_tcp_port()) as router, SimulatorThread(SPECS, base_port=0) as sim:
+        gateway = parse_config(
+            {
+                "gateway": {"id": "gw-fleet-test", "check_interval": 0.5},
+                "zenoh": {"mode": "client", "connect": [router.endpoint]},
+                "metrics": {"listen": "127.0.0.1:0"},
+                "arms": [
+                    {
+                        "id": arm,
+                        "host": "127.0.0.1",
+                        "port": sim.arms[i].tcp_port,
+                        "udp_port": 0,
+                        "cycle": CYCLE,
+                        "custom": {"arm_current_status": True},  # e-stop needs the status
+                    }
+                    for i, arm in enumerate(ARMS)
+                ],
+            },
+            source="<test>",
+        )
+        journal_path = tmp / "journal.sqlite3"
+        config = fleet_config(journal_path, connect=[router.endpoint], rules=RULES)
+        with (
+            GatewayThread(gateway, policy=FAST_PUSH),
+            FleetThread(config) as fleet,
+            zenoh_clients(router.endpoint) as (session,),
+            alarm_watcher(session) as watcher,
+        ):
+            stack = Stack(sim, router, fleet, journal_path, session, watcher)
+            wait_until(
+                lambda: all(stack.seen_after(arm, 0) for arm in ARMS), 20, "every arm at the fleet"
+            )
+            yield stack
+
+
+def once_each(events: list[payloads.AlarmEvent]) -> Counter[tuple[str, str]]:
+    return Counter((e.id, e.state) for e in events)
+
+
+@pytest.mark.parametrize("fault", FAULTS, ids=[f"{f.kind}-{f.inject['fault']}" for f in FAULTS])
+def test_a_fault_raises_one_alarm_that_clears_when_it_ends(stack: Stack, fault: Fault) -> None:
+    stack.inject(fault.arm, fault.inject)
+    raised = stack.watcher.wait_for(fault.arm, fault.kind, "raised")
+    assert raised.fleet == THREAD_FLEET
+    assert (raised.severity, raised.code, raised.joint) == (fault.severity, fault.code, fault.joint)
+    if fault.code is not None:
+        assert raised.hex == f"0x{fault.code:04X}"
+    assert fault.text in raised.text
+    snapshot = stack.fleet.snapshot()
+    assert snapshot is not None
+    active = [a.id for a in snapshot.active if a.arm == fault.arm and a.kind == fault.kind]
+    assert active == [raised.id]
+
+    stack.inject(fault.arm, fault.clear)
+    cleared = stack.watcher.wait_for(fault.arm, fault.kind, "cleared")
+    assert cleared.id == raised.id and cleared.cleared_at is not None
+    later = cleared.cleared_at + 1.0  # one periodic publication after the clear: nothing new
+    wait_until(lambda: stack.seen_after(fault.arm, later), 10, "a later sample")
+
+    events = stack.events(fault.arm)
+    mine = [(e.id, e.state) for e in events if e.kind == fault.kind]
+    assert mine == [(raised.id, "raised"), (raised.id, "cleared")]
+    for kind in {e.kind for e in events} - {fault.kind}:
+        assert kind in fault.also, f"{fault.inject} also raised {kind}"
+        others = [e for e in events if e.kind == kind]
+        assert [e.state for e in others] == ["raised", "cleared"], others
+        assert others[0].id == others[1].id
+    journal = stack.journal(fault.arm)
+    assert [(e.id, e.state) for e in journal] == [(e.id, e.state) for e in events]
+    assert [e.seq for e in journal] == [e.seq for e in events]
+
+
+def test_ack_from_the_cli_is_journaled_and_published(stack: Stack) -> None:
+    stack.inject("k1", {"fault": "arm_err", "code": 0x1001})
+    raised = stack.watcher.wait_for("k1", "arm_error", "raised")
+    done = run_armada("ack", raised.id, "--by", "oncall", "--connect", stack.router.endpoint)
+    assert done.returncode == 0, done.stderr
+    acked = stack.watcher.wait_for("k1", "arm_error", "acknowledged")
+    assert (acked.id, acked.acked_by, acked.text) == (raised.id, "oncall", raised.text)
+    assert [e.state for e in stack.journal("k1")] == ["raised", "acknowledged"]
+    again = run_armada("ack", raised.id, "--connect", stack.router.endpoint)
+    assert again.returncode in (0, 1)  # idempotent or refused, never a second transition
+    stack.inject("k1", {"fault": "clear"})
+    stack.watcher.wait_for("k1", "arm_error", "cleared")
+    assert [e.state for e in stack.journal("k1")] == ["raised", "acknowledged", "cleared"]
+
+
+def scrape(fleet: FleetService) -> dict[tuple[str, tuple[tuple[str, str], ...]], float]:
+    body = httpx.get(f"http://127.0.0.1:{fleet.metrics_port}/metrics", timeout=5).text
+    return {
+        (s.name, tuple(sorted(s.labels.items()))): s.value
+        for family in text_string_to_metric_families(body)
+        for s in family.samples
+    }
+
+
+def test_metrics_show_active_alarms_arms_and_transitions(stack: Stack) -> None:
+    before = scrape(stack.fleet)
+    raised_key = (
+        "armada_fleet_alarm_transitions_total",
+        (("kind", "arm_error"), ("state", "raised")),
+    )
+    stack.inject("m1", {"fault": "arm_err", "code": 0x100D})
+    stack.watcher.wait_for("m1", "arm_error", "raised")
+    during = scrape(stack.fleet)
+    active = (("arm", "m1"), ("kind", "arm_error"), ("severity", "critical"))
+    assert during[("armada_fleet_alarms_active", active)] == 1
+    assert during[raised_key] == before.get(raised_key, 0) + 1
+    assert during[("armada_fleet_arms_online", ())] >= len(ARMS) - 1
+    assert during[("armada_fleet_journal_up", ())] == 1
+    assert during[("armada_fleet_journal_write_errors_total", ())] == 0
+    assert during[("armada_fleet_up", ())] == 1
+    stack.inject("m1", {"fault": "clear"})
+    stack.watcher.wait_for("m1", "arm_error", "cleared")
+    assert ("armada_fleet_alarms_active", active) not in scrape(stack.fleet)
+
+
+def test_metrics_pass_promtool(stack: Stack, tmp_path: Path) -> None:
+    body = httpx.get(f"http://127.0.0.1:{stack.fleet.metrics_port}/metrics", timeout=5).text
+    done = subprocess.run(
+        ["promtool", "check", "metrics"], input=body, capture_output=True, text=True, check=False
+    )
+    assert done.returncode == 0, done.stdout + done.stderr
+
+
+GARBAGE: list[tuple[str, bytes]] = [
+    ("arm/b1/errors", b"not json"),
+    ("arm/b1/errors", b'{"arm": "b1", "ts": 1, "seq": 1, "ok": false, "errors": [{"code": 1}]}'),
+    ("arm/b1/status", b"[1, 2, 3]"),
+    ("arm/b1/link", b"{}"),
+    ("arm/b1/thermal", b'{"arm": "b1", "ts": 1, "seq": 1, "temperature_c": "hot"}'),
+    (
+        "arm/b1/thermal",
+        b'{"arm": "b1", "ts": 1, "seq": 1, "temperature_c": [' + b"9" * 70000 + b"]}",
+    ),
+    ("arm/ghost/errors", b'{"arm": "b1", "ts": 1, "seq": 1, "ok": false, "errors": []}'),
+    ("arm/ghost/status", b"\xff\xfe"),
+]
+
+
+def test_malformed_payloads_are_counted_and_never_alarm(stack: Stack) -> None:
+    before = scrape(stack.fleet)
+    sent_at = time.time()
+    for key, data in GARBAGE:
+        stack.session.put(key, data, congestion_control=zenoh.CongestionControl.BLOCK)
+
+    def counted() -> bool:
+        now = scrape(stack.fleet)
+        want = Counter(key for key, _ in GARBAGE)
+        return all(
+            now.get(("armada_fleet_bad_payloads_total", (("key", k),)), 0)
+            - before.get(("armada_fleet_bad_payloads_total", (("key", k),)), 0)
+            >= n
+            for k, n in want.items()
+        )
+
+    wait_until(counted, 10, "every bad payload counted")
+    last = stack.fleet.snapshot()
+    assert last is not None
+    assert not [a for a in last.active if a.arm in ("b1", "ghost")]
+    assert "ghost" not in {a.arm for a in last.arms}
+    wait_until(lambda: stack.seen_after("b1", sent_at + 1.0), 10, "b1's real payloads go on")
+    assert not stack.events("b1") and not stack.events("ghost")
+
+
+# --- restarts: the journal and the events show each transition once ---------------------------
+
+
+def fleet_process(tmp: Path, router: RouterProcess, fleet_id: str) -> tuple[Path, Path]:
+    journal = tmp / "proc-journal.sqlite3"
+    raw = fleet_raw_config(journal, connect=[router.endpoint], fleet={"id": fleet_id})
+    return write_toml(tmp / "fleet-proc.toml", raw), journal
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGKILL], ids=["SIGTERM", "SIGKILL"])
+def test_restart_while_one_alarm_is_active_and_one_clears(
+    stack: Stack, tmp_path: Path, sig: signal.Signals
+) -> None:
+    fleet_id = f"fleet-proc-{sig.name.lower()}"  # each test tells its own events apart
+    config, journal_path = fleet_process(tmp_path, stack.router, fleet_id)
+
+    def mine(arm: str) -> list[payloads.AlarmEvent]:
+        return [e for e in stack.watcher.of(arm) if e.fleet == fleet_id]
+
+    def wait_mine(arm: str, state: str) -> payloads.AlarmEvent:
+        wait_until(lambda: any(e.state == state for e in mine(arm)), 15, f"{arm} {state}")
+        return next(e for e in mine(arm) if e.state == state)
+
+    first = ArmadaProcess(["fleet", "--config", str(config)])
+    try:
+        first.stderr.wait_for("watching")
+        stack.inject("r1", {"fault": "arm_err", "code": 0x1002})
+        stack.inject("r2", {"fault": "arm_err", "code": 0x1003})
+        active = wait_mine("r1", "raised")
+        clearing = wait_mine("r2", "raised")
+        stack.inject("r2", {"fault": "clear"})  # clears within clear_after: stop in between
+        if sig == signal.SIGKILL:
+            first.kill()
+        else:
+            assert first.stop(sig) == 0
+    finally:
+        first.kill()
+    assert [e.state for e in mine("r2")] == ["raised"]  # its clear is the next process's work
+    second = ArmadaProcess(["fleet", "--config", str(config)])
+    try:
+        second.stderr.wait_for("watching")
+        wait_mine("r2", "cleared")
+
+        def reconciled() -> bool:  # the restored r1 alarm seen present again: no longer held
+            found = [a for a in active_alarms(stack.session) if a.fleet == fleet_id]
+            return [(a.id, a.held) for a in found] == [(active.id, False)]
+
+        wait_until(reconciled, 10, "r1's restored alarm seen present")
+        assert [e.state for e in mine("r1")] == ["raised"]  # neither raised again nor cleared
+        stack.inject("r1", {"fault": "clear"})
+        wait_mine("r1", "cleared")
+        assert second.stop() == 0, second.stderr.text()
+    finally:
+        second.kill()
+
+    journal = Journal.open(journal_path)
+    try:
+        rows = journal.history(arm="r1") + journal.history(arm="r2")
+    finally:
+        journal.close()
+    expected = {
+        (active.id, "raised"),
+        (active.id, "cleared"),
+        (clearing.id, "raised"),
+        (clearing.id, "cleared"),
+    }
+    assert once_each(rows) == Counter(expected)
+    assert once_each(mine("r1") + mine("r2")) == Counter(expected)
+
+
+def test_alarm_events_reach_a_late_joiner_from_the_cache(stack: Stack) -> None:
+    stack.inject("e1", {"fault": "arm_err", "code": 0x1007})
+    raised = stack.watcher.wait_for("e1", "arm_error", "raised")
+    stack.inject("e1", {"fault": "clear"})
+    stack.watcher.wait_for("e1", "arm_error", "cleared")
+    with zenoh_clients(stack.router.endpoint) as (late,), alarm_watcher(late) as watcher:
+        wait_until(lambda: any(e.id == raised.id for e in watcher.of("e1")), 10, "history")
+        assert {e.state for e in watcher.of("e1") if e.id == raised.id} == {"raised", "cleared"}
+        assert watcher.misses == 0
+    assert json.loads(raised.encode())["state"] == "raised"
+
+
+def test_cpu_at_50_arms_is_under_a_tenth_of_a_core(tmp_path: Path) -> None:
+    """``armada fleet`` as its own process, 50 arms' low-rate keys at the gateway's rates."""
+    figures = measure_fleet_cpu(tmp_path, arms=50, seconds=5.0, toggles_per_s=2.0)
+    assert figures.samples_per_s > 190  # 50 arms x 4 keys, once a second
+    assert figures.transitions >= 8  # the toggled codes were raised and cleared
+    assert figures.fleet_pct < 10.0, figures
