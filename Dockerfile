@@ -1,0 +1,43 @@
+# syntax=docker/dockerfile:1
+# The Armada image: one package, every program (`armada gateway`, `armada fleet`,
+# `armada sim`, `armada router`, `armada alarms`, ...). docker-compose.yml runs it.
+#
+#   docker build -t armada-telemetry .
+#   docker run --rm armada-telemetry armada --help
+
+# --- build: the wheel of this package and of its dependencies ---------------------------
+FROM python:3.11-slim-bookworm AS build
+ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1
+WORKDIR /src
+COPY pyproject.toml README.md ./
+COPY armada ./armada
+COPY gateway ./gateway
+COPY fleet ./fleet
+COPY simulator ./simulator
+# config/ ships in the wheel as armada.config (pyproject.toml [tool.setuptools])
+COPY config ./config
+RUN pip wheel --wheel-dir /wheels .
+
+# --- run: the wheels installed, no build tools, an unprivileged user ---------------------
+FROM python:3.11-slim-bookworm
+ENV PYTHONDONTWRITEBYTECODE=1 \
+    PYTHONUNBUFFERED=1 \
+    PIP_NO_CACHE_DIR=1 \
+    PIP_DISABLE_PIP_VERSION_CHECK=1
+RUN --mount=type=bind,from=build,source=/wheels,target=/wheels \
+    pip install --no-index --find-links=/wheels armada-telemetry
+# /var/lib/armada: the fleet service's state (its journal), a volume in docker-compose.yml
+RUN groupadd --system --gid 10001 armada \
+    && useradd --system --no-log-init --uid 10001 --gid armada --home-dir /var/lib/armada \
+       --no-create-home --shell /usr/sbin/nologin armada \
+    && install -d -o armada -g armada -m 0750 /var/lib/armada
+USER armada:armada
+WORKDIR /var/lib/armada
+# the gateway's and the fleet service's metrics (the Zenoh ports are set by each config)
+EXPOSE 9108 9109
+# Healthy while the metrics endpoint answers: the gateway's by default, another one
+# (the fleet service's, http://127.0.0.1:9109/metrics) through ARMADA_HEALTH_URL.
+ENV ARMADA_HEALTH_URL=http://127.0.0.1:9108/metrics
+HEALTHCHECK --interval=30s --timeout=5s --start-period=20s --retries=3 \
+    CMD ["python", "-c", "import os, urllib.request; urllib.request.urlopen(os.environ['ARMADA_HEALTH_URL'], timeout=4).read(1)"]
+CMD ["armada", "--help"]

@@ -1,0 +1,385 @@
+# Unit tests of every rule in rules.yml:
+#   promtool test rules config/prometheus/rules_test.yml
+# Series are named and labelled as a real scrape has them (job, instance and the labels
+# of docs/metrics.md); one sample every 15 s, the shipped scrape interval. `stale` is the
+# marker Prometheus writes when a scrape fails, so a series ends at once.
+
+rule_files:
+  - rules.yml
+
+evaluation_interval: 15s
+
+tests:
+  # --- ArmadaGatewayDown -----------------------------------------------------------------
+  - name: a gateway down raises one alert per arm it served, and resolves when it is back
+    interval: 15s
+    input_series:
+      # up until 2m, down 2m15s..4m45s, up again from 5m
+      - series: 'up{job="armada-gateway", instance="gateway:9108"}'
+        values: '1x8 0x10 1x8'
+      - series: 'armada_arm_info{job="armada-gateway", instance="gateway:9108", arm="arm1", host="sim", model="RM75-6F", dof="7", firmware_format="current"}'
+        values: '1x8 stale _x9 1x8'
+      - series: 'armada_arm_info{job="armada-gateway", instance="gateway:9108", arm="arm2", host="sim", model="RM65-B", dof="6", firmware_format="legacy"}'
+        values: '1x8 stale _x9 1x8'
+    alert_rule_test:
+      - eval_time: 2m
+        alertname: ArmadaGatewayDown
+        exp_alerts: []
+      - eval_time: 2m30s # down for 15 s: pending
+        alertname: ArmadaGatewayDown
+        exp_alerts: []
+      - eval_time: 3m
+        alertname: ArmadaGatewayDown
+        exp_alerts:
+          - exp_labels:
+              job: armada-gateway
+              instance: gateway:9108
+              arm: arm1
+              severity: critical
+            exp_annotations:
+              summary: "gateway gateway:9108 is down: arm arm1 is not watched"
+              description: >-
+                Prometheus cannot scrape the gateway at gateway:9108. Its arms' telemetry,
+                metrics and fleet alarms stop; the fleet service's alerts for them are
+                inhibited while this alert fires.
+          - exp_labels:
+              job: armada-gateway
+              instance: gateway:9108
+              arm: arm2
+              severity: critical
+            exp_annotations:
+              summary: "gateway gateway:9108 is down: arm arm2 is not watched"
+              description: >-
+                Prometheus cannot scrape the gateway at gateway:9108. Its arms' telemetry,
+                metrics and fleet alarms stop; the fleet service's alerts for them are
+                inhibited while this alert fires.
+      - eval_time: 5m15s
+        alertname: ArmadaGatewayDown
+        exp_alerts: []
+
+  - name: a gateway down that served no arm in the last 6 h raises one alert without arm
+    interval: 15s
+    input_series:
+      - series: 'up{job="armada-gateway", instance="gw2:9108"}'
+        values: '0x20'
+      - series: 'up{job="armada-gateway", instance="gateway:9108"}'
+        values: '1x20'
+      - series: 'armada_arm_info{job="armada-gateway", instance="gateway:9108", arm="arm1", host="sim", model="RM75-6F", dof="7", firmware_format="current"}'
+        values: '1x20'
+    alert_rule_test:
+      - eval_time: 1m
+        alertname: ArmadaGatewayDown
+        exp_alerts:
+          - exp_labels:
+              job: armada-gateway
+              instance: gw2:9108
+              severity: critical
+            exp_annotations:
+              summary: "gateway gw2:9108 is down"
+              description: >-
+                Prometheus cannot scrape the gateway at gw2:9108. Its arms' telemetry,
+                metrics and fleet alarms stop; the fleet service's alerts for them are
+                inhibited while this alert fires.
+
+  # --- the fleet service -----------------------------------------------------------------
+  - name: a fleet service that Prometheus cannot scrape, or that is stopping, is down
+    interval: 15s
+    input_series:
+      - series: 'up{job="armada-fleet", instance="fleet:9109"}'
+        values: '1x4 0x10'
+      - series: 'armada_fleet_up{job="armada-fleet", instance="fleet:9109"}'
+        values: '1x4 stale'
+      - series: 'up{job="armada-fleet", instance="fleet2:9109"}'
+        values: '1x14'
+      - series: 'armada_fleet_up{job="armada-fleet", instance="fleet2:9109"}'
+        values: '1x4 0x10'
+    alert_rule_test:
+      - eval_time: 1m45s # down for 45 s: pending
+        alertname: ArmadaFleetDown
+        exp_alerts: []
+      - eval_time: 2m30s
+        alertname: ArmadaFleetDown
+        exp_alerts:
+          - exp_labels:
+              job: armada-fleet
+              instance: fleet:9109
+              severity: critical
+            exp_annotations:
+              summary: "fleet service fleet:9109 is down"
+              description: >-
+                The fleet service raises no alarms and sends no alerts. Its alerts already
+                in Alertmanager expire within 3 x its resend_interval; Prometheus' per-arm
+                backstops (ArmadaArmTelemetryStale, ArmadaArmErrorsActive, ArmadaJointHot)
+                fire instead.
+          - exp_labels:
+              job: armada-fleet
+              instance: fleet2:9109
+              severity: critical
+            exp_annotations:
+              summary: "fleet service fleet2:9109 is down"
+              description: >-
+                The fleet service raises no alarms and sends no alerts. Its alerts already
+                in Alertmanager expire within 3 x its resend_interval; Prometheus' per-arm
+                backstops (ArmadaArmTelemetryStale, ArmadaArmErrorsActive, ArmadaJointHot)
+                fire instead.
+
+  - name: no fleet target at all is a fleet service down
+    interval: 15s
+    input_series:
+      - series: 'up{job="armada-gateway", instance="gateway:9108"}'
+        values: '1x10'
+    alert_rule_test:
+      - eval_time: 2m
+        alertname: ArmadaFleetDown
+        exp_alerts:
+          - exp_labels:
+              job: armada-fleet
+              severity: critical
+            exp_annotations:
+              summary: "fleet service is down"
+              description: >-
+                The fleet service raises no alarms and sends no alerts. Its alerts already
+                in Alertmanager expire within 3 x its resend_interval; Prometheus' per-arm
+                backstops (ArmadaArmTelemetryStale, ArmadaArmErrorsActive, ArmadaJointHot)
+                fire instead.
+
+  - name: a fleet service that cannot page, cannot write its journal or misses arms is degraded
+    interval: 15s
+    input_series:
+      - series: 'up{job="armada-fleet", instance="fleet:9109"}'
+        values: '1x20'
+      - series: 'armada_fleet_up{job="armada-fleet", instance="fleet:9109"}'
+        values: '1x20'
+      # Alertmanager unreachable from 30s, the journal fails from 30s
+      - series: 'armada_fleet_alertmanager_up{job="armada-fleet", instance="fleet:9109"}'
+        values: '1 1 0x18'
+      - series: 'armada_fleet_journal_up{job="armada-fleet", instance="fleet:9109"}'
+        values: '1 1 0x18'
+      # the gateway streams two arms; the fleet service sees one
+      - series: 'armada_fleet_arms_online{job="armada-fleet", instance="fleet:9109"}'
+        values: '2 2 1x18'
+      - series: 'armada_arm_up{job="armada-gateway", instance="gateway:9108", arm="arm1"}'
+        values: '1x20'
+      - series: 'armada_arm_up{job="armada-gateway", instance="gateway:9108", arm="arm2"}'
+        values: '1x20'
+    alert_rule_test:
+      - eval_time: 2m # degraded for 1m30s: pending
+        alertname: ArmadaFleetDegraded
+        exp_alerts: []
+      - eval_time: 3m
+        alertname: ArmadaFleetDegraded
+        exp_alerts:
+          - exp_labels:
+              job: armada-fleet
+              instance: fleet:9109
+              severity: warning
+              problem: alertmanager_unreachable
+            exp_annotations:
+              summary: "fleet service fleet:9109 cannot reach Alertmanager"
+              description: >-
+                Its alarms are not paged; Prometheus' per-arm backstops fire instead. See
+                armada_fleet_alertmanager_failed_total and the service's log.
+          - exp_labels:
+              job: armada-fleet
+              instance: fleet:9109
+              severity: warning
+              problem: journal_down
+            exp_annotations:
+              summary: "fleet service fleet:9109 cannot write its journal"
+              description: >-
+                Alarm transitions are still published and paged, but not recorded: they
+                are lost for `armada alarms` and after a restart.
+          - exp_labels:
+              severity: warning
+              problem: arms_not_seen
+            exp_annotations:
+              summary: "the fleet service sees 1 arms online, fewer than the gateways stream"
+              description: >-
+                The fleet service does not receive some arms' streams (Zenoh routing, or a
+                [zenoh] key_prefix that differs from the gateway's). Prometheus' per-arm
+                backstops fire for all arms meanwhile.
+    promql_expr_test:
+      - expr: armada_fleet:paging
+        eval_time: 15s
+        exp_samples:
+          - labels: "armada_fleet:paging"
+            value: 1
+      - expr: armada_fleet:paging
+        eval_time: 1m
+        exp_samples: []
+
+  # --- the per-arm backstops: silent while the fleet service pages -----------------------
+  - name: arm faults page through the backstops only once the fleet service stops
+    interval: 15s
+    input_series:
+      # the fleet service pages until 5m, then Prometheus cannot scrape it
+      - series: 'up{job="armada-fleet", instance="fleet:9109"}'
+        values: '1x20 0x20'
+      - series: 'armada_fleet_up{job="armada-fleet", instance="fleet:9109"}'
+        values: '1x20 stale'
+      - series: 'armada_fleet_alertmanager_up{job="armada-fleet", instance="fleet:9109"}'
+        values: '1x20 stale'
+      # arm2 goes silent at 1m15s; the fleet service sees it offline as well
+      - series: 'armada_fleet_arms_online{job="armada-fleet", instance="fleet:9109"}'
+        values: '2x4 1x16 stale'
+      - series: 'armada_arm_up{job="armada-gateway", instance="gateway:9108", arm="arm1"}'
+        values: '1x40'
+      - series: 'armada_arm_up{job="armada-gateway", instance="gateway:9108", arm="arm2"}'
+        values: '1x4 0x36'
+      - series: 'armada_arm_error_active{job="armada-gateway", instance="gateway:9108", arm="arm1", source="arm", code="0x100D", text="collision detected"}'
+        values: '1x40'
+      - series: 'armada_arm_error_active{job="armada-gateway", instance="gateway:9108", arm="arm1", source="joint", code="0x0008", text="over-temperature", joint="3"}'
+        values: '1x40'
+      - series: 'armada_joint_temperature_celsius{job="armada-gateway", instance="gateway:9108", arm="arm1", joint="1"}'
+        values: '35x40'
+      - series: 'armada_joint_temperature_celsius{job="armada-gateway", instance="gateway:9108", arm="arm1", joint="2"}'
+        values: '65x40'
+      - series: 'armada_joint_temperature_celsius{job="armada-gateway", instance="gateway:9108", arm="arm1", joint="3"}'
+        values: '72.25x40'
+    promql_expr_test:
+      - expr: armada_fleet:paging
+        eval_time: 4m
+        exp_samples:
+          - labels: "armada_fleet:paging"
+            value: 1
+      - expr: armada_fleet:paging
+        eval_time: 5m15s
+        exp_samples: []
+    alert_rule_test:
+      # the fleet service pages: nothing from the backstops
+      - eval_time: 5m
+        alertname: ArmadaArmErrorsActive
+        exp_alerts: []
+      - eval_time: 5m
+        alertname: ArmadaJointHot
+        exp_alerts: []
+      - eval_time: 5m
+        alertname: ArmadaArmTelemetryStale
+        exp_alerts: []
+      # the fleet service stopped at 5m15s
+      - eval_time: 5m15s # the errors are pending
+        alertname: ArmadaArmErrorsActive
+        exp_alerts: []
+      - eval_time: 5m30s
+        alertname: ArmadaArmErrorsActive
+        exp_alerts:
+          - exp_labels:
+              job: armada-gateway
+              instance: gateway:9108
+              arm: arm1
+              source: arm
+              code: "0x100D"
+              text: collision detected
+              severity: critical
+            exp_annotations:
+              summary: "arm arm1 0x100D: collision detected"
+              description: "Active arm fault 0x100D (collision detected), reported by the controller."
+          - exp_labels:
+              job: armada-gateway
+              instance: gateway:9108
+              arm: arm1
+              source: joint
+              code: "0x0008"
+              joint: "3"
+              text: over-temperature
+              severity: critical
+            exp_annotations:
+              summary: "arm arm1 joint 3 0x0008: over-temperature"
+              description: "Active joint fault 0x0008 (over-temperature), reported by the controller."
+      - eval_time: 6m
+        alertname: ArmadaJointHot
+        exp_alerts:
+          - exp_labels:
+              job: armada-gateway
+              instance: gateway:9108
+              arm: arm1
+              joint: "3"
+              severity: critical
+            exp_annotations:
+              summary: "arm arm1 joint 3 at 72.2 °C (critical at 70 °C)"
+              description: "The joint is at or above 70 °C; the controller may stop the arm."
+          - exp_labels:
+              job: armada-gateway
+              instance: gateway:9108
+              arm: arm1
+              joint: "2"
+              severity: warning
+            exp_annotations:
+              summary: "arm arm1 joint 2 at 65.0 °C (warning at 60 °C)"
+              description: "The joint is at or above 60 °C and below the critical 70 °C."
+      - eval_time: 6m # stale for 45 s since the fleet stopped: pending
+        alertname: ArmadaArmTelemetryStale
+        exp_alerts: []
+      - eval_time: 6m30s
+        alertname: ArmadaArmTelemetryStale
+        exp_alerts:
+          - exp_labels:
+              job: armada-gateway
+              instance: gateway:9108
+              arm: arm2
+              severity: critical
+            exp_annotations:
+              summary: "arm arm2: no telemetry (gateway gateway:9108)"
+              description: >-
+                The gateway receives no datagrams from the arm. Its push state
+                (armada_push_state) tells why: down (no TCP link), stale (configured,
+                nothing arrives), conflict (another tool keeps taking the push).
+
+  - name: a hot joint keeps its alert for a minute after it cools, and moves between severities
+    interval: 15s
+    input_series:
+      # no fleet service: the backstops are on
+      - series: 'armada_joint_temperature_celsius{job="armada-gateway", instance="gateway:9108", arm="arm3", joint="5"}'
+        values: '71x8 40x20'
+      - series: 'armada_joint_temperature_celsius{job="armada-gateway", instance="gateway:9108", arm="arm3", joint="6"}'
+        values: '59.9x4 60x24'
+    alert_rule_test:
+      - eval_time: 15s
+        alertname: ArmadaJointHot
+        exp_alerts: []
+      - eval_time: 1m
+        alertname: ArmadaJointHot
+        exp_alerts:
+          - exp_labels:
+              job: armada-gateway
+              instance: gateway:9108
+              arm: arm3
+              joint: "5"
+              severity: critical
+            exp_annotations:
+              summary: "arm arm3 joint 5 at 71.0 °C (critical at 70 °C)"
+              description: "The joint is at or above 70 °C; the controller may stop the arm."
+      # joint 5 cooled at 2m15s; its alert stays until 3m15s
+      - eval_time: 3m
+        alertname: ArmadaJointHot
+        exp_alerts:
+          - exp_labels:
+              job: armada-gateway
+              instance: gateway:9108
+              arm: arm3
+              joint: "5"
+              severity: critical
+            exp_annotations:
+              summary: "arm arm3 joint 5 at 71.0 °C (critical at 70 °C)"
+              description: "The joint is at or above 70 °C; the controller may stop the arm."
+          - exp_labels:
+              job: armada-gateway
+              instance: gateway:9108
+              arm: arm3
+              joint: "6"
+              severity: warning
+            exp_annotations:
+              summary: "arm arm3 joint 6 at 60.0 °C (warning at 60 °C)"
+              description: "The joint is at or above 60 °C and below the critical 70 °C."
+      - eval_time: 3m30s
+        alertname: ArmadaJointHot
+        exp_alerts:
+          - exp_labels:
+              job: armada-gateway
+              instance: gateway:9108
+              arm: arm3
+              joint: "6"
+              severity: warning
+            exp_annotations:
+              summary: "arm arm3 joint 6 at 60.0 °C (warning at 60 °C)"
+              description: "The joint is at or above 60 °C and below the critical 70 °C."
