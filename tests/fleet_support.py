@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import resource
 import signal
 import subprocess
 import sys
@@ -75,8 +76,21 @@ class LineReader:
 class ArmadaProcess:
     """An ``armada <command> ...`` child process with its stdout and stderr collected."""
 
-    def __init__(self, args: Sequence[str], *, env: dict[str, str] | None = None) -> None:
+    def __init__(
+        self,
+        args: Sequence[str],
+        *,
+        env: dict[str, str] | None = None,
+        max_file_bytes: int | None = None,
+    ) -> None:
+        """``max_file_bytes``: RLIMIT_FSIZE of the child, a disk that fills up (Python
+        ignores SIGXFSZ, so a write beyond it fails with EFBIG)."""
         self.args = [*ARMADA, *args]
+
+        def limit() -> None:
+            if max_file_bytes is not None:
+                resource.setrlimit(resource.RLIMIT_FSIZE, (max_file_bytes, max_file_bytes))
+
         self.proc = subprocess.Popen(
             self.args,
             cwd=REPO,
@@ -84,6 +98,7 @@ class ArmadaProcess:
             stderr=subprocess.PIPE,
             text=True,
             env={**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})},
+            preexec_fn=limit if max_file_bytes is not None else None,  # noqa: PLW1509
         )
         assert self.proc.stdout is not None and self.proc.stderr is not None
         self.stdout = LineReader(self.proc.stdout)
@@ -267,12 +282,14 @@ class AlarmWatcher:
         kind: str,
         state: str,
         timeout_s: float = 10.0,
+        *,
+        code: int | None = None,
     ) -> payloads.AlarmEvent:
-        """The first event of this arm, kind and state, waiting for it."""
+        """The first event of this arm, kind and state (and code), waiting for it."""
         deadline = time.monotonic() + timeout_s
         while True:
             for event in self.of(arm, kind):
-                if event.state == state:
+                if event.state == state and (code is None or event.code == code):
                     return event
             if time.monotonic() > deadline:
                 seen = [(e.kind, e.state) for e in self.of(arm)]

@@ -7,7 +7,6 @@ not see each other's alarms. The rules are short (offline after 1.5 s, clear aft
 
 from __future__ import annotations
 
-import json
 import signal
 import subprocess
 import time
@@ -20,10 +19,12 @@ from typing import Any
 import httpx
 import pytest
 import zenoh
+from alertmanager_support import alertmanager_with_webhook
 from fleet_support import (
     AlarmWatcher,
     ArmadaProcess,
     RouterProcess,
+    SyntheticArms,
     active_alarms,
     alarm_watcher,
     fleet_config,
@@ -40,6 +41,7 @@ from gateway_support import free_tcp_port
 from prometheus_client.parser import text_string_to_metric_families
 
 from armada import keys, payloads
+from armada.protocol.codes import SYSTEM_ERRORS
 from fleet.journal import Journal
 from fleet.service import FleetService, FleetThread
 from gateway.app import GatewayThread
@@ -247,7 +249,7 @@ def test_ack_from_the_cli_is_journaled_and_published(stack: Stack) -> None:
     assert (acked.id, acked.acked_by, acked.text) == (raised.id, "oncall", raised.text)
     assert [e.state for e in stack.journal("k1")] == ["raised", "acknowledged"]
     again = run_armada("ack", raised.id, "--connect", stack.router.endpoint)
-    assert again.returncode in (0, 1)  # idempotent or refused, never a second transition
+    assert again.returncode == 0, again.stderr  # as it is: no second transition (below)
     stack.inject("k1", {"fault": "clear"})
     stack.watcher.wait_for("k1", "arm_error", "cleared")
     assert [e.state for e in stack.journal("k1")] == ["raised", "acknowledged", "cleared"]
@@ -403,14 +405,18 @@ def test_restart_while_one_alarm_is_active_and_one_clears(
 
 def test_alarm_events_reach_a_late_joiner_from_the_cache(stack: Stack) -> None:
     stack.inject("e1", {"fault": "arm_err", "code": 0x1007})
-    raised = stack.watcher.wait_for("e1", "arm_error", "raised")
+    raised = stack.watcher.wait_for("e1", "arm_error", "raised", code=0x1007)
     stack.inject("e1", {"fault": "clear"})
-    stack.watcher.wait_for("e1", "arm_error", "cleared")
+    stack.watcher.wait_for("e1", "arm_error", "cleared", code=0x1007)
+    published = once_each(stack.events("e1"))
+    assert (raised.id, "cleared") in published
     with zenoh_clients(stack.router.endpoint) as (late,), alarm_watcher(late) as watcher:
-        wait_until(lambda: any(e.id == raised.id for e in watcher.of("e1")), 10, "history")
-        assert {e.state for e in watcher.of("e1") if e.id == raised.id} == {"raised", "cleared"}
+
+        def history() -> Counter[tuple[str, str]]:
+            return once_each([e for e in watcher.of("e1") if e.fleet == THREAD_FLEET])
+
+        wait_until(lambda: history() == published, 10, "every earlier transition of e1")
         assert watcher.misses == 0
-    assert json.loads(raised.encode())["state"] == "raised"
 
 
 def test_cpu_at_50_arms_is_under_a_tenth_of_a_core(tmp_path: Path) -> None:
@@ -419,3 +425,120 @@ def test_cpu_at_50_arms_is_under_a_tenth_of_a_core(tmp_path: Path) -> None:
     assert figures.samples_per_s > 190  # 50 arms x 4 keys, once a second
     assert figures.transitions >= 8  # the toggled codes were raised and cleared
     assert figures.fleet_pct < 10.0, figures
+
+
+# --- the service with Alertmanager, and with a router that goes away -------------------------
+
+
+def test_transitions_reach_alertmanager_through_the_service(stack: Stack, tmp_path: Path) -> None:
+    with alertmanager_with_webhook(tmp_path) as (manager, webhook):
+        config = fleet_config(
+            tmp_path / "am-journal.sqlite3",
+            connect=[stack.router.endpoint],
+            fleet={"id": "fleet-am"},
+            alertmanager={"url": manager.url, "resend_interval": 1},
+        )
+        with (
+            FleetThread(config) as fleet,
+            SyntheticArms(stack.session, ["am1"], period_s=0.5) as arms,
+        ):
+            arms.set_errors("am1", 0x100D)
+
+            def raised_here() -> list[payloads.AlarmEvent]:  # the module's service raises too
+                return [e for e in stack.watcher.of("am1") if e.fleet == "fleet-am"]
+
+            wait_until(raised_here, 10, "the alarm of this service")
+            raised = raised_here()[0]
+            wait_until(lambda: manager.alert(raised.id) is not None, 10, "the alert")
+            alert = manager.stored(raised.id)
+            assert alert["labels"]["alertname"] == "ArmadaArmError"
+            assert (alert["labels"]["arm"], alert["labels"]["fleet"]) == ("am1", "fleet-am")
+            arms.set_errors("am1")
+            wait_until(lambda: webhook.last_status(raised.id) == "resolved", 15, "resolved")
+            assert raised.id not in manager.active_ids()
+            metrics = scrape(fleet)
+            assert metrics[("armada_fleet_alertmanager_up", ())] == 1
+            assert metrics[("armada_fleet_alertmanager_sent_total", ())] >= 2
+            assert metrics[("armada_fleet_alertmanager_failed_total", ())] == 0
+
+
+def test_the_service_waits_for_its_router_and_goes_on_after_it_restarts(tmp_path: Path) -> None:
+    port = free_tcp_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    raw = fleet_raw_config(tmp_path / "journal.sqlite3", connect=[endpoint])
+    fleet = ArmadaProcess(["fleet", "--config", str(write_toml(tmp_path / "fleet.toml", raw))])
+    try:
+        fleet.stderr.wait_for("router not reachable yet")  # started before its router
+        router = RouterProcess(port)
+        try:
+            fleet.stderr.wait_for("watching")
+            with (
+                zenoh_clients(endpoint) as (session,),
+                alarm_watcher(session) as watcher,
+                SyntheticArms(session, ["w1"], period_s=0.5) as arms,
+            ):
+                arms.set_errors("w1", 0x1001)
+                first = watcher.wait_for("w1", "arm_error", "raised")
+                router.kill()  # the router dies; it comes back on the same endpoint
+                router = RouterProcess(port)
+                wait_until(lambda: active_alarms(session), 15, "the service answering again")
+                arms.set_errors("w1", 0x1001, 0x1002)
+
+                def second() -> list[payloads.AlarmEvent]:
+                    events = watcher.of("w1", "arm_error")
+                    return [e for e in events if e.code == 0x1002 and e.state == "raised"]
+
+                wait_until(second, 15, "an alarm raised after the router came back")
+                active = active_alarms(session, "arm=w1")
+                assert {(a.id, a.code) for a in active if a.kind == "arm_error"} == {
+                    (first.id, 0x1001),
+                    (second()[0].id, 0x1002),
+                }
+            assert fleet.stop() == 0, fleet.stderr.text()
+        finally:
+            router.kill()
+    finally:
+        fleet.kill()
+
+
+def test_a_full_disk_is_counted_and_events_are_still_published(tmp_path: Path) -> None:
+    port, metrics_port = free_tcp_port(), free_tcp_port()
+    raw = fleet_raw_config(
+        tmp_path / "journal.sqlite3",
+        mode="peer",
+        listen=[f"tcp/127.0.0.1:{port}"],
+        metrics={"listen": f"127.0.0.1:{metrics_port}"},
+    )
+    config = write_toml(tmp_path / "fleet.toml", raw)
+    fleet = ArmadaProcess(["fleet", "--config", str(config)], max_file_bytes=256 * 1024)
+    try:
+        fleet.stderr.wait_for("watching")
+        with (
+            zenoh_clients(f"tcp/127.0.0.1:{port}") as (session,),
+            alarm_watcher(session) as watcher,
+            SyntheticArms(session, ["d1"], period_s=0.2) as arms,
+        ):
+            codes = sorted(SYSTEM_ERRORS)
+            for round_number in range(200):  # until the journal's files hit the limit
+                arms.set_errors("d1", codes[round_number % len(codes)])
+                seen = round_number + 1
+                wait_until(lambda: len(watcher.of("d1")) >= seen, 10, "the event")  # noqa: B023
+                if "events are still published" in fleet.stderr.text():
+                    break
+            else:
+                raise AssertionError("the journal never filled up")
+            lost = len(watcher.of("d1"))
+            assert watcher.of("d1")[0].seq > 0  # journaled while there was room
+            arms.set_errors("d1", 0x1001, 0x1002)  # more transitions while the disk is full
+            wait_until(lambda: len(watcher.of("d1")) >= lost + 2, 10, "events without a journal")
+            assert [e.seq for e in watcher.of("d1")][-1] == 0  # not journaled, still published
+            body = httpx.get(f"http://127.0.0.1:{metrics_port}/metrics", timeout=5).text
+            samples = {
+                s.name: s.value for f in text_string_to_metric_families(body) for s in f.samples
+            }
+            assert samples["armada_fleet_journal_up"] == 0
+            assert samples["armada_fleet_journal_write_errors_total"] >= 2
+        assert fleet.stderr.text().count("events are still published") == 1  # logged once
+        assert fleet.stop() == 0
+    finally:
+        fleet.kill()
