@@ -1,0 +1,83 @@
+"""Benchmark role: the gateway, on a config built from the arguments.
+
+    .venv/bin/python benchmarks/gateway_run.py --listen tcp/127.0.0.1:P \
+        --tcp-ports 1,2 --udp-ports 3,4 [--express]
+
+Runs ``gateway.app.Gateway`` on this process's event loop exactly as ``armada gateway``
+does (its Zenoh peer listening on ``--listen``, arms ``a1..aN`` on 127.0.0.1, metrics on a
+free port). Prints ``{"ready": true, "metrics_port": P}`` once every socket is bound.
+Requests on stdin: ``counts`` -> ``{"received": n}`` (the arms' ``datagrams`` counters,
+read in this process: no scrape, no Zenoh), ``quit``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import signal
+import sys
+from typing import Any
+
+from harness import HOST, parse_int_list, print_json
+
+from gateway.app import Gateway
+from gateway.config import GatewayConfig, parse_config
+
+READY_TIMEOUT_S = 60.0
+
+
+def build_config(args: argparse.Namespace) -> GatewayConfig:
+    arms: list[dict[str, Any]] = [
+        {"id": f"a{index + 1}", "host": HOST, "port": tcp_port, "udp_port": udp_port}
+        for index, (tcp_port, udp_port) in enumerate(
+            zip(args.tcp_ports, args.udp_ports, strict=True)
+        )
+    ]
+    return parse_config(
+        {
+            "gateway": {"id": "bench"},
+            "zenoh": {"mode": "peer", "listen": [args.listen], "express": args.express},
+            "metrics": {"listen": f"{HOST}:0"},
+            "arms": arms,
+        },
+        source="<benchmark>",
+    )
+
+
+async def serve(gateway: Gateway) -> None:
+    loop = asyncio.get_running_loop()
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(signum, gateway.stop)
+    runner = asyncio.create_task(gateway.run())
+    ready = await asyncio.to_thread(gateway.ready.wait, READY_TIMEOUT_S)
+    if not ready or runner.done():
+        gateway.stop()
+        await runner
+        raise SystemExit("the gateway did not start")
+    loop.add_reader(sys.stdin.fileno(), lambda: _on_stdin(gateway))
+    print_json({"ready": True, "metrics_port": gateway.metrics_port})
+    await runner
+
+
+def _on_stdin(gateway: Gateway) -> None:
+    line = sys.stdin.readline()
+    if not line or line.strip() == "quit":
+        gateway.stop()
+        return
+    received = sum(arm.monitor.counters.datagrams for arm in gateway.arms.values())
+    print_json({"received": received})
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=(__doc__ or "").splitlines()[0])
+    parser.add_argument("--listen", required=True, help="Zenoh endpoint of the gateway's peer")
+    parser.add_argument("--tcp-ports", type=parse_int_list, required=True)
+    parser.add_argument("--udp-ports", type=parse_int_list, required=True)
+    parser.add_argument("--express", action="store_true", help="[zenoh] express = true")
+    args = parser.parse_args()
+    asyncio.run(serve(Gateway(build_config(args))))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,315 @@
+"""What every benchmark role shares: ports, Zenoh configs, child processes, readings, tables.
+
+The roles are separate scripts in this folder, each started as its own process by the
+sweep (``gateway_throughput.py``) and talking JSON lines on stdin/stdout:
+
+    sender.py        the simulated controllers (``simulator.Simulator``), control channel
+    floor.py         the floor loop: recvfrom + orjson.loads + one put of the joints section
+    gateway_run.py   the gateway itself (``gateway.app.Gateway``) on a generated config
+    subscriber.py    a Zenoh peer in another process: latency and sequence gaps of joints
+
+Readings come from ``psutil`` (CPU time of a process and its threads, RSS, machine CPU)
+and, for what psutil does not show, ``/proc/net/udp`` (receive queue and drops of the
+measured UDP sockets). Every Zenoh config has multicast scouting off and explicit
+endpoints; every socket is on 127.0.0.1.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import queue
+import random
+import re
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import IO, TYPE_CHECKING, Any
+
+import psutil
+
+from armada.protocol.units import PUSH_CYCLE_S
+from armada.protocol.wire import SetRealtimePush
+
+if TYPE_CHECKING:
+    import zenoh
+
+HOST = "127.0.0.1"
+BENCHMARKS = Path(__file__).resolve().parent
+PYTHON = sys.executable
+#: One datagram per arm every push cycle (cycle = 1).
+PUSH_PERIOD_S = PUSH_CYCLE_S
+STARTUP_TIMEOUT_S = 60.0
+
+#: Said beside every ratio: what the floor loop does (floor.py).
+FLOOR_DEFINITION = (
+    "floor = one selector loop: recvfrom + orjson.loads + one Zenoh put per datagram of "
+    '{"arm","ts","seq","joints":<joint_status>} with default QoS (batched, not express), '
+    "the gateway's receive buffer (gateway.receiver.RECEIVE_BUFFER_BYTES) and drain size, "
+    "a subscriber on arm/*/joints in another process"
+)
+
+
+# --- ports and Zenoh ---------------------------------------------------------------------
+
+
+def free_ports(kind: int, count: int) -> list[int]:
+    """``count`` distinct free ports of 127.0.0.1, below the ephemeral range.
+
+    Below it, ephemeral sockets opened after the choice (the simulator's, Zenoh's) cannot
+    take one of them.
+    """
+    low = int(Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()[0])
+    chosen: list[int] = []
+    port = random.randrange(10000, low - 2 * count - 1000)
+    while len(chosen) < count:
+        port += 1
+        with socket.socket(socket.AF_INET, kind) as sock:
+            try:
+                sock.bind((HOST, port))
+            except OSError:
+                continue
+        chosen.append(port)
+    return chosen
+
+
+def tcp_endpoint(port: int) -> str:
+    return f"tcp/{HOST}:{port}"
+
+
+def zenoh_peer_config(*, listen: Sequence[str] = (), connect: Sequence[str] = ()) -> zenoh.Config:
+    """A peer that listens and connects exactly where told; multicast scouting off."""
+    import zenoh
+
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    return conf
+
+
+def set_push(tcp_port: int, udp_port: int) -> None:
+    """Point one simulated controller's push at ``127.0.0.1:udp_port`` (cycle 1)."""
+    request = SetRealtimePush(cycle=1, port=udp_port, ip=HOST).to_wire()
+    with socket.create_connection((HOST, tcp_port), timeout=5) as conn:
+        conn.sendall(json.dumps(request).encode() + b"\r\n")
+        reply = conn.recv(4096)
+    if b'"state":true' not in reply:
+        raise RuntimeError(f"set_realtime_push refused on port {tcp_port}: {reply!r}")
+
+
+# --- readings ----------------------------------------------------------------------------
+
+
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU time of a process (all its threads), in seconds."""
+    times = psutil.Process(pid).cpu_times()
+    return float(times.user + times.system)
+
+
+def rss_mb(pid: int) -> float:
+    return float(psutil.Process(pid).memory_info().rss) / 2**20
+
+
+def machine_ticks() -> tuple[float, float]:
+    """(busy, total) CPU seconds of all CPUs since boot."""
+    times = psutil.cpu_times()
+    idle = times.idle + getattr(times, "iowait", 0.0)
+    total = float(sum(times)) - getattr(times, "guest", 0.0) - getattr(times, "guest_nice", 0.0)
+    return total - idle, total
+
+
+def machine_pct(before: tuple[float, float], after: tuple[float, float]) -> float:
+    """Busy CPU between two readings, in % of one core (200 = both cores of two)."""
+    busy, total = after[0] - before[0], after[1] - before[1]
+    return busy / max(total, 1e-9) * 100 * (psutil.cpu_count() or 1)
+
+
+@dataclass
+class UdpQueues:
+    rx_queue_bytes: int
+    drops: int
+
+
+def udp_queues(ports: set[int]) -> UdpQueues:
+    """Summed receive queue and drop counter of the IPv4 UDP sockets bound to ``ports``."""
+    rx = drops = 0
+    for line in Path("/proc/net/udp").read_text().splitlines()[1:]:
+        fields = line.split()
+        if int(fields[1].rsplit(":", 1)[1], 16) in ports:
+            rx += int(fields[4].split(":")[1], 16)
+            drops += int(fields[12])
+    return UdpQueues(rx, drops)
+
+
+def percentile(sorted_values: Sequence[float], fraction: float) -> float:
+    """Nearest-rank percentile of already sorted values (nan when there are none)."""
+    if not sorted_values:
+        return float("nan")
+    index = min(len(sorted_values) - 1, max(0, round(fraction * (len(sorted_values) - 1))))
+    return sorted_values[index]
+
+
+def load_average() -> tuple[float, float, float]:
+    one, five, fifteen = psutil.getloadavg()
+    return one, five, fifteen
+
+
+# --- child processes ---------------------------------------------------------------------
+
+
+class Lines:
+    """Reads a child's text stream on a thread, so that the pipe never fills up."""
+
+    def __init__(self, stream: IO[str]) -> None:
+        self.queue: queue.Queue[str] = queue.Queue()
+        self._thread = threading.Thread(target=self._run, args=(stream,), daemon=True)
+        self._thread.start()
+
+    def _run(self, stream: IO[str]) -> None:
+        for line in stream:
+            self.queue.put(line)
+
+    def next(self, timeout_s: float) -> str:
+        try:
+            return self.queue.get(timeout=timeout_s)
+        except queue.Empty:
+            raise TimeoutError(f"no line within {timeout_s} s") from None
+
+
+class Child:
+    """One role script in a process: requests on stdin, one JSON line back per request."""
+
+    def __init__(self, name: str, command: Sequence[str], *, log: Path) -> None:
+        self.name = name
+        self.log_path = log
+        self._log = log.open("w")
+        self.process = subprocess.Popen(
+            list(command),
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            stderr=self._log,
+            text=True,
+            bufsize=1,
+        )
+        assert self.process.stdout is not None
+        self._out = Lines(self.process.stdout)
+
+    @classmethod
+    def role(cls, script: str, *args: str, log: Path) -> Child:
+        """Start ``benchmarks/<script>.py`` with this interpreter."""
+        return cls(script, [PYTHON, str(BENCHMARKS / f"{script}.py"), *args], log=log)
+
+    @property
+    def pid(self) -> int:
+        return self.process.pid
+
+    def reply(self, timeout_s: float = 20.0) -> dict[str, Any]:
+        """The next JSON line the child prints (other lines are skipped)."""
+        deadline = time.monotonic() + timeout_s
+        while (left := deadline - time.monotonic()) > 0:
+            self.check_alive()
+            try:
+                line = self._out.next(min(left, 1.0))
+            except TimeoutError:
+                continue
+            if line.startswith("{"):
+                found: dict[str, Any] = json.loads(line)
+                return found
+        raise TimeoutError(f"{self.name}: no reply within {timeout_s} s")
+
+    def ask(self, request: str, timeout_s: float = 20.0) -> dict[str, Any]:
+        stdin = self.process.stdin
+        assert stdin is not None
+        stdin.write(request + "\n")
+        stdin.flush()
+        return self.reply(timeout_s)
+
+    def check_alive(self) -> None:
+        code = self.process.poll()
+        if code is not None:
+            self._log.flush()
+            tail = self.log_path.read_text()[-3000:]
+            raise RuntimeError(f"{self.name} exited with code {code}; stderr tail:\n{tail}")
+
+    def stop(self, timeout_s: float = 10.0) -> None:
+        """Ask nicely (``quit``, then SIGTERM), then kill."""
+        process = self.process
+        if process.poll() is None:
+            with contextlib.suppress(OSError, ValueError):
+                assert process.stdin is not None
+                process.stdin.write("quit\n")
+                process.stdin.flush()
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                process.wait(3.0)
+        if process.poll() is None:
+            process.terminate()
+            try:
+                process.wait(timeout_s)
+            except subprocess.TimeoutExpired:
+                process.kill()
+                process.wait(5.0)
+        with contextlib.suppress(OSError, ValueError):
+            if process.stdin is not None:
+                process.stdin.close()
+        self._log.close()
+
+
+class Sim:
+    """The sender role (``sender.py``: N simulated controllers), driven by its control channel."""
+
+    def __init__(self, arms: int, model: str, log: Path) -> None:
+        self._child = Child.role("sender", "--arms", str(arms), "--model", model, log=log)
+        ready = self._child.reply(STARTUP_TIMEOUT_S)
+        self.tcp_ports: list[int] = list(ready["tcp_ports"])
+        self._control = socket.create_connection((HOST, int(ready["control_port"])), timeout=10)
+        self._reader = self._control.makefile("rb")
+
+    @property
+    def pid(self) -> int:
+        return self._child.pid
+
+    def _request(self, request: dict[str, Any]) -> dict[str, Any]:
+        self._control.sendall(json.dumps(request).encode() + b"\n")
+        reply: dict[str, Any] = json.loads(self._reader.readline())
+        if not reply.get("ok"):
+            raise RuntimeError(f"simulator refused {request}: {reply}")
+        return reply
+
+    def sent(self) -> list[int]:
+        """Datagrams sent so far, per arm (exact)."""
+        return [row["datagrams_sent"] for row in self._request({"query": "arms"})["arms"]]
+
+    def stop_push(self) -> None:
+        self._request({"arm": "all", "fault": "stop_push"})
+
+    def stop(self) -> None:
+        with contextlib.suppress(OSError):
+            self._reader.close()
+            self._control.close()
+        self._child.stop()
+
+
+# --- tables ------------------------------------------------------------------------------
+
+
+def markdown_table(headers: Sequence[str], rows: Sequence[Sequence[object]]) -> str:
+    """A Markdown table; the first column left-aligned, the others right-aligned."""
+    align = ["---", *["---:"] * (len(headers) - 1)]
+    lines = [headers, align, *[[str(cell) for cell in row] for row in rows]]
+    return "\n".join("| " + " | ".join(line) + " |" for line in lines) + "\n"
+
+
+def parse_int_list(text: str) -> list[int]:
+    return [int(part) for part in re.split(r"[,\s]+", text) if part]
+
+
+def print_json(body: dict[str, Any]) -> None:
+    """A role's reply: one JSON line on stdout."""
+    print(json.dumps(body), flush=True)

@@ -1,0 +1,115 @@
+"""Benchmark role: a subscriber in another process, what the consumers of the stream do.
+
+    .venv/bin/python benchmarks/subscriber.py --connect tcp/127.0.0.1:P --keys joints|all
+
+A Zenoh peer connected to the target. ``arm/*/joints`` has a Python callback that takes
+the latency of each sample (``time.time() - ts``, ``ts`` being the target's receive stamp;
+one clock) and its ``seq``, so that samples Zenoh dropped show as gaps. With ``--keys
+all`` a second subscriber on ``arm/**`` receives every other key into a ring buffer in
+Zenoh's native code: the target pays for every key, the subscriber's Python does not.
+Requests on stdin: ``arms`` (arms seen), ``mark`` (start the window), ``report``, ``quit``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import orjson
+import zenoh
+from harness import percentile, print_json, zenoh_peer_config
+
+from armada import keys
+
+
+@dataclass
+class ArmSeen:
+    count: int = 0
+    first_seq: int = 0
+    last_seq: int = 0
+
+
+class Joints:
+    """What the joints callback saw; it runs on Zenoh's threads."""
+
+    def __init__(self) -> None:
+        self.lock = threading.Lock()
+        self.arms: dict[str, ArmSeen] = {}
+        self.latency_s: list[float] = []
+        self.window_samples = 0
+
+    def __call__(self, sample: zenoh.Sample) -> None:
+        now = time.time()
+        body = orjson.loads(sample.payload.to_bytes())
+        seq = body["seq"]
+        with self.lock:
+            self.latency_s.append(now - body["ts"])
+            self.window_samples += 1
+            seen = self.arms.get(body["arm"])
+            if seen is None:
+                seen = self.arms[body["arm"]] = ArmSeen(first_seq=seq)
+            seen.count += 1
+            seen.first_seq = min(seen.first_seq, seq)
+            seen.last_seq = max(seen.last_seq, seq)
+
+    def handle(self, command: str) -> dict[str, Any]:
+        with self.lock:
+            if command == "arms":
+                return {"arms": len(self.arms)}
+            if command == "mark":
+                self.latency_s = []
+                self.window_samples = 0
+                return {"ok": True}
+            if command == "report":
+                return self._report()
+        return {"error": f"unknown command {command!r}"}
+
+    def _report(self) -> dict[str, Any]:
+        latency = sorted(self.latency_s)
+        return {
+            "window_samples": self.window_samples,
+            "latency_ms": {
+                "n": len(latency),
+                "p50": percentile(latency, 0.5) * 1e3,
+                "p99": percentile(latency, 0.99) * 1e3,
+                "p999": percentile(latency, 0.999) * 1e3,
+                "max": (latency[-1] if latency else float("nan")) * 1e3,
+            },
+            "samples": sum(a.count for a in self.arms.values()),
+            "seq_span": sum(a.last_seq - a.first_seq + 1 for a in self.arms.values()),
+        }
+
+
+def serve(connect: str, which: str) -> int:
+    joints = Joints()
+    with zenoh.open(zenoh_peer_config(connect=[connect])) as session:
+        subscribers: list[Any] = [session.declare_subscriber(keys.arm_selector("joints"), joints)]
+        if which == "all":
+            ring: zenoh.handlers.RingChannel[zenoh.Sample] = zenoh.handlers.RingChannel(1)
+            subscribers.append(session.declare_subscriber(keys.arm_selector("**"), ring))
+        print_json({"ready": True})
+        for line in sys.stdin:
+            command = line.strip()
+            if command == "quit":
+                break
+            if command:
+                print_json(joints.handle(command))
+        for subscriber in subscribers:
+            subscriber.undeclare()
+    return 0
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=(__doc__ or "").splitlines()[0])
+    parser.add_argument("--connect", required=True, help="Zenoh endpoint of the target")
+    parser.add_argument("--keys", choices=("joints", "all"), default="joints")
+    args = parser.parse_args()
+    return serve(args.connect, args.keys)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
