@@ -16,6 +16,7 @@ Metrics (all documented in docs/fleet.md, section Metrics):
     armada_fleet_journal_up                          1 while the journal takes writes
     armada_fleet_journal_write_errors_total          failed appends / marks
     armada_fleet_publish_errors_total                failed Zenoh publications
+    armada_fleet_refused_total{what}                 what the engine's bounds refused
     armada_fleet_alertmanager_*                      the notifier's health (when configured)
 """
 
@@ -24,7 +25,7 @@ from __future__ import annotations
 import logging
 from collections import Counter
 from collections.abc import Callable, Iterator, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, Metric
 from prometheus_client.registry import Collector
@@ -49,6 +50,8 @@ class FleetSnapshot:
     journal_up: bool
     journal_write_errors: int
     publish_errors: int
+    #: what the engine's bounds refused: "arm" (messages of an untracked arm), "alarm"
+    refused: Mapping[str, int] = field(default_factory=dict)
     alertmanager: AlertmanagerHealth | None = None
 
 
@@ -113,6 +116,15 @@ def _families(s: FleetSnapshot) -> Iterator[Metric]:
     yield _counter(
         "armada_fleet_publish_errors", "Alarm events Zenoh refused to publish", s.publish_errors
     )
+    refused = CounterMetricFamily(
+        "armada_fleet_refused",
+        "Messages of arms not tracked (bad id, over the arm limit) and alarms not raised "
+        "(over the per-arm limit)",
+        labels=["what"],
+    )
+    for what, count in sorted(s.refused.items()):
+        refused.add_metric([what], count)
+    yield refused
     if s.alertmanager is not None:
         yield from _alertmanager_families(s.alertmanager)
 

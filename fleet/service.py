@@ -24,7 +24,7 @@ import time
 from collections import Counter
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
-from typing import Any, Final, get_args
+from typing import Any, Final
 
 import zenoh
 from pydantic import ValidationError
@@ -36,7 +36,7 @@ from fleet.config import FleetConfig
 from fleet.errors import FleetError, JournalError, UnknownAlarmError
 from fleet.journal import Journal
 from fleet.metrics import FleetSnapshot, start_metrics_server
-from fleet.rules import AlarmEngine
+from fleet.rules import MAX_ACKED_BY_CHARS, AlarmEngine
 from gateway.errors import GatewayError
 from gateway.metrics import MetricsServer
 from gateway.session import build_zenoh_config
@@ -49,12 +49,10 @@ TICK_S: Final = 0.1
 WATCHED_KEYS: Final[tuple[keys.EventKey, ...]] = keys.EVENT_KEYS
 #: Bounds on what comes from outside.
 MAX_PAYLOAD_BYTES: Final = 64 * 1024
-MAX_ARMS: Final = 1000
 MAX_TRACKED_KEYS: Final = 1024
 OTHER_KEYS: Final = "<other>"
 MAX_HISTORY_ROWS: Final = 1000
 MAX_ALARM_ID_CHARS: Final = 128
-MAX_ACKED_BY_CHARS: Final = 64
 #: Transitions each (arm, kind) publisher keeps for late joiners (zenoh.ext cache).
 CACHE_SAMPLES: Final = 32
 #: Period of the advanced publishers' sporadic heartbeat (sample-miss detection).
@@ -63,7 +61,6 @@ HEARTBEAT_S: Final = 1.0
 OPEN_RETRY_S: Final = 0.5
 SNAPSHOT_TIMEOUT_S: Final = 2.0
 JSON: Final = zenoh.Encoding.APPLICATION_JSON
-_KINDS: Final = frozenset(get_args(payloads.AlarmKind))
 
 
 class _BadQueryError(Exception):
@@ -84,7 +81,6 @@ class PayloadInputs:
         }
         self.bad_total: Counter[str] = Counter()
         self._failing: dict[str, str] = {}  # key -> reason, while its last payload was bad
-        self._arms: set[str] = set()
 
     def decode(self, name: str, key: str, data: bytes) -> payloads.Sample | None:
         """The payload as its model, or None (counted) when it is malformed or unexpected."""
@@ -113,25 +109,13 @@ class PayloadInputs:
             return f"{where}: {first['msg']}"
         if message.arm != arm:
             return f"arm {message.arm!r} in the payload of {arm!r}"
-        if not self.admit(arm):
-            return f"over {MAX_ARMS} arms"
         return message
-
-    def admit(self, arm: str) -> bool:
-        """Whether this arm may be tracked (a known one, or room for a new one)."""
-        if arm in self._arms:
-            return True
-        if len(self._arms) >= MAX_ARMS:
-            return False
-        self._arms.add(arm)
-        return True
 
     def _refuse(self, key: str, reason: str) -> None:
         counted = key if key in self.bad_total or len(self.bad_total) < MAX_TRACKED_KEYS else None
         self.bad_total[counted or OTHER_KEYS] += 1
-        if counted is not None and key not in self._failing:
-            if len(self._failing) < MAX_TRACKED_KEYS:
-                self._failing[key] = reason
+        if counted is not None and key not in self._failing:  # at most MAX_TRACKED_KEYS
+            self._failing[key] = reason
             _logger.warning("%s: payload refused (%s); counting, not alarming", key, reason)
 
 
@@ -140,7 +124,7 @@ class AlarmPublisher:
 
     Reliable, BLOCK, INTERACTIVE_HIGH; a cache of ``CACHE_SAMPLES`` transitions for late
     joiners, publisher detection, and a sporadic heartbeat so subscribers detect a missed
-    last sample. At most ``MAX_ARMS`` x 8 publishers (arms are bounded by PayloadInputs).
+    last sample. At most 8 publishers per arm the engine tracks (``fleet.rules.MAX_ARMS``).
     """
 
     def __init__(self, *, session: zenoh.Session, prefix: str) -> None:
@@ -202,6 +186,8 @@ class FleetService:
         self._loop: asyncio.AbstractEventLoop | None = None
         self._stop: asyncio.Event | None = None
         self._engine: AlarmEngine | None = None
+        #: key name -> the engine's input for it
+        self._feed: dict[str, Callable[[Any], None]] = {}
         self._journal: Journal | None = None
         self._publisher: AlarmPublisher | None = None
         self._notifier: AlertmanagerNotifier | None = None
@@ -225,7 +211,15 @@ class FleetService:
             journal = Journal.open(cfg.journal.path, max_rows=cfg.journal.max_rows)
             stack.callback(journal.close)
             self._journal = journal
-            self._engine = AlarmEngine(rules=cfg.rules, fleet_id=cfg.fleet.id, clock=self._clock)
+            self._engine = engine = AlarmEngine(
+                rules=cfg.rules, fleet_id=cfg.fleet.id, clock=self._clock
+            )
+            self._feed = {
+                "errors": engine.on_errors,
+                "status": engine.on_status,
+                "link": engine.on_link,
+                "thermal": engine.on_thermal,
+            }
             session = await self._open_session()
             if session is None:
                 return  # stopped while waiting for the router
@@ -287,8 +281,6 @@ class FleetService:
             self._mark_published(event)
         active = self._journal_read(journal.active, [])
         self._engine.restore(active)
-        for event in active:
-            self._inputs.admit(event.arm)
         if self._notifier is not None:
             self._notifier.resync(active)
             for event in active:
@@ -376,20 +368,12 @@ class FleetService:
         message = self._inputs.decode(name, key, data)
         if message is None:
             return
-        engine = self._engine
-        assert engine is not None
-        feed: dict[str, Callable[[Any], None]] = {
-            "errors": engine.on_errors,
-            "status": engine.on_status,
-            "link": engine.on_link,
-            "thermal": engine.on_thermal,
-        }
-        self._guarded(feed[name], message)
+        self._guarded(self._feed[name], message)
         self._flush()
 
     def _on_alive(self, key: str, alive: bool) -> None:
         parsed = keys.parse_arm_key(key, self._prefix)
-        if parsed is None or parsed[1] != keys.ALIVE or not self._inputs.admit(parsed[0]):
+        if parsed is None or parsed[1] != keys.ALIVE:
             return
         assert self._engine is not None
         self._guarded(self._engine.on_alive, parsed[0], alive)
@@ -595,6 +579,7 @@ class FleetService:
             journal_up=h.journal_up,
             journal_write_errors=h.journal_write_errors,
             publish_errors=h.publish_errors,
+            refused={"arm": engine.stats.arms_refused, "alarm": engine.stats.alarms_refused},
             alertmanager=None if self._notifier is None else self._notifier.health,
         )
 

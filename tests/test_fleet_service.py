@@ -325,10 +325,17 @@ def test_malformed_payloads_are_counted_and_never_alarm(stack: Stack) -> None:
         )
 
     wait_until(counted, 10, "every bad payload counted")
+    refused = ("armada_fleet_refused_total", (("what", "arm"),))
+    untracked = payloads.Errors(
+        arm="bad.id", ts=time.time(), seq=1, ok=False, errors=[payloads.ErrorEntry(
+            source="arm", code=0x100D, hex="0x100D", text="collision detected")]
+    )  # fmt: skip
+    stack.session.put("arm/bad.id/errors", untracked.encode())  # decodes; not a valid arm id
+    wait_until(lambda: scrape(stack.fleet)[refused] > before.get(refused, 0), 10, "refused")
     last = stack.fleet.snapshot()
     assert last is not None
-    assert not [a for a in last.active if a.arm in ("b1", "ghost")]
-    assert "ghost" not in {a.arm for a in last.arms}
+    assert not [a for a in last.active if a.arm in ("b1", "ghost", "bad.id")]
+    assert not {"ghost", "bad.id"} & {a.arm for a in last.arms}
     wait_until(lambda: stack.seen_after("b1", sent_at + 1.0), 10, "b1's real payloads go on")
     assert not stack.events("b1") and not stack.events("ghost")
 
