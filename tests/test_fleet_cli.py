@@ -17,6 +17,7 @@ from fleet_support import (
     alarm_watcher,
     fleet_config,
     fleet_raw_config,
+    query,
     router_process,
     run_armada,
     wait_until,
@@ -25,7 +26,7 @@ from fleet_support import (
 )
 from gateway_support import free_tcp_port
 
-from armada import payloads
+from armada import keys, payloads
 from fleet.cli import EXIT_CONFIG, EXIT_REFUSED, EXIT_UNREACHABLE, format_table, parse_since
 from fleet.service import FleetService, FleetThread
 
@@ -222,3 +223,29 @@ def test_a_late_cli_gets_the_state_from_the_queryable(
         arms.set_errors("l1", 0x5003)
         wait_until(lambda: alarms_cli(router, "--active", "--arm", "l1"), what="the alarm")
     assert alarms_cli(router, "--active", "--arm", "l1")[0]["text"] == "controller over-temperature"
+
+
+def test_a_prefixed_service_watches_its_site_and_the_cli_finds_it(
+    tmp_path: Path, router: RouterProcess
+) -> None:
+    config = fleet_config(
+        tmp_path / "journal.sqlite3", connect=[router.endpoint], zenoh={"key_prefix": "site-a"}
+    )
+    with (
+        FleetThread(config),
+        zenoh_clients(router.endpoint) as (session,),
+        alarm_watcher(session, "site-a") as watcher,
+        SyntheticArms(session, ["p1"], prefix="site-a") as site_a,
+        SyntheticArms(session, ["p2"]) as elsewhere,  # no prefix: another site's stream
+    ):
+        site_a.set_errors("p1", 0x100D)
+        elsewhere.set_errors("p2", 0x100D)
+        raised = watcher.wait_for("p1", "arm_error", "raised")
+        found = alarms_cli(router, "--prefix", "site-a", "--active")
+        assert [(a["id"], a["arm"]) for a in found] == [(raised.id, "p1")]
+        done = run_armada("ack", raised.id, "--prefix", "site-a", "--connect", router.endpoint)
+        assert done.returncode == 0, done.stderr
+        watcher.wait_for("p1", "arm_error", "acknowledged")
+        bodies = query(session, keys.fleet_arms_key("site-a"))
+        arms = [row["arm"] for body in bodies for row in body]
+        assert arms == ["p1"]  # p2 publishes without the prefix: another site
