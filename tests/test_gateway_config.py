@@ -79,12 +79,13 @@ def test_example_config_shows_every_key() -> None:
 
 def test_demo_config_loads() -> None:
     config = load_config(DEMO)
-    assert config.zenoh.mode == "peer"
-    assert config.zenoh.listen == ["tcp/127.0.0.1:17447"]
+    assert config.zenoh.mode == "client"  # of the demo's router
+    assert config.zenoh.connect == ["tcp/127.0.0.1:17447"]
     assert (config.metrics.listen_host, config.metrics.listen_port) == ("127.0.0.1", 19108)
     assert [(a.host, a.port, a.udp_port) for a in config.arms] == [
         ("127.0.0.1", 18080, 18089),
         ("127.0.0.1", 18081, 18090),
+        ("127.0.0.1", 18082, 18091),
     ]
 
 
