@@ -1,0 +1,627 @@
+"""``armada certs``: a site CA, one certificate per role, and a ready Zenoh config per role.
+
+    armada certs init DIR [--listen tls/HOST:PORT] [--days N] [--key-prefix P] [--san NAME]
+
+writes, into ``DIR`` (created 0700 when missing)::
+
+    ca.pem  ca.key                  the site CA (10 years); its key signs every certificate
+    <role>.pem  <role>.key          per role: router, gateway, fleet, operator, reader
+    <role>.json5                    the role's Zenoh config (absolute paths to the files above)
+
+The role is the certificate's common name: the router's access control matches its
+subjects on it. Keys are ECDSA P-256, PEM (PKCS#8), written 0600. The router's
+certificate carries the listen host as its subject alternative name (an IP address or a
+DNS name, plus ``--san`` extras), so clients verify the name they connect to.
+
+Run again on the same ``DIR``, ``init`` keeps the site CA and issues fresh certificates
+and configs for every role (rolling the leaf certificates; nothing a component trusts
+changes); ``--new-ca`` replaces the CA too. ``router.json5`` is for
+``armada router --config``; the others are the ``[zenoh] config_file`` of a gateway
+(``gateway.json5``), a fleet service (``fleet.json5``) or a user program. Every file
+has multicast scouting off, speaks only ``tls``, and authenticates both ends (mTLS).
+
+``armada certs hash-password`` prints the bcrypt hash of a password read from standard
+input, for ``basic_auth_users`` in a metrics web config (``gateway.webconfig``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import datetime
+import getpass
+import ipaddress
+import json
+import os
+import sys
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Final, Literal, get_args
+
+if TYPE_CHECKING:
+    from cryptography import x509
+    from cryptography.hazmat.primitives.asymmetric import ec
+
+Role = Literal["router", "gateway", "fleet", "operator", "reader"]
+ROLES: Final[tuple[Role, ...]] = get_args(Role)
+#: Where the router listens (and every client connects) unless ``--listen`` says otherwise.
+DEFAULT_LISTEN: Final = "tls/127.0.0.1:7447"
+DEFAULT_DAYS: Final = 365
+CA_DAYS: Final = 3650
+CA_COMMON_NAME: Final = "armada site CA"
+#: ``--days`` range: a certificate valid for less than a day is a mistake, 10 years the CA's.
+DAYS_RANGE: Final = (1, CA_DAYS)
+#: Certificates are valid from a little before they are made (clocks of a site disagree).
+BACKDATE: Final = datetime.timedelta(minutes=5)
+EXIT_FAILED: Final = 1
+EXIT_USAGE: Final = 2
+#: bcrypt cost of ``hash-password`` (exporter-toolkit's examples use 10 as well).
+BCRYPT_COST: Final = 10
+#: bcrypt uses the first 72 bytes of a password; longer ones are refused, not cut.
+MAX_PASSWORD_BYTES: Final = 72
+
+
+class CertsError(Exception):
+    """A site directory or an argument cannot be used; the message says which and why."""
+
+
+# --- key expressions each role may use -------------------------------------------------------
+
+
+def _under(prefix: str, key: str) -> str:
+    return f"{prefix}/{key}" if prefix else key
+
+
+def access_control(prefix: str = "") -> dict[str, Any]:
+    """The router's ``access_control``: what each role's identity may send into the bus.
+
+    Everything is denied unless a rule allows it. Ingress rules (what a client may send
+    to the router) carry the policy: gateways put, hold liveliness tokens and answer
+    queries on ``arm/**``; the fleet identity does the same on ``fleet/**``; readers,
+    operators and the fleet service subscribe and query; only operators query
+    ``fleet/ack``. Egress (what the router hands to a client) is open on the readable keys
+    to every identity of the site CA, since it only forwards what an ingress rule let in;
+    ``fleet/ack`` is shown only to the fleet service and operators, so a reader's
+    ``armada ack`` finds no service instead of waiting for an answer that never comes.
+    ``@adv`` chunks are the zenoh-ext advanced publishers' caches and detection tokens
+    (the fleet's alarm events); wildcards do not match ``@`` chunks, so they are named.
+    """
+    arm = [_under(prefix, "arm/**")]
+    fleet_out = [_under(prefix, "fleet/**"), _under(prefix, "fleet/**/@adv/**")]
+    readable = [
+        *arm,
+        _under(prefix, "fleet/alarms"),
+        _under(prefix, "fleet/alarms/**"),
+        _under(prefix, "fleet/alarms/**/@adv/**"),
+        _under(prefix, "fleet/arms"),
+    ]
+    publish: list[str] = ["put", "delete", "liveliness_token", "declare_queryable", "reply"]
+    read: list[str] = [
+        "declare_subscriber",
+        "query",
+        "declare_liveliness_subscriber",
+        "liveliness_query",
+    ]
+    everything = [*publish, *read]
+    rules = [
+        _rule("gateway-publishes-arms", "ingress", publish, arm),
+        _rule("fleet-publishes-alarms", "ingress", publish, fleet_out),
+        _rule("read-arms-and-alarms", "ingress", read, readable),
+        _rule("acknowledge-alarms", "ingress", ["query"], [_under(prefix, "fleet/ack")]),
+        _rule("deliver-readable", "egress", everything, readable),
+        _rule("deliver-acknowledgements", "egress", everything, [_under(prefix, "fleet/ack")]),
+    ]
+    subjects = [{"id": role, "cert_common_names": [role]} for role in ROLES if role != "router"]
+    policies = [
+        {"id": "gateway", "rules": ["gateway-publishes-arms"], "subjects": ["gateway"]},
+        {
+            "id": "fleet",
+            "rules": ["fleet-publishes-alarms", "read-arms-and-alarms"],
+            "subjects": ["fleet"],
+        },
+        {
+            "id": "operator",
+            "rules": ["read-arms-and-alarms", "acknowledge-alarms"],
+            "subjects": ["operator"],
+        },
+        {"id": "reader", "rules": ["read-arms-and-alarms"], "subjects": ["reader"]},
+        {
+            "id": "site",
+            "rules": ["deliver-readable"],
+            "subjects": ["gateway", "fleet", "operator", "reader"],
+        },
+        {"id": "ack", "rules": ["deliver-acknowledgements"], "subjects": ["fleet", "operator"]},
+    ]
+    return {
+        "enabled": True,
+        "default_permission": "deny",
+        "rules": rules,
+        "subjects": subjects,
+        "policies": policies,
+    }
+
+
+def _rule(
+    rule_id: str, flow: str, messages: Sequence[str], key_exprs: Sequence[str]
+) -> dict[str, Any]:
+    return {
+        "id": rule_id,
+        "permission": "allow",
+        "flows": [flow],
+        "messages": list(messages),
+        "key_exprs": list(key_exprs),
+    }
+
+
+# --- the Zenoh configs --------------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class RoleFiles:
+    """Where one role's certificate, key and Zenoh config are written."""
+
+    cert: Path
+    key: Path
+    config: Path
+
+    @classmethod
+    def of(cls, directory: Path, role: str) -> RoleFiles:
+        return cls(
+            directory / f"{role}.pem", directory / f"{role}.key", directory / f"{role}.json5"
+        )
+
+
+def router_config(*, ca: Path, files: RoleFiles, endpoint: str, prefix: str = "") -> dict[str, Any]:
+    """The router: listens on ``endpoint`` with mTLS only, and carries the access control."""
+    return {
+        "mode": "router",
+        "listen": {"endpoints": [endpoint]},
+        "connect": {"endpoints": []},
+        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+        "transport": {
+            "link": {
+                "protocols": ["tls"],
+                "tls": {
+                    "root_ca_certificate": str(ca),
+                    "listen_private_key": str(files.key),
+                    "listen_certificate": str(files.cert),
+                    "enable_mtls": True,
+                    "close_link_on_expiration": True,
+                },
+            }
+        },
+        "access_control": access_control(prefix),
+    }
+
+
+def client_config(*, ca: Path, files: RoleFiles, endpoint: str) -> dict[str, Any]:
+    """A client of the router at ``endpoint``, authenticated by its own certificate."""
+    return {
+        "mode": "client",
+        "connect": {"endpoints": [endpoint]},
+        "listen": {"endpoints": []},
+        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+        "transport": {
+            "link": {
+                "protocols": ["tls"],
+                "tls": {
+                    "root_ca_certificate": str(ca),
+                    "connect_private_key": str(files.key),
+                    "connect_certificate": str(files.cert),
+                    "enable_mtls": True,
+                    "verify_name_on_connect": True,
+                    "close_link_on_expiration": True,
+                },
+            }
+        },
+    }
+
+
+def site_configs(directory: Path, *, listen: str, prefix: str = "") -> dict[Role, dict[str, Any]]:
+    """Every role's Zenoh config for a site whose files are in ``directory``."""
+    ca = directory / "ca.pem"
+    configs: dict[Role, dict[str, Any]] = {}
+    for role in ROLES:
+        files = RoleFiles.of(directory, role)
+        if role == "router":
+            configs[role] = router_config(ca=ca, files=files, endpoint=listen, prefix=prefix)
+        else:
+            configs[role] = client_config(ca=ca, files=files, endpoint=listen)
+    return configs
+
+
+def render_json5(config: dict[str, Any], *, header: str) -> str:
+    """A config as JSON5 text (JSON with a comment on top)."""
+    comment = "".join(f"// {line}\n" for line in header.splitlines())
+    return comment + json.dumps(config, indent=2) + "\n"
+
+
+# --- endpoints and names ------------------------------------------------------------------
+
+
+def parse_listen(endpoint: str) -> tuple[str, int]:
+    """``tls/HOST:PORT`` -> (host, port); the host an IP address (IPv6 in brackets) or name."""
+    proto, slash, address = endpoint.partition("/")
+    if proto != "tls" or not slash:
+        raise CertsError(f"--listen {endpoint!r}: expected tls/HOST:PORT, e.g. {DEFAULT_LISTEN}")
+    host, colon, port_text = address.rpartition(":")
+    if host.startswith("[") and host.endswith("]"):
+        host = host[1:-1]
+    if not colon or not host or not port_text.isdigit() or not 1 <= int(port_text) <= 65535:
+        raise CertsError(f"--listen {endpoint!r}: expected tls/HOST:PORT with a port 1..65535")
+    try:
+        if ipaddress.ip_address(host).is_unspecified:
+            raise CertsError(
+                f"--listen {endpoint!r}: clients cannot connect to {host}; name the address "
+                "they connect to (the router listens there, and its certificate names it)"
+            )
+    except ValueError:
+        if not _looks_like_dns_name(host):
+            raise CertsError(
+                f"--listen {endpoint!r}: {host!r} is not an IP address or name"
+            ) from None
+    return host, int(port_text)
+
+
+def _check_prefix(prefix: str) -> None:
+    """A key prefix as the gateway's ``[zenoh] key_prefix`` takes it (no wildcards)."""
+    chunks = prefix.split("/")
+    if prefix and (set(prefix) & set("*$?#") or "" in chunks):
+        raise CertsError(f"--key-prefix {prefix!r}: chunks without wildcards, like site-a/hall-2")
+
+
+def _looks_like_dns_name(text: str) -> bool:
+    labels = text.rstrip(".").split(".")
+    return len(text) <= 253 and all(
+        0 < len(label) <= 63
+        and label[0] != "-"
+        and label[-1] != "-"
+        and all(c.isalnum() or c == "-" for c in label)
+        for label in labels
+    )
+
+
+def _general_name(name: str) -> x509.GeneralName:
+    from cryptography import x509  # noqa: PLC0415
+
+    try:
+        return x509.IPAddress(ipaddress.ip_address(name))
+    except ValueError:
+        if not _looks_like_dns_name(name):
+            raise CertsError(f"{name!r} is neither an IP address nor a DNS name") from None
+        return x509.DNSName(name.rstrip("."))
+
+
+# --- the CA and the certificates -----------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class SiteCA:
+    """The site's certificate authority: its key signs every role's certificate."""
+
+    key: ec.EllipticCurvePrivateKey
+    cert: x509.Certificate
+
+    @classmethod
+    def create(cls, *, now: datetime.datetime, days: int = CA_DAYS) -> SiteCA:
+        from cryptography import x509  # noqa: PLC0415
+        from cryptography.hazmat.primitives import hashes  # noqa: PLC0415
+        from cryptography.hazmat.primitives.asymmetric import ec  # noqa: PLC0415
+        from cryptography.x509.oid import NameOID  # noqa: PLC0415
+
+        key = ec.generate_private_key(ec.SECP256R1())
+        name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, CA_COMMON_NAME)])
+        public = key.public_key()
+        cert = (
+            x509.CertificateBuilder()
+            .subject_name(name)
+            .issuer_name(name)
+            .public_key(public)
+            .serial_number(x509.random_serial_number())
+            .not_valid_before(now - BACKDATE)
+            .not_valid_after(now + datetime.timedelta(days=days))
+            .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
+            .add_extension(_key_usage(cert_sign=True), critical=True)
+            .add_extension(x509.SubjectKeyIdentifier.from_public_key(public), critical=False)
+            .sign(key, hashes.SHA256())
+        )
+        return cls(key, cert)
+
+    @classmethod
+    def load(cls, cert_path: Path, key_path: Path) -> SiteCA:
+        from cryptography import x509  # noqa: PLC0415
+        from cryptography.hazmat.primitives import serialization  # noqa: PLC0415
+        from cryptography.hazmat.primitives.asymmetric import ec  # noqa: PLC0415
+
+        try:
+            cert = x509.load_pem_x509_certificate(cert_path.read_bytes())
+            key = serialization.load_pem_private_key(key_path.read_bytes(), password=None)
+        except (OSError, ValueError, TypeError) as exc:
+            raise CertsError(f"cannot read the site CA {cert_path} / {key_path}: {exc}") from exc
+        if not isinstance(key, ec.EllipticCurvePrivateKey) or key.public_key() != cert.public_key():
+            raise CertsError(f"{key_path} is not the key of {cert_path}")
+        return cls(key, cert)
+
+    def issue(
+        self,
+        common_name: str,
+        *,
+        now: datetime.datetime,
+        days: int,
+        names: Sequence[str] = (),
+        server: bool = False,
+        client: bool = True,
+    ) -> tuple[ec.EllipticCurvePrivateKey, x509.Certificate]:
+        """A new key and its certificate for ``common_name``, signed by this CA.
+
+        ``names`` become subject alternative names (what a TLS client verifies); ``server``
+        and ``client`` set the extended key usages (serverAuth, clientAuth).
+        """
+        from cryptography import x509  # noqa: PLC0415
+        from cryptography.hazmat.primitives import hashes  # noqa: PLC0415
+        from cryptography.hazmat.primitives.asymmetric import ec  # noqa: PLC0415
+        from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID  # noqa: PLC0415
+
+        key = ec.generate_private_key(ec.SECP256R1())
+        public = key.public_key()
+        usages = [ExtendedKeyUsageOID.SERVER_AUTH] if server else []
+        usages += [ExtendedKeyUsageOID.CLIENT_AUTH] if client else []
+        not_after = min(now + datetime.timedelta(days=days), self.cert.not_valid_after_utc)
+        builder = (
+            x509.CertificateBuilder()
+            .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, common_name)]))
+            .issuer_name(self.cert.subject)
+            .public_key(public)
+            .serial_number(x509.random_serial_number())
+            .not_valid_before(now - BACKDATE)
+            .not_valid_after(not_after)
+            .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
+            .add_extension(_key_usage(cert_sign=False), critical=True)
+            .add_extension(x509.ExtendedKeyUsage(usages), critical=False)
+            .add_extension(x509.SubjectKeyIdentifier.from_public_key(public), critical=False)
+            .add_extension(
+                x509.AuthorityKeyIdentifier.from_issuer_public_key(self.key.public_key()),
+                critical=False,
+            )
+        )
+        if names:
+            sans = x509.SubjectAlternativeName([_general_name(n) for n in names])
+            builder = builder.add_extension(sans, critical=False)
+        return key, builder.sign(self.key, hashes.SHA256())
+
+
+def _key_usage(*, cert_sign: bool) -> x509.KeyUsage:
+    from cryptography import x509  # noqa: PLC0415
+
+    return x509.KeyUsage(
+        digital_signature=not cert_sign,
+        content_commitment=False,
+        key_encipherment=False,
+        data_encipherment=False,
+        key_agreement=False,
+        key_cert_sign=cert_sign,
+        crl_sign=cert_sign,
+        encipher_only=False,
+        decipher_only=False,
+    )
+
+
+def cert_pem(cert: x509.Certificate) -> bytes:
+    from cryptography.hazmat.primitives import serialization  # noqa: PLC0415
+
+    return cert.public_bytes(serialization.Encoding.PEM)
+
+
+def key_pem(key: ec.EllipticCurvePrivateKey) -> bytes:
+    from cryptography.hazmat.primitives import serialization  # noqa: PLC0415
+
+    return key.private_bytes(
+        serialization.Encoding.PEM,
+        serialization.PrivateFormat.PKCS8,
+        serialization.NoEncryption(),
+    )
+
+
+# --- writing the site directory ------------------------------------------------------------
+
+
+def write_file(path: Path, data: bytes, *, mode: int) -> None:
+    """Replace ``path`` atomically with ``data``, created with ``mode`` (never wider first)."""
+    temporary = path.with_name(f".{path.name}.tmp")
+    with contextlib.suppress(FileNotFoundError):
+        temporary.unlink()
+    fd = os.open(temporary, os.O_WRONLY | os.O_CREAT | os.O_EXCL, mode)
+    try:
+        os.fchmod(fd, mode)  # the umask may have narrowed it; never widens a key beyond 0600
+        os.write(fd, data)
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+    temporary.replace(path)
+
+
+@dataclass(frozen=True, slots=True)
+class SiteReport:
+    """What ``init_site`` did: whether it made a new CA, and the files it wrote."""
+
+    new_ca: bool
+    written: tuple[Path, ...]
+
+
+def init_site(
+    directory: Path,
+    *,
+    listen: str = DEFAULT_LISTEN,
+    days: int = DEFAULT_DAYS,
+    prefix: str = "",
+    extra_names: Sequence[str] = (),
+    new_ca: bool = False,
+    now: Callable[[], datetime.datetime] | None = None,
+) -> SiteReport:
+    """Make (or renew) a site in ``directory``: CA, every role's key, certificate, config."""
+    if not DAYS_RANGE[0] <= days <= DAYS_RANGE[1]:
+        raise CertsError(f"--days {days}: must be {DAYS_RANGE[0]}..{DAYS_RANGE[1]}")
+    host, _ = parse_listen(listen)
+    names = [host, *extra_names]
+    for name in names:
+        _general_name(name)  # refuse a bad --san before anything is written
+    _check_prefix(prefix)
+    moment = (now or _utc_now)()
+    directory = directory.absolute()
+    try:
+        directory.mkdir(mode=0o700, parents=True, exist_ok=True)
+    except OSError as exc:
+        raise CertsError(f"cannot create {directory}: {exc.strerror or exc}") from exc
+    ca_cert, ca_key = directory / "ca.pem", directory / "ca.key"
+    written: list[Path] = []
+    reuse = not new_ca and ca_cert.exists() and ca_key.exists()
+    try:
+        if reuse:
+            ca = SiteCA.load(ca_cert, ca_key)
+        else:
+            ca = SiteCA.create(now=moment)
+            write_file(ca_key, key_pem(ca.key), mode=0o600)
+            write_file(ca_cert, cert_pem(ca.cert), mode=0o644)
+            written += [ca_key, ca_cert]
+        header = (
+            f"Made by `armada certs init` on {moment:%Y-%m-%d %H:%M} UTC; the router: {listen}.\n"
+            "Multicast scouting off, tls only, mutual authentication by the site CA."
+        )
+        configs = site_configs(directory, listen=listen, prefix=prefix)
+        for role in ROLES:
+            files = RoleFiles.of(directory, role)
+            is_router = role == "router"
+            key, cert = ca.issue(
+                role,
+                now=moment,
+                days=days,
+                names=names if is_router else (),
+                server=is_router,
+                client=True,  # a router connecting to another router is its client
+            )
+            write_file(files.key, key_pem(key), mode=0o600)
+            write_file(files.cert, cert_pem(cert), mode=0o644)
+            text = render_json5(configs[role], header=header)
+            write_file(files.config, text.encode(), mode=0o644)
+            written += [files.key, files.cert, files.config]
+    except OSError as exc:
+        raise CertsError(f"cannot write into {directory}: {exc.strerror or exc}") from exc
+    return SiteReport(new_ca=not reuse, written=tuple(written))
+
+
+def _utc_now() -> datetime.datetime:
+    return datetime.datetime.now(datetime.UTC)
+
+
+# --- passwords for the metrics web config ------------------------------------------------------
+
+
+def hash_password(password: bytes, *, cost: int = BCRYPT_COST) -> str:
+    """The bcrypt hash of ``password`` for ``basic_auth_users``."""
+    import bcrypt  # noqa: PLC0415
+
+    if not password:
+        raise CertsError("the password is empty")
+    if len(password) > MAX_PASSWORD_BYTES:
+        raise CertsError(
+            f"the password is over {MAX_PASSWORD_BYTES} bytes (bcrypt ignores the rest)"
+        )
+    hashed: bytes = bcrypt.hashpw(password, bcrypt.gensalt(cost))
+    return hashed.decode("ascii")
+
+
+# --- the command line ----------------------------------------------------------------------
+
+
+def _days(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number of days") from None
+    if not DAYS_RANGE[0] <= value <= DAYS_RANGE[1]:
+        raise argparse.ArgumentTypeError(f"{value}: must be {DAYS_RANGE[0]}..{DAYS_RANGE[1]}")
+    return value
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    actions = parser.add_subparsers(dest="certs_action", metavar="ACTION", required=True)
+    init = actions.add_parser(
+        "init",
+        help="make a site CA, a certificate and a Zenoh config per role (renews them when "
+        "DIR has a CA)",
+        description="Make a site CA (or keep DIR's), a key and certificate per role "
+        f"({', '.join(ROLES)}; the role is the common name) and a Zenoh config per role, "
+        "DIR/<role>.json5: the router listens on --listen with mutual TLS and the access "
+        "control; the other roles connect to it.",
+    )
+    init.add_argument("directory", type=Path, metavar="DIR", help="the site directory")
+    init.add_argument(
+        "--listen",
+        default=DEFAULT_LISTEN,
+        metavar="tls/HOST:PORT",
+        help="where the router listens and clients connect; HOST is the router "
+        "certificate's name (default: %(default)s)",
+    )
+    init.add_argument(
+        "--days",
+        type=_days,
+        default=DEFAULT_DAYS,
+        metavar="N",
+        help=f"validity of the role certificates in days (default: %(default)s; the CA: {CA_DAYS})",
+    )
+    init.add_argument(
+        "--key-prefix",
+        default="",
+        metavar="P",
+        help="the [zenoh] key_prefix of the site's gateways and fleet service (default: none)",
+    )
+    init.add_argument(
+        "--san",
+        action="append",
+        default=[],
+        metavar="NAME",
+        help="another IP address or DNS name of the router, repeatable",
+    )
+    init.add_argument(
+        "--new-ca",
+        action="store_true",
+        help="replace DIR's CA too (every component must then get the new files)",
+    )
+    actions.add_parser(
+        "hash-password",
+        help="print the bcrypt hash of a password read from standard input",
+        description="Print the bcrypt hash (cost 10) of the password on standard input (one "
+        "line; the newline is not part of it), for basic_auth_users in a metrics web config.",
+    )
+
+
+def _read_password() -> bytes:
+    """One line of standard input, or a prompt without echo on a terminal."""
+    if sys.stdin.isatty():
+        return getpass.getpass("password: ").encode()
+    return sys.stdin.buffer.readline().rstrip(b"\r\n")
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        if args.certs_action == "hash-password":
+            print(hash_password(_read_password()))
+            return 0
+        report = init_site(
+            args.directory,
+            listen=args.listen,
+            days=args.days,
+            prefix=args.key_prefix,
+            extra_names=args.san,
+            new_ca=args.new_ca,
+        )
+    except CertsError as exc:
+        print(f"armada certs: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    directory = args.directory.absolute()
+    ca = "a new site CA" if report.new_ca else "the site CA already there"
+    print(f"armada certs: {directory}: {ca}, {len(ROLES)} roles, router on {args.listen}")
+    for role in ROLES:
+        print(f"  {role:<9} {directory / role}.json5")
+    return 0
