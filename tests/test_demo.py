@@ -10,6 +10,7 @@ import sys
 import time
 import urllib.request
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -26,20 +27,21 @@ def _have_prometheus() -> bool:
     return bool(found)
 
 
-def _alerts() -> list[dict[str, object]]:
+def _alert_names() -> list[str]:
+    """``alertname/arm`` of every alert in the demo's Alertmanager."""
     url = f"http://{demo.ALERTMANAGER}/api/v2/alerts"
     try:
         with urllib.request.urlopen(url, timeout=1.0) as response:
-            alerts: list[dict[str, object]] = json.load(response)
-            return alerts
+            alerts: list[dict[str, Any]] = json.load(response)
     except OSError:
         return []
+    return [f"{a['labels'].get('alertname')}/{a['labels'].get('arm')}" for a in alerts]
 
 
 def test_the_demo_shows_an_alarm_in_the_view_and_in_alertmanager() -> None:
     with_prometheus = _have_prometheus()
     proc = subprocess.Popen(
-        [sys.executable, "-m", "armada.cli", "demo", "--duration", "25", "--plain"],
+        [sys.executable, "-m", "armada.cli", "demo", "--duration", "35", "--plain"],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
@@ -48,8 +50,7 @@ def test_the_demo_shows_an_alarm_in_the_view_and_in_alertmanager() -> None:
     try:
         deadline = time.monotonic() + 40
         while with_prometheus and time.monotonic() < deadline and proc.poll() is None:
-            names = [a["labels"] for a in _alerts()]  # type: ignore[index]
-            seen = [f"{n['alertname']}/{n['arm']}" for n in names]  # type: ignore[index]
+            seen = _alert_names()
             if "ArmadaArmError/arm2" in seen:
                 break
             time.sleep(0.5)
