@@ -1,0 +1,832 @@
+"""Alarm latency of the fleet service beside the Prometheus-rule path, and its CPU at N arms.
+
+For each arm count N (``--arms 1,50``) these processes run on 127.0.0.1, started with
+``subprocess`` before this script imports Zenoh:
+
+    armada sim --arms N      simulated controllers, 5 ms push, fault injection on its
+        |  UDP               control channel (``arm_err`` with a new code)
+        v
+    armada gateway           Zenoh client of the router; /metrics on a free port
+        |  Zenoh                                    |  HTTP scrape every --prom-interval s
+        v                                           v
+    armada router  <-->  armada fleet          prometheus: rule ``armada_arm_error_code > 0``
+        |                (client of the router)     evaluated every --prom-interval s
+        v
+    this script              Zenoh client: ``arm/*/errors`` and ``fleet/alarms/*/*``
+
+The fleet service also sends its alerts to a local ``prometheus-alertmanager`` (no gossip,
+a receiver that notifies no one), so that its CPU is that of a complete service
+(``--no-alertmanager`` leaves it out).
+
+Latency of one new error code, from the datagram that carries it:
+
+* **t0**: the gateway's receive stamp (``ts``) of the first ``arm/<id>/errors`` sample that
+  carries the code (``errors`` is published at once on a change, so that sample comes from
+  the first datagram with the code). Loopback transit and kernel-queue time before the
+  gateway reads the datagram are not in it (the gateway benchmark shows both near 0 at 50
+  arms).
+* **fleet path**: until this script receives the ``raised`` event of that code's
+  ``arm_error`` alarm on ``fleet/alarms/<arm>/arm_error`` (gateway -> router -> fleet
+  service: decode, rules, journal commit, publish -> router -> here). Same clock.
+* **rule path** (the baseline): until the alert of ``armada_arm_error_code > 0`` for the
+  arm is active in Prometheus (``activeAt`` in ``/api/v1/alerts``, ``for: 0s``): the wait
+  for the next scrape plus the wait for the next rule evaluation, on average about
+  (scrape_interval + evaluation_interval) / 2, at worst their sum.
+
+Phases, per N: a quiet window (``--cpu-seconds``) for the fleet service's CPU while N arms
+stream and nothing happens; the fleet phase (``--samples`` injections, ``--rate`` per
+second over random arms; each a new code, so each is a new alarm and the code it replaces
+clears after ``clear_after``); the rule phase (``--rule-rounds`` rounds: every arm gets a
+new code at a random moment within one scrape interval, both paths are timed, then every
+arm is cleared and both paths are awaited until clear). A code that the next injection
+replaced before any datagram carried it (a simulator starved of CPU) is not a sample; it
+is counted apart from the events that never came.
+
+    .venv/bin/python benchmarks/fleet_latency.py --arms 1,50
+
+Not a test: it prints one line per measurement and a Markdown table (``--markdown FILE``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+import queue
+import random
+import re
+import shutil
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+import urllib.request
+from collections.abc import Iterator, Sequence
+from dataclasses import asdict, dataclass, field
+from datetime import datetime
+from pathlib import Path
+from typing import Any
+
+from gateway_throughput import Sim, cpu_seconds, free_ports, machine_ticks, percentile, rss_mb
+
+_ARMADA = Path(sys.executable).with_name("armada")
+_HOST = "127.0.0.1"
+STARTUP_TIMEOUT_S = 60.0
+#: after the last injection of a phase, how long the events may still take
+SETTLE_TIMEOUT_S = 10.0
+FIRST_CODE = 0x7001
+TARGET_P99_MS_AT_50 = 50.0
+RULE_NAME = "ArmadaBenchArmErrorCode"
+
+
+# --- processes ---------------------------------------------------------------------------
+
+
+class Proc:
+    """A child process whose stdout and stderr go to a log file."""
+
+    def __init__(self, name: str, command: list[str], log: Path) -> None:
+        self.name = name
+        self.log = log
+        with log.open("wb") as out:
+            self.process = subprocess.Popen(command, stdout=out, stderr=subprocess.STDOUT)
+
+    @property
+    def pid(self) -> int:
+        return self.process.pid
+
+    def check_alive(self) -> None:
+        code = self.process.poll()
+        if code is not None:
+            raise RuntimeError(f"{self.name} exited ({code}): {self.log.read_text()[-3000:]}")
+
+    def wait_for_log(self, pattern: str, timeout_s: float = STARTUP_TIMEOUT_S) -> None:
+        deadline = time.monotonic() + timeout_s
+        while not re.search(pattern, self.log.read_text(errors="replace")):
+            self.check_alive()
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"{self.name}: no {pattern!r} in its log in {timeout_s} s")
+            time.sleep(0.1)
+
+    def stop(self) -> None:
+        if self.process.poll() is None:
+            self.process.terminate()
+            try:
+                self.process.wait(10)
+            except subprocess.TimeoutExpired:
+                self.process.kill()
+                self.process.wait(5)
+
+
+class FaultSim(Sim):
+    """The simulator, with fault injection through its control channel."""
+
+    def inject(self, arm: int | str, fault: str, **params: Any) -> None:
+        self._request({"arm": arm, "fault": fault, **params})
+
+
+def gateway_toml(tcp_ports: list[int], udp_ports: list[int], router: str, metrics: int) -> str:
+    lines = [
+        "[gateway]",
+        'id = "bench"',
+        "[zenoh]",
+        'mode = "client"',
+        f'connect = ["{router}"]',
+        "[metrics]",
+        f'listen = "{_HOST}:{metrics}"',
+    ]
+    for index, (tcp_port, udp_port) in enumerate(zip(tcp_ports, udp_ports, strict=True)):
+        lines += [
+            "[[arms]]",
+            f'id = "a{index + 1}"',
+            f'host = "{_HOST}"',
+            f"port = {tcp_port}",
+            f"udp_port = {udp_port}",
+        ]
+    return "\n".join(lines) + "\n"
+
+
+def fleet_toml(router: str, journal: Path, metrics: int, alertmanager: str | None) -> str:
+    lines = [
+        "[fleet]",
+        'id = "bench"',
+        "[zenoh]",
+        'mode = "client"',
+        f'connect = ["{router}"]',
+        "[journal]",
+        f'path = "{journal}"',
+        "[metrics]",
+        f'listen = "{_HOST}:{metrics}"',
+    ]
+    if alertmanager:
+        lines += ["[alertmanager]", f'url = "{alertmanager}"']
+    return "\n".join(lines) + "\n"
+
+
+#: Alertmanager for the CPU figure of a complete service: it takes alerts, notifies no one.
+ALERTMANAGER_YML = """\
+route:
+  receiver: nobody
+  group_by: [arm, alertname]
+receivers:
+  - name: nobody
+"""
+
+
+def alertmanager_command(workdir: Path, port: int) -> list[str]:
+    config = workdir / "alertmanager.yml"
+    config.write_text(ALERTMANAGER_YML)
+    return [
+        shutil.which("prometheus-alertmanager") or "/usr/bin/prometheus-alertmanager",
+        f"--config.file={config}",
+        f"--web.listen-address={_HOST}:{port}",
+        "--cluster.listen-address=",  # no gossip (it would listen on 0.0.0.0:9094)
+        f"--storage.path={workdir / 'alertmanager-data'}",
+    ]
+
+
+PROMETHEUS_YML = """\
+global:
+  scrape_interval: {interval}s
+  scrape_timeout: {timeout}s
+  evaluation_interval: {interval}s
+rule_files: [rules.yml]
+scrape_configs:
+  - job_name: armada
+    static_configs:
+      - targets: ["{host}:{port}"]
+"""
+
+RULES_YML = f"""\
+groups:
+  - name: armada-bench
+    rules:
+      - alert: {RULE_NAME}
+        expr: armada_arm_error_code > 0
+"""
+
+
+class Prometheus(Proc):
+    """A Prometheus scraping the gateway, with the baseline rule; read through its API."""
+
+    def __init__(self, workdir: Path, *, gateway_metrics: int, interval_s: float) -> None:
+        self.port = free_ports(socket.SOCK_STREAM, 1)[0]
+        config = workdir / "prometheus.yml"
+        config.write_text(
+            PROMETHEUS_YML.format(
+                interval=f"{interval_s:g}",
+                timeout=f"{min(interval_s, 10.0):g}",
+                host=_HOST,
+                port=gateway_metrics,
+            )
+        )
+        (workdir / "rules.yml").write_text(RULES_YML)
+        command = [
+            shutil.which("prometheus") or "/usr/bin/prometheus",
+            f"--config.file={config}",
+            f"--storage.tsdb.path={workdir / 'tsdb'}",
+            f"--web.listen-address={_HOST}:{self.port}",
+            "--log.level=warn",
+        ]
+        super().__init__("prometheus", command, workdir / "prometheus.log")
+
+    def _get(self, path: str) -> Any:
+        with urllib.request.urlopen(f"http://{_HOST}:{self.port}{path}", timeout=5) as reply:
+            return json.loads(reply.read())
+
+    def wait_ready(self) -> None:
+        deadline = time.monotonic() + STARTUP_TIMEOUT_S
+        while True:
+            self.check_alive()
+            try:
+                with urllib.request.urlopen(f"http://{_HOST}:{self.port}/-/ready", timeout=2):
+                    return
+            except OSError:
+                if time.monotonic() > deadline:
+                    raise
+            time.sleep(0.2)
+
+    def active_since(self) -> dict[str, float]:
+        """``activeAt`` (Unix s) of the baseline rule's active alert, per arm."""
+        alerts = self._get("/api/v1/alerts")["data"]["alerts"]
+        return {
+            a["labels"]["arm"]: _unix(a["activeAt"])
+            for a in alerts
+            if a["labels"].get("alertname") == RULE_NAME and a["state"] == "firing"
+        }
+
+
+def _unix(rfc3339: str) -> float:
+    """Prometheus' RFC 3339 with nanoseconds -> Unix seconds (to the microsecond)."""
+    text = rfc3339.replace("Z", "+00:00")
+    head, dot, rest = text.partition(".")
+    if dot:
+        digits = re.match(r"\d+", rest)
+        assert digits is not None
+        text = f"{head}.{digits.group()[:6]}{rest[digits.end() :]}"
+    return datetime.fromisoformat(text).timestamp()
+
+
+# --- what this script sees on Zenoh ------------------------------------------------------
+
+
+@dataclass
+class Seen:
+    """First sightings, keyed by (arm, code); callbacks only queue, one thread files them."""
+
+    first_errors_ts: dict[tuple[str, int], float] = field(default_factory=dict)
+    #: when this script received that first errors sample
+    first_errors_rx: dict[tuple[str, int], float] = field(default_factory=dict)
+    raised_at_rx: dict[tuple[str, int], float] = field(default_factory=dict)
+    #: the engine's ``raised_at`` (its clock when it saw the code)
+    engine_raised_at: dict[tuple[str, int], float] = field(default_factory=dict)
+    cleared_at_rx: dict[tuple[str, int], float] = field(default_factory=dict)
+    arms_streaming: set[str] = field(default_factory=set)
+
+
+class Watcher:
+    """A Zenoh client of the router: ``arm/*/errors`` and the fleet's alarm events."""
+
+    def __init__(self, router: str) -> None:
+        self._router = router
+        self._inbox: queue.SimpleQueue[tuple[str, bytes, float] | None] = queue.SimpleQueue()
+        self.seen = Seen()
+        self.lock = threading.Lock()
+        self.bad_payloads = 0
+        self._thread = threading.Thread(target=self._file, name="watcher", daemon=True)
+
+    @contextlib.contextmanager
+    def running(self) -> Iterator[Watcher]:
+        import zenoh
+
+        from armada import keys
+
+        conf = zenoh.Config()
+        conf.insert_json5("mode", '"client"')
+        conf.insert_json5("scouting/multicast/enabled", "false")
+        conf.insert_json5("connect/endpoints", json.dumps([self._router]))
+        self._thread.start()
+        session = zenoh.open(conf)
+        try:
+            subs = [
+                session.declare_subscriber(keys.arm_selector("errors"), self._on_errors),
+                session.declare_subscriber(keys.fleet_alarm_selector(), self._on_alarm),
+            ]
+            try:
+                yield self
+            finally:
+                for sub in subs:
+                    sub.undeclare()
+        finally:
+            session.close()
+            self._inbox.put(None)
+            self._thread.join(5)
+
+    def _on_errors(self, sample: Any) -> None:
+        self._inbox.put(("errors", sample.payload.to_bytes(), time.time()))
+
+    def _on_alarm(self, sample: Any) -> None:
+        self._inbox.put(("alarm", sample.payload.to_bytes(), time.time()))
+
+    def _file(self) -> None:
+        from pydantic import ValidationError
+
+        from armada import payloads
+
+        while (item := self._inbox.get()) is not None:
+            kind, body, rx = item
+            try:
+                if kind == "errors":
+                    errors = payloads.Errors.decode(body)
+                    with self.lock:
+                        self.seen.arms_streaming.add(errors.arm)
+                        for entry in errors.errors:
+                            key = (errors.arm, entry.code)
+                            if key not in self.seen.first_errors_ts:
+                                self.seen.first_errors_ts[key] = errors.ts
+                                self.seen.first_errors_rx[key] = rx
+                    continue
+                event = payloads.AlarmEvent.decode(body)
+            except ValidationError:
+                self.bad_payloads += 1
+                continue
+            if event.kind != "arm_error" or event.code is None:
+                continue
+            with self.lock:
+                key = (event.arm, event.code)
+                if event.state == "raised":
+                    self.seen.raised_at_rx.setdefault(key, rx)
+                    self.seen.engine_raised_at.setdefault(key, event.raised_at)
+                elif event.state == "cleared":
+                    self.seen.cleared_at_rx.setdefault(key, rx)
+
+    def fleet_latency_s(self, key: tuple[str, int]) -> float | None:
+        with self.lock:
+            t0 = self.seen.first_errors_ts.get(key)
+            t1 = self.seen.raised_at_rx.get(key)
+        return None if t0 is None or t1 is None else t1 - t0
+
+    def split_s(self, key: tuple[str, int]) -> tuple[float, float, float] | None:
+        """(t0 -> errors sample here, t0 -> engine's raised_at, raised_at -> event here)."""
+        with self.lock:
+            t0 = self.seen.first_errors_ts.get(key)
+            errors_rx = self.seen.first_errors_rx.get(key)
+            raised = self.seen.engine_raised_at.get(key)
+            rx = self.seen.raised_at_rx.get(key)
+        if t0 is None or errors_rx is None or raised is None or rx is None:
+            return None
+        return errors_rx - t0, raised - t0, rx - raised
+
+    def raised_rx(self, key: tuple[str, int]) -> float | None:
+        with self.lock:
+            return self.seen.raised_at_rx.get(key)
+
+    def t0(self, key: tuple[str, int]) -> float | None:
+        with self.lock:
+            return self.seen.first_errors_ts.get(key)
+
+    def streaming(self) -> int:
+        with self.lock:
+            return len(self.seen.arms_streaming)
+
+
+# --- one arm count -----------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Reading:
+    wall: float
+    fleet_s: float
+    gateway_s: float
+    ours_s: float
+    machine: tuple[float, float]
+
+    def pct(self, before: Reading, name: str) -> float:
+        """CPU of one of the fields since ``before``, in % of a core."""
+        used_s: float = getattr(self, name) - getattr(before, name)
+        return used_s / (self.wall - before.wall) * 100
+
+    def machine_pct(self, before: Reading) -> float:
+        busy = self.machine[0] - before.machine[0]
+        total = max(self.machine[1] - before.machine[1], 1)
+        return busy / total * 100 * (os.cpu_count() or 1)
+
+
+@dataclass
+class FleetPhase:
+    ms: list[float]
+    from_inject_ms: list[float]
+    errors_ms: list[float]
+    in_ms: list[float]
+    out_ms: list[float]
+    #: codes seen in arm/<id>/errors for which no raised event came
+    missing: int
+    #: codes replaced by the next one before a datagram carried them (a starved simulator)
+    never_on_stream: int
+
+
+@dataclass
+class Result:
+    arms: int
+    fleet_ms: list[float]
+    fleet_from_inject_ms: list[float]
+    #: the gateway's errors sample as this script (a peer of the fleet service) gets it
+    fleet_errors_ms: list[float]
+    #: the fleet path cut at the engine's raised_at: the way in, then journal + publish
+    fleet_in_ms: list[float]
+    fleet_out_ms: list[float]
+    fleet_missing: int
+    fleet_never_on_stream: int
+    rule_ms: list[float]
+    rule_fleet_ms: list[float]
+    rule_missing: int
+    cpu_quiet_pct: float
+    cpu_busy_pct: float
+    gateway_cpu_pct: float
+    machine_pct: float
+    machine_busy_pct: float
+    #: CPU of processes this benchmark did not start, while alarming (a shared machine)
+    others_busy_pct: float
+    fleet_rss_mb: float
+
+
+def stats(values: Sequence[float]) -> tuple[float, float, float]:
+    ordered = sorted(values)
+    if not ordered:
+        return float("nan"), float("nan"), float("nan")
+    return percentile(ordered, 0.5), percentile(ordered, 0.99), ordered[-1]
+
+
+class Case:
+    """sim + router + gateway + fleet + Prometheus for N arms; ``close`` stops them all."""
+
+    def __init__(self, arms: int, args: argparse.Namespace, workdir: Path) -> None:
+        self.arms = arms
+        self.args = args
+        self.workdir = workdir / f"arms-{arms}"
+        self.workdir.mkdir()
+        self.procs: list[Proc] = []
+        self.sim: FaultSim | None = None
+        self.code = FIRST_CODE
+
+    def start(self) -> tuple[str, Prometheus]:
+        udp_ports = free_ports(socket.SOCK_DGRAM, self.arms)
+        router_port, gateway_metrics, fleet_metrics, am_port = free_ports(socket.SOCK_STREAM, 4)
+        router = f"tcp/{_HOST}:{router_port}"
+        alertmanager = None
+        if self.args.alertmanager:
+            command = alertmanager_command(self.workdir, am_port)
+            self.procs.append(Proc("alertmanager", command, self.workdir / "alertmanager.log"))
+            alertmanager = f"http://{_HOST}:{am_port}"
+        self.sim = FaultSim(self.arms, self.args.model, self.workdir / "sim.log")
+        self._start("router", ["router", "--listen", router], r"listen|Listen")
+        gateway_config = self.workdir / "gateway.toml"
+        gateway_config.write_text(
+            gateway_toml(self.sim.tcp_ports, udp_ports, router, gateway_metrics)
+        )
+        self._start("gateway", ["gateway", "--config", str(gateway_config)], None)
+        fleet_config = self.workdir / "fleet.toml"
+        journal = self.workdir / "journal.sqlite3"
+        fleet_config.write_text(fleet_toml(router, journal, fleet_metrics, alertmanager))
+        self._start("fleet", ["fleet", "--config", str(fleet_config)], r"watching")
+        prometheus = Prometheus(
+            self.workdir, gateway_metrics=gateway_metrics, interval_s=self.args.prom_interval
+        )
+        self.procs.append(prometheus)
+        prometheus.wait_ready()
+        return router, prometheus
+
+    def _start(self, name: str, command: list[str], ready: str | None) -> Proc:
+        proc = Proc(
+            name,
+            [str(_ARMADA), "--log-level", "INFO", *command],
+            self.workdir / f"{name}.log",
+        )
+        self.procs.append(proc)
+        if ready is not None:
+            proc.wait_for_log(ready)
+        return proc
+
+    def proc(self, name: str) -> Proc:
+        return next(p for p in self.procs if p.name == name)
+
+    def close(self) -> None:
+        for proc in reversed(self.procs):
+            proc.stop()
+        if self.sim is not None:
+            self.sim.stop()
+
+    def next_code(self) -> int:
+        self.code += 1
+        return self.code
+
+    # -- phases --
+
+    def measure(self, watcher: Watcher, prometheus: Prometheus) -> Result:
+        assert self.sim is not None
+        deadline = time.monotonic() + STARTUP_TIMEOUT_S
+        while watcher.streaming() < self.arms:
+            for proc in self.procs:
+                proc.check_alive()
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"only {watcher.streaming()} of {self.arms} arms stream")
+            time.sleep(0.2)
+        time.sleep(self.args.warmup)  # let the fleet service settle (offline alarms clear)
+        fleet_pid, gateway_pid = self.proc("fleet").pid, self.proc("gateway").pid
+        ours = [os.getpid(), self.sim.pid, *(p.pid for p in self.procs)]
+
+        def reading() -> Reading:
+            return Reading(
+                wall=time.time(),
+                fleet_s=cpu_seconds(fleet_pid),
+                gateway_s=cpu_seconds(gateway_pid),
+                ours_s=sum(cpu_seconds(pid) for pid in ours),
+                machine=machine_ticks(),
+            )
+
+        start = reading()
+        time.sleep(self.args.cpu_seconds)
+        quiet = reading()
+        fleet = self._fleet_phase(watcher)
+        alarming = reading()
+        rule_ms, rule_fleet_ms, rule_missing = self._rule_phase(watcher, prometheus)
+        for proc in self.procs:
+            proc.check_alive()
+        return Result(
+            arms=self.arms,
+            fleet_ms=fleet.ms,
+            fleet_from_inject_ms=fleet.from_inject_ms,
+            fleet_errors_ms=fleet.errors_ms,
+            fleet_in_ms=fleet.in_ms,
+            fleet_out_ms=fleet.out_ms,
+            fleet_missing=fleet.missing,
+            fleet_never_on_stream=fleet.never_on_stream,
+            rule_ms=rule_ms,
+            rule_fleet_ms=rule_fleet_ms,
+            rule_missing=rule_missing,
+            cpu_quiet_pct=quiet.pct(start, "fleet_s"),
+            cpu_busy_pct=alarming.pct(quiet, "fleet_s"),
+            gateway_cpu_pct=quiet.pct(start, "gateway_s"),
+            machine_pct=quiet.machine_pct(start),
+            machine_busy_pct=alarming.machine_pct(quiet),
+            others_busy_pct=alarming.machine_pct(quiet) - alarming.pct(quiet, "ours_s"),
+            fleet_rss_mb=rss_mb(fleet_pid),
+        )
+
+    def _fleet_phase(self, watcher: Watcher) -> FleetPhase:
+        """``--samples`` new codes at ``--rate`` per second on random arms."""
+        assert self.sim is not None
+        injected: list[tuple[tuple[str, int], float]] = []
+        period_s = 1.0 / self.args.rate
+        next_at = time.monotonic()
+        for _ in range(self.args.samples):
+            arm = random.randrange(self.arms)
+            code = self.next_code()
+            sent = time.time()
+            self.sim.inject(arm, "arm_err", code=code)
+            injected.append(((f"a{arm + 1}", code), sent))
+            next_at += period_s * random.uniform(0.5, 1.5)
+            time.sleep(max(0.0, next_at - time.monotonic()))
+        self._settle(lambda: all(watcher.fleet_latency_s(k) is not None for k, _ in injected))
+        self.sim.inject("all", "clear")
+        latency = [watcher.fleet_latency_s(k) for k, _ in injected]
+        found = [v * 1e3 for v in latency if v is not None]
+        splits = [split for key, _ in injected if (split := watcher.split_s(key))]
+        return FleetPhase(
+            ms=found,
+            from_inject_ms=[
+                (rx - sent) * 1e3 for (key, sent) in injected if (rx := watcher.raised_rx(key))
+            ],
+            errors_ms=[errors * 1e3 for errors, _, _ in splits],
+            in_ms=[way_in * 1e3 for _, way_in, _ in splits],
+            out_ms=[way_out * 1e3 for _, _, way_out in splits],
+            missing=sum(
+                1 for key, _ in injected if watcher.t0(key) and watcher.raised_rx(key) is None
+            ),
+            never_on_stream=sum(1 for key, _ in injected if watcher.t0(key) is None),
+        )
+
+    def _rule_phase(
+        self, watcher: Watcher, prometheus: Prometheus
+    ) -> tuple[list[float], list[float], int]:
+        """Rounds: every arm a new code within one scrape interval; both paths timed."""
+        assert self.sim is not None
+        rule_ms: list[float] = []
+        fleet_ms: list[float] = []
+        missing = 0
+        interval_s = self.args.prom_interval
+        for round_ in range(self.args.rule_rounds):
+            self._settle(lambda: not prometheus.active_since(), timeout_s=3 * interval_s + 10)
+            offsets = sorted((random.uniform(0, interval_s), arm) for arm in range(self.arms))
+            start = time.monotonic()
+            keys: list[tuple[str, int]] = []
+            for offset, arm in offsets:
+                time.sleep(max(0.0, start + offset - time.monotonic()))
+                code = self.next_code()
+                self.sim.inject(arm, "arm_err", code=code)
+                keys.append((f"a{arm + 1}", code))
+            arm_names = {arm for arm, _ in keys}
+            self._settle(
+                lambda names=arm_names: names <= set(prometheus.active_since()),
+                timeout_s=2 * interval_s + 10,
+            )
+            active = prometheus.active_since()
+            for key in keys:
+                t0 = watcher.t0(key)
+                fleet = watcher.fleet_latency_s(key)
+                if t0 is None or key[0] not in active or fleet is None:
+                    missing += 1
+                    continue
+                rule_ms.append((active[key[0]] - t0) * 1e3)
+                fleet_ms.append(fleet * 1e3)
+            self.sim.inject("all", "clear")
+            print(f"  arms {self.arms}: rule round {round_ + 1} done", file=sys.stderr)
+        return rule_ms, fleet_ms, missing
+
+    def _settle(self, done: Any, timeout_s: float = SETTLE_TIMEOUT_S) -> None:
+        deadline = time.monotonic() + timeout_s
+        while not done() and time.monotonic() < deadline:
+            for proc in self.procs:
+                proc.check_alive()
+            time.sleep(0.1)
+
+
+# --- the report --------------------------------------------------------------------------
+
+
+def lines(result: Result) -> list[str]:
+    f50, f99, fmax = stats(result.fleet_ms)
+    i50, i99, _ = stats(result.fleet_from_inject_ms)
+    in50, in99, _ = stats(result.fleet_in_ms)
+    out50, out99, _ = stats(result.fleet_out_ms)
+    r50, r99, rmax = stats(result.rule_ms)
+    return [
+        f"arms {result.arms:3d}  fleet path: n {len(result.fleet_ms)} (missing "
+        f"{result.fleet_missing}; {result.fleet_never_on_stream} codes never on the stream)  "
+        f"p50 {f50:6.1f} ms  "
+        f"p99 {f99:6.1f} ms  max {fmax:6.1f} ms"
+        f"  (in {in50:.1f}/{in99:.1f}, out {out50:.1f}/{out99:.1f}; from the injection "
+        f"request {i50:.1f}/{i99:.1f}; machine {result.machine_busy_pct:.0f}%, of which "
+        f"{result.others_busy_pct:.0f}% not ours)",
+        f"arms {result.arms:3d}  rule path:  n {len(result.rule_ms)} (missing "
+        f"{result.rule_missing})  p50 {r50 / 1e3:6.2f} s  p99 {r99 / 1e3:6.2f} s  max "
+        f"{rmax / 1e3:6.2f} s",
+        f"arms {result.arms:3d}  fleet CPU {result.cpu_quiet_pct:5.1f}% of a core quiet, "
+        f"{result.cpu_busy_pct:5.1f}% while alarming; RSS {result.fleet_rss_mb:.0f} MB; "
+        f"gateway {result.gateway_cpu_pct:5.1f}%; machine {result.machine_pct:5.1f}% of "
+        f"{100 * (os.cpu_count() or 1)}",
+    ]
+
+
+def markdown(results: list[Result], args: argparse.Namespace) -> str:
+    out = [
+        "| path | arms | samples | p50 | p99 | max |",
+        "|---|---:|---:|---:|---:|---:|",
+    ]
+
+    def row(name: str, arms: int, values: list[float], unit_ms: float, unit: str) -> str:
+        p50, p99, top = (v / unit_ms for v in stats(values))
+        digits = 1 if unit == "ms" else 2
+        return (
+            f"| {name} | {arms} | {len(values)} | {p50:.{digits}f} {unit} "
+            f"| {p99:.{digits}f} {unit} | {top:.{digits}f} {unit} |"
+        )
+
+    interval = f"{args.prom_interval:g}"
+    for r in results:
+        out += [
+            row("fleet service: datagram to alarm event", r.arms, r.fleet_ms, 1, "ms"),
+            row("... datagram to the engine's raised_at", r.arms, r.fleet_in_ms, 1, "ms"),
+            row(
+                "... (datagram to the errors sample at another client)",
+                r.arms,
+                r.fleet_errors_ms,
+                1,
+                "ms",
+            ),
+            row("... raised_at to the event (journal + publish)", r.arms, r.fleet_out_ms, 1, "ms"),
+            row(
+                f"Prometheus rule ({interval} s scrape, {interval} s eval)",
+                r.arms,
+                r.rule_ms,
+                1e3,
+                "s",
+            ),
+        ]
+    out += [
+        "",
+        "| arms | rule p50 / fleet p50 (same injections) | fleet CPU quiet (% of a core) "
+        "| fleet CPU alarming | gateway CPU | machine quiet / alarming (of 200) "
+        "| not ours, alarming | events missed / codes never on the stream |",
+        "|---:|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for r in results:
+        same_fleet = stats(r.rule_fleet_ms)[0]
+        ratio = stats(r.rule_ms)[0] / same_fleet if same_fleet else float("nan")
+        out.append(
+            f"| {r.arms} | {ratio:.0f}x | {r.cpu_quiet_pct:.1f} | {r.cpu_busy_pct:.1f} "
+            f"| {r.gateway_cpu_pct:.0f} | {r.machine_pct:.0f} / {r.machine_busy_pct:.0f} "
+            f"| {r.others_busy_pct:.0f} | {r.fleet_missing} / {r.fleet_never_on_stream} |"
+        )
+    out.append(
+        f"\nfleet phase {args.samples} injections at {args.rate:g}/s; rule phase "
+        f"{args.rule_rounds} rounds, scrape and evaluation every {interval} s; "
+        f"quiet CPU window {args.cpu_seconds:g} s; model {args.model}; "
+        f"{os.cpu_count()} CPUs; Python {sys.version.split()[0]}"
+    )
+    return "\n".join(out) + "\n"
+
+
+def parse_arms(text: str) -> list[int]:
+    return [int(part) for part in text.split(",") if part.strip()]
+
+
+def run_case(arms: int, args: argparse.Namespace, workdir: Path) -> Result:
+    """One arm count, in this process: every child starts before Zenoh is imported."""
+    case = Case(arms, args, workdir)
+    try:
+        router, prometheus = case.start()
+        with Watcher(router).running() as watcher:
+            return case.measure(watcher, prometheus)
+    finally:
+        case.close()
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = argparse.ArgumentParser(description=(__doc__ or "").split("\n\n")[0])
+    parser.add_argument("--arms", type=parse_arms, default=[1, 50], metavar="N,N,...")
+    parser.add_argument("--samples", type=int, default=300, help="injections of the fleet phase")
+    parser.add_argument("--rate", type=float, default=10.0, help="injections per second")
+    parser.add_argument("--rule-rounds", type=int, default=2, help="rounds of the rule phase")
+    parser.add_argument(
+        "--prom-interval",
+        type=float,
+        default=15.0,
+        help="Prometheus scrape and evaluation interval, s (default: %(default)s, as in "
+        "Debian's /etc/prometheus/prometheus.yml)",
+    )
+    parser.add_argument("--cpu-seconds", type=float, default=10.0, help="quiet CPU window")
+    parser.add_argument("--warmup", type=float, default=4.0, help="seconds before measuring")
+    parser.add_argument("--model", default="RM75-6F", help="simulated arm model")
+    parser.add_argument(
+        "--no-alertmanager",
+        dest="alertmanager",
+        action="store_false",
+        help="run the fleet service without [alertmanager] (default: with a local one)",
+    )
+    parser.add_argument("--markdown", type=Path, metavar="FILE", help="also write the table")
+    parser.add_argument("--keep-logs", action="store_true", help="keep the per-process logs")
+    parser.add_argument("--workdir", type=Path, help=argparse.SUPPRESS)
+    parser.add_argument("--one-case", action="store_true", help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+    if args.one_case:  # the child of the loop below: one arm count, its result as JSON
+        result = run_case(args.arms[0], args, args.workdir)
+        print(json.dumps(asdict(result)), flush=True)
+        return 0
+    results: list[Result] = []
+    workdir = Path(tempfile.mkdtemp(prefix="armada-fleet-bench-"))
+    try:
+        for arms in args.arms:
+            command = [sys.executable, str(Path(__file__).resolve()), *_without_arms(argv)]
+            command += ["--arms", str(arms), "--one-case", "--workdir", str(workdir)]
+            child = subprocess.run(command, stdout=subprocess.PIPE, text=True, check=True)
+            result = Result(**json.loads(child.stdout.strip().splitlines()[-1]))
+            results.append(result)
+            for line in lines(result):
+                print(line, flush=True)
+    finally:
+        if args.keep_logs:
+            print(f"logs in {workdir}", file=sys.stderr)
+        else:
+            shutil.rmtree(workdir, ignore_errors=True)
+    table = markdown(results, args)
+    print()
+    print(table)
+    if args.markdown:
+        args.markdown.write_text(table)
+    return 0
+
+
+def _without_arms(argv: list[str]) -> list[str]:
+    """``argv`` without ``--arms X`` / ``--arms=X`` and ``--markdown FILE``."""
+    out: list[str] = []
+    skip = False
+    for arg in argv:
+        if skip:
+            skip = False
+            continue
+        if arg in ("--arms", "--markdown"):
+            skip = True
+            continue
+        if arg.startswith(("--arms=", "--markdown=")):
+            continue
+        out.append(arg)
+    return out
+
+
+if __name__ == "__main__":
+    sys.exit(main())
