@@ -20,7 +20,14 @@ from hypothesis import strategies as st
 
 from armada.protocol import units
 from armada.protocol.codes import JOINT_FRAME_LOSS
-from armada.protocol.decode import AlohaReading, ArmState, decode_datagram
+from armada.protocol.decode import (
+    FAST_PATH_MAX_BYTES,
+    AlohaReading,
+    ArmState,
+    _accepted_by_msgspec,
+    decode_datagram,
+    decode_datagram_reference,
+)
 from armada.protocol.errors import DECODE_REASONS, DecodeError, DecodeReason
 from armada.protocol.wire import (
     INT32_MAX,
@@ -609,3 +616,128 @@ def test_error_list_and_status_up_to_their_bounds(doc: Doc, codes: int, status: 
     else:
         assert isinstance(result, DecodeError)
         assert result.reason == "bad_length", result
+
+
+# --- the hot path (msgspec) decides exactly as the reference (pydantic) -------------------
+
+#: Bytes that change JSON's meaning where they land, and two that break UTF-8.
+JSON_BYTES = b'{}[]",:0123456789.eE+-\\u tfnrxNaI\xff\xc3 \t\r\n'
+#: Unknown values on which the two parsers were found to differ when they skip them.
+SKIPPED_HAZARDS = [
+    *(("[" * n) + ("]" * n) for n in (150, 198, 199, 200, 201, 260)),
+    *("1" + "0" * n for n in (4290, 4299, 4300, 4301)),
+    '"\\ud800"',
+    '"\\udc00"',
+    '"\\ud83d\\ude00"',
+    '"\\u0000"',
+    '"\\x"',
+    "Infinity",
+    "-Infinity",
+    "NaN",
+    "1e400",
+    "-0",
+    "1E+2",
+]
+
+
+def canonical(raw: Any) -> bytes:
+    """Bytes that differ when values differ in type too (1, 1.0, True, -0.0, 0.0)."""
+    return orjson.dumps(raw, option=orjson.OPT_SORT_KEYS)
+
+
+def assert_same_decision(data: bytes) -> None:
+    """The hot path accepts what the reference accepts, as the same dict, and refuses
+    what it refuses, for the same reason with the same detail."""
+    try:
+        expected = decode_datagram_reference(data)
+    except DecodeError as reference:
+        try:
+            decode_datagram(data)
+        except DecodeError as got:
+            assert (got.reason, got.detail) == (reference.reason, reference.detail)
+        else:
+            raise AssertionError(f"hot path accepted what the reference refuses: {reference}")
+        return
+    assert canonical(decode_datagram(data).raw) == canonical(expected.raw)
+
+
+@PROPERTY
+@given(doc=datagrams())
+def test_hot_path_decides_every_generated_datagram(doc: Doc) -> None:
+    data = encode(doc)  # json.dumps escapes non-ASCII: every generated datagram is ASCII
+    if len(data) <= FAST_PATH_MAX_BYTES and data.count(b"[") + data.count(b"{") <= 200:
+        assert _accepted_by_msgspec(data) is not None  # not handed to pydantic
+    assert_same_decision(data)
+
+
+@PROPERTY
+@given(doc=any_datagram, data=st.data())
+def test_hot_path_agrees_on_bytes_overwritten_inserted_or_cut(
+    doc: Doc, data: st.DataObject
+) -> None:
+    raw = encode(doc)
+    at = data.draw(st.integers(0, len(raw) - 1), label="at")
+    junk = data.draw(
+        st.binary(min_size=1, max_size=3)
+        | st.sampled_from(list(JSON_BYTES)).map(lambda b: bytes([b])),
+        label="junk",
+    )
+    cut = data.draw(st.integers(0, 8), label="cut")
+    for mutated in (
+        raw[:at] + junk + raw[at + 1 :],
+        raw[:at] + junk + raw[at:],
+        raw[:at] + raw[at + cut :],
+    ):
+        assert_same_decision(mutated)
+
+
+@PROPERTY
+@given(doc=any_datagram, data=st.data())
+def test_hot_path_agrees_on_values_replaced_by_anything(doc: Doc, data: st.DataObject) -> None:
+    path = data.draw(st.sampled_from(paths(doc)), label="path")
+    value = data.draw(hostile_values | json_values, label="value")
+    assert_same_decision(encode(replaced(doc, path, value)))
+
+
+def with_member(text: bytes, where: Path_, member: bytes) -> bytes:
+    """``member`` (``"key":value``) inserted first in the object ``where`` (() = the top)."""
+    anchor = 1
+    if where:
+        opening = f'"{where[0]}":{{'.encode()
+        anchor = text.index(opening) + len(opening)
+    return text[:anchor] + member + b"," + text[anchor:]
+
+
+@PROPERTY
+@given(doc=any_datagram, data=st.data())
+def test_hot_path_agrees_on_duplicate_keys(doc: Doc, data: st.DataObject) -> None:
+    """A key sent twice: the reference keeps the last one and validates only that."""
+    where = data.draw(st.sampled_from([(), ("joint_status",), ("waypoint",)]), label="where")
+    node = get(doc, where)
+    key = data.draw(st.sampled_from(sorted(node)), label="key")
+    value = data.draw(json_values | st.just(node[key]), label="value")
+    member = encode({key: value})[1:-1]
+    text = encode(doc)
+    assert_same_decision(with_member(text, where, member))  # the first of two
+    assert_same_decision(text[: text.rindex(b"}")] + b"," + member + b"}")  # the last
+
+
+@PROPERTY
+@given(doc=any_datagram, hazard=st.sampled_from(SKIPPED_HAZARDS), data=st.data())
+def test_hot_path_agrees_on_what_it_skips(doc: Doc, hazard: str, data: st.DataObject) -> None:
+    """Unknown keys the hot path skips: deep nesting, huge integers, bad escapes, NaN."""
+    where = data.draw(st.sampled_from([(), ("joint_status",), ("waypoint",)]), label="where")
+    text = encode(doc)
+    assert_same_decision(with_member(text, where, f'"{EXTRA_PREFIX}hazard":{hazard}'.encode()))
+    assert_same_decision(with_member(text, (), f'"rm_plus_state":{{"v":{hazard}}}'.encode()))
+
+
+@PROPERTY
+@given(doc=any_datagram, text=st.text(max_size=12), data=st.data())
+def test_hot_path_agrees_on_non_ascii_and_raw_utf8(
+    doc: Doc, text: str, data: st.DataObject
+) -> None:
+    key = data.draw(st.sampled_from(["arm_current_status", EXTRA_PREFIX + text]), label="key")
+    raw = json.dumps({**doc, key: text}, ensure_ascii=False).encode()
+    assert_same_decision(raw)
+    assert_same_decision(raw.replace(text.encode(), text.encode("utf-8", "surrogatepass")[:-1], 1))

@@ -5,14 +5,29 @@ equal joint counts) and raises only ``DecodeError``. The scaling to engineering 
 is done on first access of each section (``state.joints``, ``state.pose``, ...) and then
 kept, so a consumer pays only for what it reads. The validated raw integers stay
 available as ``state.raw``.
+
+Two validators of one schema (``armada.protocol.wire``), one decision::
+
+    bytes --(ASCII, <= 4 KiB, <= 200 brackets)--> msgspec --accepted--> checks --> ArmState
+      |                                             | refused                ^
+      +------------------ anything else -----------+--> pydantic (strict) -+--> DecodeError
+
+msgspec (the hot path) only ever *accepts*: whatever it refuses, and whatever it cannot
+judge exactly as pydantic does, goes to pydantic, which gives the accept/refuse decision
+and the reason. So every refusal and its reason is pydantic's, as before; the guards keep
+the hot path to inputs on which the two agree (pydantic refuses integers over 4300
+digits, nesting over 200 levels and invalid UTF-8 anywhere, msgspec does not look at what
+it skips). ``decode_datagram_reference`` is the pydantic path alone; a differential
+property test holds the two together on mutated datagrams.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Generic, Literal, TypeVar, overload
+from typing import Any, Final, Generic, Literal, TypeVar, overload
 
+import msgspec
 from pydantic import ValidationError
 
 from armada.protocol import units
@@ -20,10 +35,13 @@ from armada.protocol.codes import ActiveError, joint_errors, system_error
 from armada.protocol.errors import DecodeError, DecodeReason
 from armada.protocol.wire import (
     DATAGRAM_ADAPTER,
+    DATAGRAM_DECODER,
     FREE_FORM_BAD_TYPE,
+    FREE_FORM_KEYS,
     FREE_FORM_OUT_OF_RANGE,
     FREE_FORM_TOO_LONG,
     DatagramWire,
+    free_form_fits,
 )
 
 FirmwareFormat = Literal["legacy", "current"]
@@ -350,14 +368,56 @@ def _decode_error(exc: ValidationError) -> DecodeError:
     return DecodeError(reason, f"{where}: {first['msg']}")
 
 
+#: The hot path decides datagrams up to this size: pydantic refuses integers of more than
+#: 4300 digits, which msgspec skips in unknown keys; no shorter input can hold one.
+FAST_PATH_MAX_BYTES: Final = 4096
+#: ... and with at most this many ``[`` and ``{``: pydantic refuses nesting deeper than 200
+#: levels, anywhere (counting brackets bounds the depth, strings included).
+FAST_PATH_MAX_BRACKETS: Final = 200
+
+
 def decode_datagram(data: bytes) -> ArmState:
     """Validate one datagram and wrap it; raises ``DecodeError`` and nothing else."""
+    raw = _accepted_by_msgspec(data)
+    return _checked(_validated_by_pydantic(data) if raw is None else raw)
+
+
+def decode_datagram_reference(data: bytes) -> ArmState:
+    """``decode_datagram`` with pydantic alone: what the hot path must agree with."""
+    return _checked(_validated_by_pydantic(data))
+
+
+def _accepted_by_msgspec(data: bytes) -> DatagramWire | None:
+    """The validated datagram, or None for pydantic to decide (never a refusal)."""
+    if (
+        type(data) is not bytes
+        or len(data) > FAST_PATH_MAX_BYTES
+        or not data.isascii()  # invalid UTF-8 in a skipped key is refused by pydantic only
+        or data.count(b"[") + data.count(b"{") > FAST_PATH_MAX_BRACKETS
+    ):
+        return None
     try:
-        raw = DATAGRAM_ADAPTER.validate_json(data)
+        raw = DATAGRAM_DECODER.decode(data)
+    except (msgspec.DecodeError, RecursionError):  # ValidationError is a DecodeError
+        return None
+    for key in FREE_FORM_KEYS:
+        value = raw.get(key)
+        if type(value) is dict and not free_form_fits(value):
+            return None
+    return raw
+
+
+def _validated_by_pydantic(data: bytes) -> DatagramWire:
+    try:
+        return DATAGRAM_ADAPTER.validate_json(data)
     except ValidationError as exc:
         raise _decode_error(exc) from exc
     except (ValueError, RecursionError) as exc:  # pydantic-core's own parser limits
         raise DecodeError("not_json", str(exc)) from exc
+
+
+def _checked(raw: DatagramWire) -> ArmState:
+    """What the schema cannot say: equal joint counts, an error field of either generation."""
     js = raw["joint_status"]
     dof = len(js["joint_position"])
     for key in _JOINT_KEYS:

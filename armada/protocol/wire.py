@@ -10,10 +10,12 @@ UDP realtime datagram (one JSON object, every ``cycle`` x 5 ms)::
      optional: six_force_sensor | one_force_sensor, lift_state, expand_state,
                aloha_state, hand, arm_current_status, rm_plus_state, rm_plus_base}
 
-The datagram schemas are TypedDicts validated by one ``TypeAdapter`` in strict mode:
-a string where a number belongs is refused, not coerced, and the validated value is a
-plain dict, the cheapest thing pydantic can build. Unknown keys are ignored (new
-firmware adds keys).
+The datagram schemas are TypedDicts, each bound carried twice on one line: as a pydantic
+``Field`` and as a ``msgspec.Meta``. Two validators read the same classes:
+``DATAGRAM_DECODER`` (msgspec, the hot path: about 3x faster) and ``DATAGRAM_ADAPTER``
+(pydantic in strict mode, the reference: it decides every datagram the hot path does not
+accept, and gives the refusal's reason). Both refuse a string where a number belongs (no
+coercion), both build plain dicts, both ignore unknown keys (new firmware adds keys).
 
 TCP commands and replies (``\\r\\n``-framed JSON) are BaseModels below.
 """
@@ -24,6 +26,8 @@ import math
 from collections.abc import Callable, Iterable
 from typing import Annotated, Any, Final, Literal, NotRequired
 
+import msgspec
+from msgspec import Meta
 from pydantic import (
     AfterValidator,
     BaseModel,
@@ -59,15 +63,22 @@ MAX_FREE_FORM_STRING: Final = 256
 INT64_MIN: Final = -(2**63)
 INT64_MAX: Final = 2**63 - 1
 
-Int32 = Annotated[int, Field(ge=INT32_MIN, le=INT32_MAX)]
-JointArray = Annotated[list[Int32], Field(min_length=1, max_length=MAX_JOINTS)]
-Vec3 = Annotated[list[Int32], Field(min_length=3, max_length=3)]
-Vec4 = Annotated[list[Int32], Field(min_length=4, max_length=4)]
-Vec6 = Annotated[list[Int32], Field(min_length=6, max_length=6)]
-Vec1 = Annotated[list[Int32], Field(min_length=1, max_length=1)]
-HandArray = Annotated[list[Int32], Field(max_length=MAX_JOINTS)]
-ErrorCodes = Annotated[list[Int32], Field(max_length=MAX_ERROR_CODES)]
-Status = Annotated[str, Field(max_length=MAX_STATUS_LENGTH)]
+# Each bound once per line, for pydantic (Field) and for msgspec (Meta).
+Int32 = Annotated[int, Field(ge=INT32_MIN, le=INT32_MAX), Meta(ge=INT32_MIN, le=INT32_MAX)]
+JointArray = Annotated[
+    list[Int32],
+    Field(min_length=1, max_length=MAX_JOINTS),
+    Meta(min_length=1, max_length=MAX_JOINTS),
+]
+Vec3 = Annotated[list[Int32], Field(min_length=3, max_length=3), Meta(min_length=3, max_length=3)]
+Vec4 = Annotated[list[Int32], Field(min_length=4, max_length=4), Meta(min_length=4, max_length=4)]
+Vec6 = Annotated[list[Int32], Field(min_length=6, max_length=6), Meta(min_length=6, max_length=6)]
+Vec1 = Annotated[list[Int32], Field(min_length=1, max_length=1), Meta(min_length=1, max_length=1)]
+HandArray = Annotated[list[Int32], Field(max_length=MAX_JOINTS), Meta(max_length=MAX_JOINTS)]
+ErrorCodes = Annotated[
+    list[Int32], Field(max_length=MAX_ERROR_CODES), Meta(max_length=MAX_ERROR_CODES)
+]
+Status = Annotated[str, Field(max_length=MAX_STATUS_LENGTH), Meta(max_length=MAX_STATUS_LENGTH)]
 
 _STRICT = ConfigDict(strict=True, extra="ignore")
 
@@ -220,9 +231,14 @@ def _find_problem(
             _find_problem(value, here, left)
 
 
+def free_form_fits(value: dict[str, Any]) -> bool:
+    """The free-form object keeps every bound (depth, values, strings, numbers)."""
+    return _fits(value, MAX_FREE_FORM_DEPTH, MAX_FREE_FORM_VALUES) >= 0
+
+
 def check_free_form(value: dict[str, Any]) -> dict[str, Any]:
     """Refuse a free-form object that breaks a bound (depth, values, strings, numbers)."""
-    if _fits(value, MAX_FREE_FORM_DEPTH, MAX_FREE_FORM_VALUES) < 0:
+    if not free_form_fits(value):
         _find_problem(value, [], [MAX_FREE_FORM_VALUES])
     return value
 
@@ -230,6 +246,7 @@ def check_free_form(value: dict[str, Any]) -> dict[str, Any]:
 #: ``rm_plus_state`` / ``rm_plus_base``: the device's data, or why there is none.
 #: ``left_to_right``: pydantic's default "smart" union validates an object twice (the
 #: two sections cost ~2x their parse time); the branches cannot both match anyway.
+#: msgspec has no after-validators: its caller checks the object with ``free_form_fits``.
 PlusWire = Annotated[
     Annotated[dict[str, Any], AfterValidator(check_free_form)] | Literal["disable", "offline"],
     Field(union_mode="left_to_right"),
@@ -257,7 +274,14 @@ class DatagramWire(TypedDict):
     rm_plus_base: NotRequired[PlusWire]
 
 
+#: Free-form (``rm_plus_*``) keys: the two the msgspec decoder cannot bound by itself.
+FREE_FORM_KEYS: Final = ("rm_plus_state", "rm_plus_base")
+
+#: The reference validator (pydantic, strict): every decision and every refusal reason.
 DATAGRAM_ADAPTER: TypeAdapter[DatagramWire] = TypeAdapter(DatagramWire)
+#: The hot path's validator (msgspec): the same classes, the same bounds but the
+#: free-form ones (``free_form_fits``); ``armada.protocol.decode`` says when it may decide.
+DATAGRAM_DECODER: msgspec.json.Decoder[DatagramWire] = msgspec.json.Decoder(DatagramWire)
 
 
 # --- TCP command channel ---------------------------------------------------------------
