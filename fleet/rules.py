@@ -156,6 +156,10 @@ class AlarmEngine:
         arm.push_state = msg.push_state
         self._observe_single(arm, "push_conflict", conditions.push_conflict(msg))
         link_down = conditions.controller_link_down(msg)
+        if link_down is not None and msg.controller_connected and arm.offline:
+            # TCP up, no data: the arm is offline, and that one alarm says it (one
+            # condition, one alarm); the link kind is for a link lost while data flows
+            link_down = None
         # a link that is changing state passes through these for a moment: confirm
         confirm_s = arm.rules.offline_after_s
         self._observe_single(arm, "controller_link_down", link_down, confirm_s=confirm_s)

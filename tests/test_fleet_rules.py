@@ -25,6 +25,7 @@ from armada import payloads
 from armada.payloads import AlarmEvent
 from armada.protocol import ArmState, decode_datagram
 from armada.protocol.codes import SYSTEM_ERRORS
+from fleet import conditions
 from fleet.conditions import HELD_KINDS
 from fleet.config import RulesConfig, parse_fleet_config
 from fleet.errors import UnknownAlarmError
@@ -593,14 +594,19 @@ def test_controller_link_down_either_way() -> None:
     assert states(site.run(3)) == [("controller_link_down", "cleared")]
 
     site.arm().streaming = False  # TCP up, push configured, nothing arrives: stale
-    events = site.run(5)
-    assert sorted(states(events)) == [
-        ("arm_offline", "raised"),
-        ("controller_link_down", "raised"),
-    ]
-    [down] = site.active("controller_link_down")
-    assert "up but no data" in down.text
-    assert not down.held  # link alarms are not held: the link says why the arm is silent
+    events = site.run(5)  # the arm is offline: that is the one alarm of this condition
+    assert states(events) == [("arm_offline", "raised")]
+
+
+def test_link_up_without_data_is_a_link_alarm_while_the_arm_is_not_offline() -> None:
+    link = payloads.Link(
+        arm="arm1", ts=1.0, seq=1, push_state="stale", controller_connected=True,
+        push_target="", rate_hz=0.0, datagrams=0, decode_errors=0,
+        decode_errors_by_reason={}, rejected=0, reassertions=0,
+        reassertions_by_reason={}, takeovers=0,
+    )  # fmt: skip
+    down = conditions.controller_link_down(link)
+    assert down is not None and "up but no data" in down.text
 
 
 # --- acknowledge -------------------------------------------------------------------------

@@ -124,8 +124,6 @@ FAULTS = [
         "arm_offline",
         "",
         clear={"fault": "resume_push"},
-        # the gateway's TCP link is up while no data arrives: "the reverse" of a lost link
-        also=("controller_link_down",),
     ),
 ]
 #: Arms for the other tests: ack, metrics, bad payloads, restarts.
