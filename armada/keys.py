@@ -73,6 +73,11 @@ def alive_selector(prefix: str = "") -> str:
     return arm_selector(ALIVE, prefix=prefix)
 
 
+def all_arms_selector(prefix: str = "") -> str:
+    """``<prefix>/arm/**``: every key of every arm (samples and liveliness tokens)."""
+    return arm_base("**", prefix)
+
+
 def parse_arm_key(key: str, prefix: str = "") -> tuple[str, str] | None:
     """``(arm_id, name)`` of a key built by :func:`arm_key` or :func:`alive_key`."""
     head = f"{prefix}/{_ARM}/" if prefix else f"{_ARM}/"
@@ -112,6 +117,11 @@ def fleet_ack_key(prefix: str = "") -> str:
     return _prefixed(prefix, f"{_FLEET}/ack")
 
 
+def fleet_selector(prefix: str = "") -> str:
+    """``<prefix>/fleet/**``: everything the fleet service publishes."""
+    return _prefixed(prefix, f"{_FLEET}/**")
+
+
 __all__ = [
     "ALIVE",
     "ARM_KEYS",
@@ -122,6 +132,7 @@ __all__ = [
     "TelemetryKey",
     "alive_key",
     "alive_selector",
+    "all_arms_selector",
     "arm_base",
     "arm_key",
     "arm_selector",
@@ -130,5 +141,6 @@ __all__ = [
     "fleet_alarm_selector",
     "fleet_alarms_key",
     "fleet_arms_key",
+    "fleet_selector",
     "parse_arm_key",
 ]

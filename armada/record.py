@@ -1,0 +1,558 @@
+"""``armada record``: every sample of some key expressions into an MCAP file.
+
+    Zenoh subscribers, one per key expression (and a liveliness subscriber on each)
+        (Zenoh's threads only append (key, bytes, receive time) to a bounded Inbox;
+         what does not fit is counted, never waited for)
+    --> the writer thread: one MCAP channel per key, created on its first sample, with the
+        JSON Schema of its payload type (armada.payloads; a permissive one for other keys);
+        log time = receive time, publish time = the payload's ``ts``
+    --> McapSink: zstd chunks, each handed to the OS when it is full or 1 s old, so a file
+        cut by a crash or a full disk is readable up to its last complete chunk
+    main thread: a progress line on stderr; Ctrl-C, SIGTERM or ``--duration`` stop it, and
+    the file is closed with its summary (a valid, indexed MCAP file).
+
+Liveliness tokens (``arm/<id>/alive``) are recorded too, as ``{"alive": true|false}``
+messages on the token's key (channel metadata ``armada.kind = liveliness``), so that a
+replay can declare and withdraw them as the gateway did.
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import logging
+import os
+import signal
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager, suppress
+from dataclasses import dataclass
+from pathlib import Path
+from types import FrameType
+from typing import IO, Any
+
+import orjson
+from mcap.writer import CompressionType, Writer
+from pydantic import BaseModel
+
+from armada import __version__, keys, payloads
+from armada.watch import DEFAULT_CONNECT, open_client
+
+_logger = logging.getLogger(__name__)
+
+PROFILE = ""  # MCAP's profile: none of the well-known ones (ros1, ros2) applies
+LIBRARY = f"armada-record/{__version__}"
+MESSAGE_ENCODING = "json"
+SCHEMA_ENCODING = "jsonschema"
+#: Channel metadata: what a channel's messages are.
+KIND_META = "armada.kind"
+KIND_SAMPLE = "sample"
+KIND_LIVELINESS = "liveliness"
+
+#: Bounds on what the bus can make the recorder hold (each documented in docs/recording.md).
+INBOX_MAX_SAMPLES = 200_000
+INBOX_MAX_BYTES = 256 * 1024 * 1024
+MAX_PAYLOAD_BYTES = 1024 * 1024
+MAX_CHANNELS = 10_000
+MAX_KEY_CHARS = 1024
+#: A chunk is compressed and written when it holds this much, or is this old.
+CHUNK_BYTES = 1024 * 1024
+CHUNK_MAX_AGE_S = 1.0
+#: The writer looks for samples at least this often.
+WAIT_S = 0.05
+
+#: The schema of keys without a payload model: any JSON object.
+ANY_JSON: dict[str, Any] = {
+    "title": "armada.Json",
+    "description": "a key without a payload model in armada.payloads: any JSON",
+    "type": "object",
+    "properties": {},
+}
+LIVELINESS_SCHEMA: dict[str, Any] = {
+    "title": "armada.Liveliness",
+    "description": "a liveliness token appeared (alive) or was withdrawn",
+    "type": "object",
+    "properties": {"alive": {"type": "boolean"}},
+    "required": ["alive"],
+}
+
+
+# --- JSON Schemas --------------------------------------------------------------------------
+
+
+@functools.cache
+def json_schema(model: type[BaseModel]) -> dict[str, Any]:
+    """The model's JSON Schema in the form Foxglove reads (and any JSON Schema tool).
+
+    From ``model.model_json_schema()``: ``$ref`` inlined, and every property given one
+    ``type`` (Foxglove's reader takes no ``anyOf``/``$ref``): an optional field gets its
+    non-null type, a union its first alternative, a ``dict`` an object with no listed
+    properties. Cached: callers must not change it.
+    """
+    schema = model.model_json_schema()
+    flat = _flatten(schema, schema.get("$defs", {}))
+    flat["title"] = f"armada.payloads.{model.__name__}"
+    return flat
+
+
+def _flatten(node: dict[str, Any], defs: dict[str, Any]) -> dict[str, Any]:
+    if "$ref" in node:
+        return _flatten(defs[node["$ref"].rsplit("/", 1)[-1]], defs)
+    if "anyOf" in node:
+        options = [o for o in node["anyOf"] if o.get("type") != "null"]
+        chosen = _flatten(options[0], defs) if options else {"type": "string"}
+        for name in ("title", "description"):
+            if name in node:
+                chosen[name] = node[name]
+        return chosen
+    out = {k: v for k, v in node.items() if k not in ("$defs", "default", "additionalProperties")}
+    if out.get("type") == "object":
+        props = node.get("properties", {})
+        out["properties"] = {name: _flatten(sub, defs) for name, sub in props.items()}
+    elif out.get("type") == "array":
+        out["items"] = _flatten(node.get("items", {"type": "number"}), defs)
+    return out
+
+
+def schema_for_key(key: str, prefix: str = "") -> dict[str, Any]:
+    """The JSON Schema of a key's payloads (:data:`ANY_JSON` for keys without a model)."""
+    model = model_for_key(key, prefix)
+    return json_schema(model) if model is not None else ANY_JSON
+
+
+def model_for_key(key: str, prefix: str = "") -> type[payloads.Payload] | None:
+    """The payload model of a key of Armada's stream, or ``None`` for any other key."""
+    parsed = keys.parse_arm_key(key, prefix)
+    if parsed is not None:
+        return payloads.ARM_PAYLOADS.get(parsed[1])
+    if key.startswith(keys.fleet_alarms_key(prefix) + "/"):
+        return payloads.AlarmEvent
+    return None
+
+
+# --- the payload's own time ----------------------------------------------------------------
+
+_TS_AT = b'"ts":'
+
+
+def payload_ts_ns(data: bytes) -> int | None:
+    """The ``ts`` of a gateway payload in ns, read without parsing the whole payload.
+
+    Gateway bodies start ``{"arm":"<id>","ts":<float>,``; others are parsed when small.
+    """
+    at = data.find(_TS_AT, 0, 100)
+    if at < 0:
+        return _parsed_ts_ns(data)
+    start = at + len(_TS_AT)
+    end = data.find(b",", start, start + 32)
+    try:
+        ts = float(data[start:end] if end > 0 else data[start : start + 32].rstrip(b"}"))
+    except ValueError:
+        return None
+    return int(ts * 1e9) if 0 < ts < 1e11 else None
+
+
+def _parsed_ts_ns(data: bytes) -> int | None:
+    if len(data) > 65536 or not data.startswith(b"{"):
+        return None
+    try:
+        ts = orjson.loads(data).get("ts")
+    except (orjson.JSONDecodeError, AttributeError):
+        return None
+    if isinstance(ts, int | float) and not isinstance(ts, bool) and 0 < ts < 1e11:
+        return int(ts * 1e9)
+    return None
+
+
+# --- Zenoh's threads hand over -------------------------------------------------------------
+
+
+@dataclass
+class Counters:
+    received: int = 0
+    #: the inbox was full (the writer fell behind)
+    dropped: int = 0
+    #: larger than MAX_PAYLOAD_BYTES
+    too_large: int = 0
+    #: a new key beyond MAX_CHANNELS or longer than MAX_KEY_CHARS
+    refused_keys: int = 0
+    written: int = 0
+    bytes_in: int = 0
+
+
+class Inbox:
+    """Samples from Zenoh's threads to the writer: bounded in samples and bytes."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._items: list[tuple[str, bytes, int, str]] = []
+        self._bytes = 0
+        self.ready = threading.Event()
+        self.counters = Counters()
+
+    def put(self, key: str, data: bytes, kind: str = KIND_SAMPLE) -> None:
+        """From a Zenoh callback: append and return, never wait."""
+        now_ns = time.time_ns()
+        size = len(data)
+        with self._lock:
+            counters = self.counters
+            counters.received += 1
+            if size > MAX_PAYLOAD_BYTES:
+                counters.too_large += 1
+                return
+            if len(self._items) >= INBOX_MAX_SAMPLES or self._bytes + size > INBOX_MAX_BYTES:
+                counters.dropped += 1
+                return
+            if not self._items:
+                self.ready.set()
+            self._items.append((key, data, now_ns, kind))
+            self._bytes += size
+
+    def on_sample(self, sample: Any) -> None:
+        self.put(str(sample.key_expr), sample.payload.to_bytes())
+
+    def on_token(self, sample: Any) -> None:
+        import zenoh  # noqa: PLC0415 - the CLI parser must not import Zenoh
+
+        alive = sample.kind == zenoh.SampleKind.PUT
+        body = b'{"alive":true}' if alive else b'{"alive":false}'
+        self.put(str(sample.key_expr), body, KIND_LIVELINESS)
+
+    def drain(self) -> list[tuple[str, bytes, int, str]]:
+        with self._lock:
+            items, self._items = self._items, []
+            self._bytes = 0
+            self.ready.clear()
+        return items
+
+
+# --- the file ------------------------------------------------------------------------------
+
+
+class McapSink:
+    """An MCAP file written chunk by chunk; ``open`` starts it, ``close`` finishes it.
+
+    Chunks are written when they hold ``CHUNK_BYTES`` or are ``CHUNK_MAX_AGE_S`` old, and
+    flushed to the OS at once: a process killed afterwards leaves them readable. After a
+    failed write (a full disk) the file is cut back to the end of its last complete chunk.
+    """
+
+    def __init__(self, *, path: Path, prefix: str = "") -> None:
+        self.path = path
+        self.prefix = prefix
+        self.channels: dict[str, int] = {}
+        self.bytes_written = 0
+        self.failed: OSError | None = None
+        self._schemas: dict[str, int] = {}
+        self._stream: IO[bytes] | None = None
+        self._writer: Writer | None = None
+        self._pending_bytes = 0
+        self._pending_since = 0.0
+
+    def open(self, *, overwrite: bool = False) -> None:
+        self._stream = open(self.path, "wb" if overwrite else "xb")  # noqa: SIM115 - closed in close()
+        self._writer = Writer(
+            self._stream,
+            chunk_size=64 * CHUNK_BYTES,  # a cap only: flush() cuts the chunks
+            compression=CompressionType.ZSTD,
+        )
+        self._writer.start(PROFILE, LIBRARY)
+        self._writer.add_metadata("armada", {"prefix": self.prefix, "recorder": LIBRARY})
+        self._flush()
+
+    def channel_for(self, key: str, kind: str) -> int:
+        writer = self._require()
+        schema = LIVELINESS_SCHEMA if kind == KIND_LIVELINESS else schema_for_key(key, self.prefix)
+        name = schema["title"]
+        schema_id = self._schemas.get(name)
+        if schema_id is None:
+            data = orjson.dumps(schema)
+            schema_id = self._schemas[name] = writer.register_schema(name, SCHEMA_ENCODING, data)
+        channel_id = writer.register_channel(key, MESSAGE_ENCODING, schema_id, {KIND_META: kind})
+        self.channels[key] = channel_id
+        return channel_id
+
+    def write(self, channel_id: int, data: bytes, log_ns: int, publish_ns: int) -> None:
+        writer = self._require()
+        writer.add_message(channel_id, log_ns, data, publish_ns)
+        if not self._pending_bytes:
+            self._pending_since = time.monotonic()
+        self._pending_bytes += len(data) + 31  # the message record's own fields
+        if self._pending_bytes >= CHUNK_BYTES:
+            self._flush()
+
+    def flush_if_old(self) -> None:
+        if self._pending_bytes and time.monotonic() - self._pending_since >= CHUNK_MAX_AGE_S:
+            self._flush()
+
+    def _flush(self) -> None:
+        writer, stream = self._require(), self._stream
+        assert stream is not None
+        try:
+            writer.flush()  # type: ignore[no-untyped-call]  # mcap leaves it unannotated
+        except OSError as exc:
+            self._fail(exc)
+            raise
+        self._pending_bytes = 0
+        self.bytes_written = stream.tell()
+
+    def _fail(self, exc: OSError) -> None:
+        self.failed = exc
+        stream, self._stream, self._writer = self._stream, None, None
+        if stream is not None:
+            with suppress(OSError):
+                stream.close()
+        try:
+            os.truncate(self.path, self.bytes_written)
+        except OSError as again:
+            _logger.warning("could not cut %s back to its last chunk: %s", self.path, again)
+
+    def close(self) -> None:
+        """Write the last chunk and the summary; after a failure, leave the file as cut."""
+        writer, stream = self._writer, self._stream
+        if writer is None or stream is None:
+            return
+        try:
+            writer.finish()  # type: ignore[no-untyped-call]
+            stream.flush()
+        except OSError as exc:
+            self._fail(exc)
+            raise
+        self.bytes_written = stream.tell()
+        stream.close()
+        self._writer = self._stream = None
+
+    def _require(self) -> Writer:
+        if self._writer is None:
+            raise RuntimeError("the MCAP file is not open")
+        return self._writer
+
+
+# --- the writer thread ---------------------------------------------------------------------
+
+
+class Recorder:
+    """Drains the inbox into the sink on its own thread (``start`` / ``stop``)."""
+
+    def __init__(self, *, inbox: Inbox, sink: McapSink) -> None:
+        self.inbox = inbox
+        self.sink = sink
+        #: why the writer stopped before it was asked to (a failed write, or a bug)
+        self.error: BaseException | None = None
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def start(self) -> None:
+        self._thread = threading.Thread(target=self._run, name="armada-record-writer")
+        self._thread.start()
+
+    def stop(self, timeout_s: float = 10.0) -> None:
+        """Write what was handed over, then close the file."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout_s)
+
+    def _run(self) -> None:
+        try:
+            while not self._stop.is_set():
+                self.inbox.ready.wait(WAIT_S)
+                self._write(self.inbox.drain())
+                self.sink.flush_if_old()
+            self._write(self.inbox.drain())
+            self.sink.close()
+        except OSError as exc:
+            self.error = exc
+            _logger.error(
+                "cannot write %s: %s; recording stopped, the file is readable up to its "
+                "last complete chunk (%d bytes)",
+                self.sink.path,
+                exc,
+                self.sink.bytes_written,
+            )
+        except Exception as exc:  # a bug: say so, keep what was written
+            self.error = exc
+            _logger.exception("the writer stopped; %s ends at its last chunk", self.sink.path)
+
+    def _write(self, items: list[tuple[str, bytes, int, str]]) -> None:
+        sink, counters = self.sink, self.inbox.counters
+        channels = sink.channels
+        written = size = 0
+        for key, data, log_ns, kind in items:
+            channel_id = channels.get(key)
+            if channel_id is None:
+                if len(channels) >= MAX_CHANNELS or len(key) > MAX_KEY_CHARS:
+                    counters.refused_keys += 1
+                    continue
+                channel_id = sink.channel_for(key, kind)
+            publish_ns = log_ns if kind == KIND_LIVELINESS else (payload_ts_ns(data) or log_ns)
+            sink.write(channel_id, data, log_ns, publish_ns)
+            written += 1
+            size += len(data)
+        counters.written += written
+        counters.bytes_in += size
+
+
+# --- the command ---------------------------------------------------------------------------
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--connect",
+        action="append",
+        metavar="ENDPOINT",
+        help=f"Zenoh endpoint of a router or gateway peer, repeatable (default: {DEFAULT_CONNECT})",
+    )
+    parser.add_argument(
+        "--keys",
+        action="append",
+        metavar="EXPR",
+        help="key expression to record, repeatable (default: <prefix>/arm/**, <prefix>/fleet/**)",
+    )
+    parser.add_argument("--prefix", default="", help="the deployment's key_prefix (default: none)")
+    parser.add_argument("--out", required=True, type=Path, metavar="FILE.mcap", help="the file")
+    parser.add_argument("--force", action="store_true", help="overwrite FILE if it exists")
+    parser.add_argument(
+        "--duration", type=float, metavar="S", help="stop after S seconds (default: Ctrl-C)"
+    )
+    parser.add_argument(
+        "--progress",
+        type=float,
+        metavar="S",
+        help="a progress line every S seconds (default: 1 on a terminal, 10 otherwise; 0: none)",
+    )
+
+
+def selectors(args: argparse.Namespace) -> list[str]:
+    if args.keys:
+        return list(args.keys)
+    return [keys.all_arms_selector(args.prefix), keys.fleet_selector(args.prefix)]
+
+
+@contextmanager
+def subscribed(session: Any, exprs: list[str], inbox: Inbox) -> Iterator[None]:
+    """Samples and liveliness tokens of every expression into the inbox."""
+    handles: list[Any] = []
+    try:
+        for expr in exprs:
+            handles.append(session.declare_subscriber(expr, inbox.on_sample))
+            liveliness = session.liveliness()
+            handles.append(liveliness.declare_subscriber(expr, inbox.on_token, history=True))
+        yield
+    finally:
+        for handle in handles:
+            handle.undeclare()
+
+
+def progress_line(counters: Counters, sink: McapSink, elapsed_s: float, rate: float) -> str:
+    minutes, seconds = divmod(int(elapsed_s), 60)
+    lost = counters.dropped + counters.too_large + counters.refused_keys
+    return (
+        f"recording: {counters.written} samples, {rate:.0f}/s, "
+        f"{sink.bytes_written / 1e6:.1f} MB, {minutes // 60}:{minutes % 60:02d}:{seconds:02d} "
+        f"elapsed, {len(sink.channels)} channels, {lost} dropped"
+    )
+
+
+def _stop_on_sigterm(stop: threading.Event) -> Callable[[], None]:
+    def handler(signum: int, frame: FrameType | None) -> None:
+        stop.set()
+
+    previous = signal.signal(signal.SIGTERM, handler)
+
+    def restore() -> None:
+        signal.signal(signal.SIGTERM, previous)
+
+    return restore
+
+
+def run(args: argparse.Namespace) -> int:
+    import zenoh  # noqa: PLC0415
+
+    exprs = selectors(args)
+    sink = McapSink(path=args.out, prefix=args.prefix)
+    try:
+        sink.open(overwrite=args.force)
+    except FileExistsError:
+        print(f"armada record: {args.out} exists (--force overwrites it)", file=sys.stderr)
+        return 2
+    except OSError as exc:
+        print(f"armada record: cannot write {args.out}: {exc}", file=sys.stderr)
+        return 1
+    endpoints = args.connect or [DEFAULT_CONNECT]
+    try:
+        session = open_client(endpoints)
+    except zenoh.ZError as exc:
+        sink.close()
+        print(f"armada record: cannot reach {', '.join(endpoints)}: {exc}", file=sys.stderr)
+        return 1
+    inbox = Inbox()
+    recorder = Recorder(inbox=inbox, sink=sink)
+    stop = threading.Event()
+    restore = _stop_on_sigterm(stop)
+    interval_s = args.progress if args.progress is not None else (1.0 if _tty() else 10.0)
+    started = time.monotonic()
+    recorder.start()
+    try:
+        with subscribed(session, exprs, inbox):
+            print(f"recording {', '.join(exprs)} into {args.out}", file=sys.stderr, flush=True)
+            _wait(args, stop, recorder, started, interval_s)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        restore()
+        session.close()
+        recorder.stop()
+    return _summary(args, recorder, started)
+
+
+def _tty() -> bool:
+    return sys.stderr.isatty()
+
+
+def _wait(
+    args: argparse.Namespace,
+    stop: threading.Event,
+    recorder: Recorder,
+    started: float,
+    interval_s: float,
+) -> None:
+    counters, sink = recorder.inbox.counters, recorder.sink
+    last_at, last_written = started, 0
+    next_line = started + interval_s if interval_s > 0 else float("inf")
+    end = started + args.duration if args.duration is not None else float("inf")
+    while not stop.is_set() and recorder.error is None:
+        now = time.monotonic()
+        if now >= end:
+            return
+        if now >= next_line:
+            rate = (counters.written - last_written) / max(now - last_at, 1e-9)
+            last_at, last_written = now, counters.written
+            line = progress_line(counters, sink, now - started, rate)
+            print(f"\r{line}" if _tty() else line, end="" if _tty() else "\n", file=sys.stderr)
+            sys.stderr.flush()
+            next_line = now + interval_s
+        stop.wait(min(0.1, max(0.0, min(end, next_line) - now)))
+
+
+def _summary(args: argparse.Namespace, recorder: Recorder, started: float) -> int:
+    counters, sink = recorder.inbox.counters, recorder.sink
+    if _tty():
+        print(file=sys.stderr)
+    elapsed = time.monotonic() - started
+    print(
+        f"recorded {counters.written} samples on {len(sink.channels)} channels into "
+        f"{args.out} ({sink.bytes_written / 1e6:.1f} MB) in {elapsed:.1f} s; dropped "
+        f"{counters.dropped} (writer behind), {counters.too_large} (over "
+        f"{MAX_PAYLOAD_BYTES} bytes), {counters.refused_keys} (keys refused)",
+        file=sys.stderr,
+    )
+    if recorder.error is not None:
+        print(
+            f"armada record: {args.out}: {recorder.error}; the file is readable up to its "
+            "last complete chunk",
+            file=sys.stderr,
+        )
+        return 1
+    return 0

@@ -1,0 +1,391 @@
+"""``armada record`` and ``armada replay``: MCAP files of a real Zenoh stream, and back.
+
+The recorder runs as a process (a Zenoh client of a peer this test opens on 127.0.0.1);
+files are read back with the ``mcap`` library's own readers. A file cut by SIGKILL or by
+a full disk (``prlimit --fsize``) must read up to its last complete chunk.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+import orjson
+import pytest
+import zenoh
+from fleet_support import REPO, LineReader, wait_until
+from gateway_support import free_tcp_port
+from mcap.exceptions import EndOfFile, McapError
+from mcap.reader import make_reader
+from mcap.stream_reader import StreamReader
+
+from armada import keys, payloads, record
+from armada.replay import FileInfo, iter_messages
+
+ARMADA = [sys.executable, "-m", "armada.cli"]
+STOP_TIMEOUT_S = 10.0
+
+
+# --- helpers -------------------------------------------------------------------------------
+
+
+class Child:
+    """A child process with its stderr lines collected."""
+
+    def __init__(self, args: list[str]) -> None:
+        self.args = args
+        self.proc = subprocess.Popen(
+            args,
+            cwd=REPO,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            text=True,
+            env={**os.environ, "PYTHONUNBUFFERED": "1"},
+        )
+        assert self.proc.stderr is not None
+        self.stderr = LineReader(self.proc.stderr)
+
+    def samples(self) -> int:
+        """The latest progress line's sample count."""
+        for line in reversed(self.stderr.lines):
+            if line.startswith("recording: "):
+                return int(line.split()[1])
+        return 0
+
+    def stop(self, sig: signal.Signals = signal.SIGTERM) -> int:
+        if self.proc.poll() is None:
+            self.proc.send_signal(sig)
+        try:
+            return self.proc.wait(STOP_TIMEOUT_S)
+        finally:
+            if self.proc.poll() is None:
+                self.proc.kill()
+                self.proc.wait()
+
+
+@contextmanager
+def recorder(port: int, out: Path, *extra: str, prefix: list[str] | None = None) -> Iterator[Child]:
+    args = [*(prefix or []), *ARMADA, "record", "--connect", f"tcp/127.0.0.1:{port}"]
+    child = Child([*args, "--out", str(out), "--progress", "0.1", *extra])
+    try:
+        child.stderr.wait_for("recording ")
+        yield child
+    finally:
+        child.stop(signal.SIGKILL)
+
+
+def peer_conf(port: int) -> zenoh.Config:
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+    conf.insert_json5("connect/endpoints", "[]")
+    return conf
+
+
+@contextmanager
+def peer(port: int) -> Iterator[zenoh.Session]:
+    session = zenoh.open(peer_conf(port))
+    try:
+        yield session
+    finally:
+        session.close()
+
+
+def matched(publisher: zenoh.Publisher) -> None:
+    def matching() -> bool:
+        status: Any = publisher.matching_status  # the stubs say bool; it is a MatchingStatus
+        return bool(status.matching)
+
+    wait_until(matching, 10, "the recorder's subscription")
+
+
+def joints(arm: str, seq: int, ts: float) -> payloads.Joints:
+    return payloads.Joints(
+        arm=arm,
+        ts=ts,
+        seq=seq,
+        position_deg=[0.0, 20.0, 0.0, 70.0, 0.0, 90.0, float(seq)],
+        current_ma=[137.4, 1801.2, 847.1, 240.1, 270.3, -52.3, 20.7],
+        voltage_v=[24.0] * 7,
+        temperature_c=[32.3, 32.6, 33.9, 33.8, 34.7, 35.9, 37.8],
+        enabled=[True] * 7,
+        error_code=[0] * 7,
+    )
+
+
+def alarm_event(state: payloads.AlarmState = "raised") -> payloads.AlarmEvent:
+    return payloads.AlarmEvent(
+        id="0123456789abcdef",
+        arm="a1",
+        kind="arm_error",
+        state=state,
+        severity="critical",
+        code=0x100D,
+        hex="0x100D",
+        text="collision detected",
+        raised_at=1_800_000_000.0,
+    )
+
+
+def stream_messages(path: Path) -> tuple[list[Any], BaseException | None]:
+    """Every message the ``mcap`` StreamReader gets out of the file, and what stopped it."""
+    found: list[Any] = []
+    with path.open("rb") as f:
+        try:
+            for item in StreamReader(f, validate_crcs=True).records:
+                if type(item).__name__ == "Message":
+                    found.append(item)
+        except Exception as exc:  # the cut
+            return found, exc
+    return found, None
+
+
+# --- schemas and times ---------------------------------------------------------------------
+
+FOXGLOVE_TYPES = {"boolean", "string", "number", "integer", "object", "array"}
+
+
+def assert_foxglove_readable(schema: dict[str, Any], path: str = "") -> None:
+    """What Foxglove's JSON Schema reader (parseJsonSchema) accepts: one type per field."""
+    assert schema.get("type") == "object", path
+    for name, field in schema["properties"].items():
+        where = f"{path}.{name}"
+        assert field.get("type") in FOXGLOVE_TYPES, where
+        if field["type"] == "object":
+            assert_foxglove_readable(field, where)
+        if field["type"] == "array":
+            item = field["items"]
+            assert item.get("type") in FOXGLOVE_TYPES - {"array"}, where
+            if item["type"] == "object":
+                assert_foxglove_readable(item, where)
+
+
+def assert_fields_in_schema(body: Any, schema: dict[str, Any], path: str = "") -> None:
+    if schema.get("type") == "object" and schema["properties"] and isinstance(body, dict):
+        for name, value in body.items():
+            assert name in schema["properties"], f"{path}.{name} not in the schema"
+            assert_fields_in_schema(value, schema["properties"][name], f"{path}.{name}")
+    if schema.get("type") == "array" and isinstance(body, list) and body:
+        assert_fields_in_schema(body[0], schema["items"], path + "[0]")
+
+
+MODELS: list[type[payloads.Payload]] = [*payloads.ARM_PAYLOADS.values(), payloads.AlarmEvent]
+
+
+@pytest.mark.parametrize("model", MODELS, ids=lambda m: m.__name__)
+def test_every_payload_schema_is_one_foxglove_reads(model: type[payloads.Payload]) -> None:
+    schema = record.json_schema(model)
+    assert schema["title"] == f"armada.payloads.{model.__name__}"
+    assert "$defs" not in json.dumps(schema) and "anyOf" not in json.dumps(schema)
+    assert_foxglove_readable(schema)
+    assert set(model.model_fields) == set(schema["properties"])
+
+
+def test_a_full_state_payload_has_every_field_in_its_schema() -> None:
+    sample = Path(REPO, "tests/data/current-7dof-plus.json").read_bytes()
+    from armada.protocol.decode import decode_datagram
+    from gateway import payloads as gw
+
+    state = decode_datagram(sample)
+    body = {"arm": "a1", "ts": 1.0, "seq": 1, "joints": gw.joints_body(state.joints)}
+    body["pose"] = gw.pose_body(state.pose)
+    assert_fields_in_schema(body, record.json_schema(payloads.State))
+    assert_fields_in_schema(alarm_event().model_dump(), record.json_schema(payloads.AlarmEvent))
+
+
+def test_keys_get_their_payload_models() -> None:
+    assert record.model_for_key(keys.arm_key("a1", "joints")) is payloads.Joints
+    assert record.model_for_key(keys.arm_key("a1", "link", "site"), "site") is payloads.Link
+    assert record.model_for_key(keys.fleet_alarm_key("a1", "arm_error")) is payloads.AlarmEvent
+    assert record.model_for_key("arm/a1/custom") is None
+    assert record.schema_for_key("somewhere/else") is record.ANY_JSON
+
+
+def test_the_publish_time_is_the_payloads_ts() -> None:
+    gateway_body = b'{"arm":"a1","ts":1797190101.1358,"seq":500,"position_deg":[0.0]}'
+    assert record.payload_ts_ns(gateway_body) == int(1797190101.1358 * 1e9)
+    model_body = joints("a1", 3, 1797190102.5).encode()
+    assert record.payload_ts_ns(model_body) == int(1797190102.5 * 1e9)
+    assert record.payload_ts_ns(b'{"ts": 1797190103}') == 1797190103 * 10**9
+    assert record.payload_ts_ns(alarm_event().encode()) is None
+    assert record.payload_ts_ns(b"not json") is None
+    assert record.payload_ts_ns(b'{"ts":"soon"}') is None
+
+
+# --- recording a live stream ---------------------------------------------------------------
+
+
+def test_record_writes_every_sample_on_its_own_channel(tmp_path: Path) -> None:
+    port, out = free_tcp_port(), tmp_path / "rec.mcap"
+    sent: dict[str, list[bytes]] = {}
+    with peer(port) as session, recorder(port, out) as child:
+        jkey, akey = keys.arm_key("a1", "joints"), keys.fleet_alarm_key("a1", "arm_error")
+        pub = session.declare_publisher(jkey)
+        matched(pub)
+        token = session.liveliness().declare_token(keys.alive_key("a1"))
+        for seq in range(50):
+            body = joints("a1", seq, time.time()).encode()
+            pub.put(body)
+            sent.setdefault(jkey, []).append(body)
+        for key, body in [
+            (akey, alarm_event().encode()),
+            (akey, alarm_event("cleared").encode()),
+            ("arm/a1/custom", b'{"anything": [1, 2]}'),
+            ("fleet/other", b'{"x": 1}'),
+        ]:
+            session.put(key, body)
+            sent.setdefault(key, []).append(body)
+        token.undeclare()
+        wait_until(lambda: child.samples() >= 56, 10, "56 samples recorded")
+        assert child.stop() == 0
+        assert "recorded 56 samples on 5 channels" in child.stderr.text()
+        assert "dropped 0 (writer behind)" in child.stderr.text()
+
+    with out.open("rb") as f:
+        reader = make_reader(f, validate_crcs=True)
+        summary = reader.get_summary()
+        assert summary is not None and summary.statistics is not None
+        assert summary.statistics.message_count == 56
+        got: dict[str, list[Any]] = {}
+        for schema, channel, message in reader.iter_messages():
+            got.setdefault(channel.topic, []).append((schema, channel, message))
+    assert set(got) == {*sent, keys.alive_key("a1")}
+    for key, bodies in sent.items():
+        assert [m.data for _, _, m in got[key]] == bodies, key
+    schema, channel, _ = got[jkey][0]
+    assert channel.message_encoding == "json" and schema is not None
+    assert schema.name == "armada.payloads.Joints" and schema.encoding == "jsonschema"
+    assert json.loads(schema.data) == record.json_schema(payloads.Joints)
+    assert got[akey][0][0].name == "armada.payloads.AlarmEvent"
+    assert got["arm/a1/custom"][0][0].name == "armada.Json"
+    for _, _, message in got[jkey]:
+        ts_ns = int(orjson.loads(message.data)["ts"] * 1e9)
+        assert message.publish_time == ts_ns
+        assert 0 <= message.log_time - ts_ns < 5 * 10**9  # received after it was sent
+    for _, _, message in got[akey]:
+        assert message.publish_time == message.log_time  # no ts: the receive time
+    alive = got[keys.alive_key("a1")]
+    assert [json.loads(m.data) for _, _, m in alive] == [{"alive": True}, {"alive": False}]
+    assert alive[0][1].metadata == {"armada.kind": "liveliness"}
+
+
+def test_record_refuses_to_overwrite_and_says_when_nothing_answers(tmp_path: Path) -> None:
+    out = tmp_path / "exists.mcap"
+    out.write_bytes(b"keep me")
+    done = subprocess.run(
+        [*ARMADA, "record", "--out", str(out), "--connect", "tcp/127.0.0.1:1"],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=30,
+        check=False,
+    )
+    assert done.returncode == 2 and "exists" in done.stderr
+    assert out.read_bytes() == b"keep me"
+
+
+def _flood(session: zenoh.Session, child: Child, until_bytes: int, timeout_s: float = 15) -> int:
+    """State-sized samples as fast as the recorder takes them, until the file has this much."""
+    block = zenoh.CongestionControl.BLOCK  # paced by the recorder: nothing lost on the way
+    pub = session.declare_publisher(keys.arm_key("a1", "state"), congestion_control=block)
+    matched(pub)
+    filler = os.urandom(600).hex()  # 1.2 kB that zstd cannot squeeze away
+    seq = 0
+    deadline = time.monotonic() + timeout_s
+    while child.proc.poll() is None and time.monotonic() < deadline:
+        for _ in range(200):
+            body = b'{"arm":"a1","ts":%r,"seq":%d,"x":"%s"}' % (time.time(), seq, filler.encode())
+            pub.put(body)
+            seq += 1
+        if _written_bytes(child) >= until_bytes:
+            break
+        time.sleep(0.01)
+    return seq
+
+
+def _written_bytes(child: Child) -> float:
+    for line in reversed(child.stderr.lines):
+        if line.startswith("recording: "):
+            return float(line.split(", ")[2].split()[0]) * 1e6
+    return 0.0
+
+
+def _assert_contiguous(messages: list[Any]) -> None:
+    seqs = [orjson.loads(m.data)["seq"] for m in messages]
+    assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))
+
+
+def test_a_file_cut_by_sigkill_reads_up_to_its_last_complete_chunk(tmp_path: Path) -> None:
+    port, out = free_tcp_port(), tmp_path / "killed.mcap"
+    with peer(port) as session, recorder(port, out) as child:
+        _flood(session, child, until_bytes=3_000_000)
+        assert child.stop(signal.SIGKILL) == -signal.SIGKILL
+    with out.open("rb") as f, pytest.raises(McapError):
+        make_reader(f).get_summary()  # no summary: the file really is cut
+    messages, cut = stream_messages(out)
+    assert cut is not None
+    assert len(messages) > 1000
+    _assert_contiguous(messages)
+    info = FileInfo()
+    with out.open("rb") as f:
+        replayed = sum(1 for _ in iter_messages(f, info))
+    assert info.cut and replayed == len(messages)
+
+
+@pytest.mark.skipif(shutil.which("prlimit") is None and not os.environ.get("CI"), reason="prlimit")
+def test_a_full_disk_stops_the_recording_and_leaves_a_readable_file(tmp_path: Path) -> None:
+    port, out, limit = free_tcp_port(), tmp_path / "full.mcap", 2_500_000
+    with (
+        peer(port) as session,
+        recorder(port, out, prefix=["prlimit", f"--fsize={limit}"]) as child,
+    ):
+        _flood(session, child, until_bytes=limit * 10)  # until the recorder gives up
+        assert child.proc.wait(STOP_TIMEOUT_S) == 1
+        text = child.stderr.text()
+        assert "readable up to its last complete chunk" in text, text
+    assert 1_000_000 < out.stat().st_size <= limit
+    messages, cut = stream_messages(out)
+    assert isinstance(cut, EndOfFile)  # cut back to a record boundary: nothing half-written
+    assert len(messages) > 500
+    _assert_contiguous(messages)
+
+
+def test_a_cut_anywhere_loses_only_the_chunk_it_falls_in(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setattr(record, "CHUNK_BYTES", 20_000)
+    path = tmp_path / "whole.mcap"
+    sink = record.McapSink(path=path)
+    sink.open()
+    channel = sink.channel_for(keys.arm_key("a1", "joints"), record.KIND_SAMPLE)
+    for seq in range(2000):
+        sink.write(channel, joints("a1", seq, 1_800_000_000.0 + seq).encode(), seq + 1, seq + 1)
+    sink.close()
+    with path.open("rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None
+    chunks = sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset)
+    assert len(chunks) > 20
+    data = path.read_bytes()
+    for index in range(1, len(chunks), 3):
+        chunk = chunks[index]
+        cut_at = chunk.chunk_start_offset + chunk.chunk_length // 2
+        cut = tmp_path / "cut.mcap"
+        cut.write_bytes(data[:cut_at])
+        messages, error = stream_messages(cut)
+        assert error is not None
+        assert len(messages) == chunks[index - 1].message_end_time  # log times are 1..n
+        info = FileInfo()
+        with cut.open("rb") as f:
+            assert sum(1 for _ in iter_messages(f, info)) == len(messages)
+        assert info.cut
