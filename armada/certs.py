@@ -39,6 +39,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Final, Literal, get_args
 
+from armada.errors import ArmadaError
+
 if TYPE_CHECKING:
     from cryptography import x509
     from cryptography.hazmat.primitives.asymmetric import ec
@@ -62,7 +64,7 @@ BCRYPT_COST: Final = 10
 MAX_PASSWORD_BYTES: Final = 72
 
 
-class CertsError(Exception):
+class CertsError(ArmadaError):
     """A site directory or an argument cannot be used; the message says which and why."""
 
 

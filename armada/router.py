@@ -31,6 +31,8 @@ from pathlib import Path
 from types import FrameType
 from typing import TYPE_CHECKING
 
+from armada.errors import ArmadaError
+
 if TYPE_CHECKING:
     import zenoh
 
@@ -45,7 +47,7 @@ STOP_POLL_S = 0.1
 _RUST_LOCATION = re.compile(r"\s+at \S+\.rs:\d+\.?")
 
 
-class RouterConfigError(Exception):
+class RouterConfigError(ArmadaError):
     """``--config`` or an endpoint cannot be used; the message says which and why."""
 
 

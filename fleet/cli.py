@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, NamedTuple
 
 from armada import keys, payloads
+from fleet.errors import FleetError
 
 if TYPE_CHECKING:
     import zenoh
@@ -50,11 +51,11 @@ class Subcommand(NamedTuple):
     run: Callable[[argparse.Namespace], int]
 
 
-class UnreachableError(Exception):
+class UnreachableError(FleetError):
     """No router, or no fleet service, answered within the timeout."""
 
 
-class RefusedError(Exception):
+class RefusedError(FleetError):
     """The fleet service answered with an error."""
 
 

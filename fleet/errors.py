@@ -1,19 +1,20 @@
 """Errors of the fleet service: one base class and leaves that carry the facts.
 
-There is no package-wide root error yet; :class:`FleetError` is the fleet service's, as
-:class:`gateway.errors.GatewayError` is the gateway's. A program that wants "anything the
-fleet service raised on purpose" catches :class:`FleetError`.
+:class:`FleetError` is the fleet service's base, as :class:`gateway.errors.GatewayError` is
+the gateway's; both are :class:`armada.errors.ArmadaError`. A program that wants "anything
+the fleet service raised on purpose" catches :class:`FleetError`.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
 
+from armada.errors import ArmadaError
 from gateway import errors as gateway_errors
 from gateway.errors import ConfigProblem
 
 
-class FleetError(Exception):
+class FleetError(ArmadaError):
     """Base class of every error the fleet service raises on purpose."""
 
 

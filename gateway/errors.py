@@ -5,8 +5,10 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+from armada.errors import ArmadaError
 
-class GatewayError(Exception):
+
+class GatewayError(ArmadaError):
     """Base class of every error the gateway raises on purpose."""
 
 

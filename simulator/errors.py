@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+from armada.errors import ArmadaError
 
-class SimulatorError(Exception):
+
+class SimulatorError(ArmadaError):
     """Base of everything the simulator refuses."""
 
 

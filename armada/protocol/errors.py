@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from typing import Literal, get_args
 
+from armada.errors import ArmadaError
+
 DecodeReason = Literal[
     "not_json",
     "not_object",
@@ -18,7 +20,7 @@ DecodeReason = Literal[
 DECODE_REASONS: tuple[DecodeReason, ...] = get_args(DecodeReason)
 
 
-class ProtocolError(Exception):
+class ProtocolError(ArmadaError):
     """Base of everything the wire protocol refuses."""
 
 
