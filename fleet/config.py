@@ -6,7 +6,7 @@ with its default and range, in ``config/fleet.example.toml``)::
     [fleet]          id
     [zenoh]          mode, connect, listen, key_prefix, express, config_file (as the gateway's)
     [journal]        path, max_rows
-    [metrics]        listen = "127.0.0.1:9109"
+    [metrics]        listen = "127.0.0.1:9109", web_config (TLS and basic auth)
     [alertmanager]   url, resend_interval, timeout, queue_limit
     [rules]          overtemp_warn_c, overtemp_crit_c, hysteresis_c, offline_after,
                      clear_after, predict_window, predict_horizon
@@ -47,6 +47,7 @@ from gateway.config import (
     ArmId,
     HostPort,
     Loc,
+    WebConfigFile,
     ZenohConfig,
     _describe,
     _FindingsError,
@@ -155,6 +156,8 @@ class FleetMetricsConfig(_Section):
     """``[metrics]``: where the fleet service's Prometheus exporter listens."""
 
     listen: Annotated[HostPort, BeforeValidator(_parse_metrics_listen)] = DEFAULT_METRICS_LISTEN
+    #: An exporter-toolkit web config file (TLS, basic auth); see gateway.webconfig.
+    web_config: WebConfigFile = None
 
     @property
     def listen_host(self) -> str:

@@ -5,7 +5,7 @@ Shape of the file (every section but ``[[arms]]`` is optional; all keys are docu
 
     [gateway]   id, check_interval, connect_timeout, reply_timeout
     [zenoh]     mode, connect, listen, key_prefix, express, config_file
-    [metrics]   listen = "127.0.0.1:9108"
+    [metrics]   listen = "127.0.0.1:9108", web_config (TLS and basic auth)
     [[arms]]    id, host, port, udp_port, cycle, report_ip, stale_after,
                 force_coordinate, custom = {...}, relay = ["ip:port", ...]
 
@@ -42,6 +42,7 @@ from pydantic_core import ErrorDetails, PydanticCustomError
 
 from armada.protocol.wire import PushCustom
 from gateway.errors import ConfigError, ConfigProblem
+from gateway.webconfig import WebConfigError, load_web_config
 
 _logger = logging.getLogger(__name__)
 
@@ -246,6 +247,21 @@ def _check_listen_endpoint(value: str) -> str:
     return _check_endpoint(value, lowest_port=0)
 
 
+def _resolve_web_config(value: object, info: ValidationInfo) -> Path | None:
+    """``[metrics] web_config``: a readable, valid web config (relative to the config file)."""
+    if value is None or value == "":
+        return None
+    if not isinstance(value, str | Path):
+        raise _invalid(f"expected a file path string, got {_show(value)}")
+    base_dir = (info.context or {}).get("base_dir") or Path.cwd()
+    path = (Path(base_dir) / value).absolute()
+    try:
+        load_web_config(path)
+    except WebConfigError as exc:
+        raise _invalid(str(exc)) from None
+    return path
+
+
 ArmId = Annotated[str, AfterValidator(_check_arm_id)]
 Host = Annotated[str, AfterValidator(_check_host)]
 ReportIp = Annotated[str, AfterValidator(_check_report_ip)]
@@ -254,6 +270,7 @@ ConnectEndpoint = Annotated[str, AfterValidator(_check_connect_endpoint)]
 ListenEndpoint = Annotated[str, AfterValidator(_check_listen_endpoint)]
 KeyPrefix = Annotated[str, AfterValidator(_check_key_prefix)]
 GatewayId = Annotated[str, AfterValidator(_check_gateway_id)]
+WebConfigFile = Annotated[Path | None, BeforeValidator(_resolve_web_config)]
 
 
 # --- models ----------------------------------------------------------------------------
@@ -322,6 +339,8 @@ class MetricsConfig(_Section):
     listen: Annotated[HostPort, BeforeValidator(_parse_metrics_listen)] = HostPort(
         "127.0.0.1", 9108
     )
+    #: An exporter-toolkit web config file (TLS, basic auth); see gateway.webconfig.
+    web_config: WebConfigFile = None
 
     @property
     def listen_host(self) -> str:

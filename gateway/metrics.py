@@ -13,12 +13,17 @@ documented in docs/metrics.md: they are the product's interface.
 
 ``MetricsServer`` serves any registry over HTTP within ``HttpLimits`` (idle and slow
 connections are closed, connections and render threads are bounded); ``serve_collector``
-lets another service (the fleet's) reuse it with its own collector.
+lets another service (the fleet's) reuse it with its own collector. With a web config
+file (``gateway.webconfig``, the exporter-toolkit format) it serves HTTPS, optionally
+verifying client certificates, and asks for basic auth; the TLS handshake runs within the
+request timeout of a counted connection, and passwords are checked on a render thread.
+Listening beyond loopback without TLS logs a warning when the server starts.
 """
 
 from __future__ import annotations
 
 import asyncio
+import ipaddress
 import logging
 import socket
 import threading
@@ -26,6 +31,7 @@ import urllib.parse
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 from prometheus_client import CollectorRegistry
@@ -39,6 +45,7 @@ from armada.protocol.codes import ARM_STATUSES
 from armada.protocol.errors import DECODE_REASONS
 from gateway.errors import MetricsListenError
 from gateway.monitor import PUSH_STATES, REASSERT_REASONS, ArmMonitor
+from gateway.webconfig import WebConfig, WebSecurity
 
 _logger = logging.getLogger(__name__)
 
@@ -378,6 +385,7 @@ class HttpLimits:
 DEFAULT_HTTP_LIMITS = HttpLimits()
 _STATUS_TEXT = {
     400: "Bad Request",
+    401: "Unauthorized",
     431: "Request Header Fields Too Large",
     500: "Internal Server Error",
 }
@@ -407,9 +415,13 @@ def _response(status: str, headers: Sequence[tuple[str, str]], body: bytes) -> b
     return "\r\n".join(lines).encode("latin-1") + body
 
 
-def _error_response(code: int) -> bytes:
+def _error_response(code: int, headers: Sequence[tuple[str, str]] = ()) -> bytes:
     text = _STATUS_TEXT[code]
-    return _response(f"{code} {text}", [("Content-Type", "text/plain")], f"{text}\n".encode())
+    headers = [("Content-Type", "text/plain"), *headers]
+    return _response(f"{code} {text}", headers, f"{text}\n".encode())
+
+
+_UNAUTHORIZED = _error_response(401, [("WWW-Authenticate", 'Basic realm="armada"')])
 
 
 def _environ(head: bytes) -> dict[str, Any] | None:
@@ -442,6 +454,8 @@ class MetricsServer:
     One daemon thread runs an asyncio loop that accepts and reads connections within the
     bounds of ``limits``; complete requests are answered by prometheus_client's WSGI app
     on at most ``limits.render_threads`` threads. ``close`` stops it and frees the port.
+    ``web_config`` (an exporter-toolkit web config file) adds TLS and basic auth;
+    ``WebConfigError`` when it cannot be used.
     """
 
     def __init__(
@@ -451,15 +465,18 @@ class MetricsServer:
         host: str,
         port: int,
         limits: HttpLimits = DEFAULT_HTTP_LIMITS,
+        web_config: Path | None = None,
     ) -> None:
         self.registry = registry
         self.host = host
         self.limits = limits
+        self._security = WebSecurity(web_config) if web_config is not None else None
         try:
             listener = _listen(host, port, limits.backlog)
         except OSError as exc:
             raise MetricsListenError(host, port, exc.strerror or str(exc)) from exc
         self.port: int = listener.getsockname()[1]
+        _warn_if_exposed(host, self.port, self._security)
         self._app = _text_format_app(registry)
         self._render = ThreadPoolExecutor(limits.render_threads, "armada-metrics-render")
         #: Open connections, oldest first; True once the request is read (being answered).
@@ -477,6 +494,11 @@ class MetricsServer:
             self.close()
             problem = "the server did not start" if self._failed is None else str(self._failed)
             raise MetricsListenError(host, port, problem) from self._failed
+
+    @property
+    def tls(self) -> bool:
+        """Whether it serves HTTPS (a web config with ``tls_server_config``)."""
+        return self._security is not None and self._security.config.tls is not None
 
     def close(self) -> None:
         """Stop serving, drop open connections and release the port."""
@@ -537,11 +559,13 @@ class MetricsServer:
             writer.transport.abort()
             return
         self._connections[writer] = False
+        web = self._security.current() if self._security is not None else None
         try:
             try:
-                head = await asyncio.wait_for(
-                    reader.readuntil(b"\r\n\r\n"), limits.request_timeout_s
-                )
+                async with asyncio.timeout(limits.request_timeout_s):
+                    if web is not None and web.tls is not None:
+                        await writer.start_tls(web.tls)
+                    head = await reader.readuntil(b"\r\n\r\n")
             except (asyncio.LimitOverrunError, ValueError):
                 reply = _error_response(431)
             else:
@@ -550,7 +574,7 @@ class MetricsServer:
                     reply = _error_response(400)
                 else:
                     self._connections[writer] = True
-                    reply = await self._answer_on_a_render_thread(environ)
+                    reply = await self._answer_on_a_render_thread(environ, web)
             writer.write(reply)
             await asyncio.wait_for(_flush_and_close(writer), limits.write_timeout_s)
         except (TimeoutError, asyncio.IncompleteReadError, ConnectionError, OSError) as exc:
@@ -561,16 +585,21 @@ class MetricsServer:
             self._connections.pop(writer, None)
             writer.transport.abort()  # no-op after a clean close; else drops what is left
 
-    async def _answer_on_a_render_thread(self, environ: dict[str, Any]) -> bytes:
+    async def _answer_on_a_render_thread(
+        self, environ: dict[str, Any], web: WebConfig | None
+    ) -> bytes:
         loop = asyncio.get_running_loop()
         try:
-            return await loop.run_in_executor(self._render, self._answer, environ)
+            return await loop.run_in_executor(self._render, self._answer, environ, web)
         except Exception:  # a collector's bug: that scrape fails, the server stays
             _logger.warning("metrics: rendering a scrape failed", exc_info=True)
             return _error_response(500)
 
-    def _answer(self, environ: dict[str, Any]) -> bytes:
-        """Run the WSGI app on a render thread; the whole response as bytes."""
+    def _answer(self, environ: dict[str, Any], web: WebConfig | None) -> bytes:
+        """Check the login, run the WSGI app (render thread); the whole response as bytes."""
+        security = self._security
+        if web and security and not security.authorized(web, environ.get("HTTP_AUTHORIZATION")):
+            return _UNAUTHORIZED
         reply: list[tuple[str, list[tuple[str, str]]]] = []
 
         def start_response(status: str, headers: list[tuple[str, str]], *_: object) -> None:
@@ -586,6 +615,30 @@ async def _flush_and_close(writer: asyncio.StreamWriter) -> None:
     await writer.drain()
     writer.close()
     await writer.wait_closed()
+
+
+def _is_loopback(host: str) -> bool:
+    if host.lower().rstrip(".") == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False  # a name that may resolve anywhere
+
+
+def _warn_if_exposed(host: str, port: int, security: WebSecurity | None) -> None:
+    """Say once, at start, that a listen beyond loopback is readable (or guessable) by all."""
+    if _is_loopback(host):
+        return
+    web = security.config if security is not None else None
+    if web is None or web.tls is None:
+        _logger.warning(
+            "metrics on %s:%d without TLS: whoever reaches this address reads every arm's "
+            "state%s; set a web_config with tls_server_config (docs/security.md)",
+            host,
+            port,
+            " and the basic auth passwords" if web is not None and web.auth_required else "",
+        )
 
 
 def _listen(host: str, port: int, backlog: int) -> socket.socket:
@@ -608,22 +661,29 @@ def serve_collector(
     host: str,
     port: int,
     limits: HttpLimits = DEFAULT_HTTP_LIMITS,
+    web_config: Path | None = None,
 ) -> MetricsServer:
     """Serve any prometheus_client collector (or registry) on host:port, e.g. the fleet's.
 
     A collector that is not a registry gets a private one of its own; port 0 picks a free
-    port (``server.port``). Raises ``MetricsListenError`` when the address cannot be bound.
+    port (``server.port``). Raises ``MetricsListenError`` when the address cannot be bound,
+    ``WebConfigError`` when ``web_config`` (TLS, basic auth) cannot be used.
     """
     if isinstance(collector, CollectorRegistry):
         registry = collector
     else:
         registry = CollectorRegistry(auto_describe=False)
         registry.register(collector)
-    return MetricsServer(registry, host=host, port=port, limits=limits)
+    return MetricsServer(registry, host=host, port=port, limits=limits, web_config=web_config)
 
 
-def start_metrics_server(monitors: Sequence[ArmMonitor], *, host: str, port: int) -> MetricsServer:
+def start_metrics_server(
+    monitors: Sequence[ArmMonitor], *, host: str, port: int, web_config: Path | None = None
+) -> MetricsServer:
     """Serve the monitors' metrics on host:port (0 = a free port); ``MetricsListenError``."""
-    server = serve_collector(GatewayCollector(monitors), host=host, port=port)
-    _logger.info("metrics on http://%s:%d/metrics", host, server.port)
+    server = serve_collector(
+        GatewayCollector(monitors), host=host, port=port, web_config=web_config
+    )
+    scheme = "https" if server.tls else "http"
+    _logger.info("metrics on %s://%s:%d/metrics", scheme, host, server.port)
     return server
