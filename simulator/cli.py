@@ -7,7 +7,17 @@ from __future__ import annotations
 
 import argparse
 
-_SECTIONS = ("lift", "expand", "hand", "aloha", "plus")
+from simulator.spec import (
+    DEFAULT_DOF,
+    DEFAULT_FIRMWARE,
+    DEFAULT_FORCE,
+    DOFS,
+    FAMILY_DOF,
+    FIRMWARES,
+    FORCE_TYPES,
+    SECTIONS,
+    SUFFIX_FORCE,
+)
 
 
 def _positive(text: str) -> int:
@@ -34,12 +44,12 @@ def _port(text: str) -> int:
 def _arm_option(text: str) -> tuple[str, str]:
     """``MODEL`` or ``MODEL:FIRMWARE`` (e.g. ``RM65-B:legacy``)."""
     model, _, firmware = text.partition(":")
-    firmware = firmware or "current"
+    firmware = firmware or DEFAULT_FIRMWARE
     if not model:
         raise argparse.ArgumentTypeError(f"expected MODEL[:FIRMWARE], got {text!r}")
-    if firmware not in ("current", "legacy"):
+    if firmware not in FIRMWARES:
         raise argparse.ArgumentTypeError(
-            f"firmware must be 'current' or 'legacy', got {firmware!r} in {text!r}"
+            f"firmware must be {' or '.join(map(repr, FIRMWARES))}, got {firmware!r} in {text!r}"
         )
     return model, firmware
 
@@ -47,14 +57,14 @@ def _arm_option(text: str) -> tuple[str, str]:
 def _sections(text: str) -> frozenset[str]:
     names = {part.strip().lower() for part in text.split(",") if part.strip()}
     if names == {"all"}:
-        return frozenset(_SECTIONS)
+        return frozenset(SECTIONS)
     if names == {"none"}:
         return frozenset()
-    unknown = names - set(_SECTIONS)
+    unknown = names - set(SECTIONS)
     if unknown:
         raise argparse.ArgumentTypeError(
             f"unknown section(s) {', '.join(sorted(unknown))}; choose from "
-            f"{', '.join(_SECTIONS)}, 'all' or 'none'"
+            f"{', '.join(SECTIONS)}, 'all' or 'none'"
         )
     return frozenset(names)
 
@@ -88,9 +98,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--model",
         metavar="MODEL",
-        help="product model, e.g. RM65-B, RM75-ZF, GEN72-6F: the family gives "
-        "the DOF (RM65 6, RM75 7, GEN72 7), the suffix the force sensor "
-        "(-B none, -ZF one-axis, -6F six-axis) (default: from --dof/--force)",
+        help="product model, e.g. RM65-B, RM75-ZF, GEN72-6F: the family gives the DOF ("
+        + ", ".join(f"{family} {dof}" for family, dof in FAMILY_DOF.items())
+        + "), the suffix the force sensor ("
+        + ", ".join(f"-{suffix} {force}" for suffix, force in SUFFIX_FORCE.items())
+        + ") (default: from --dof/--force)",
     )
     parser.add_argument(
         "--arm",
@@ -98,24 +110,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="append",
         type=_arm_option,
         metavar="MODEL[:FIRMWARE]",
-        help="one arm of this model (and firmware, default current); repeat for a mixed "
-        "fleet, e.g. --arm RM75-6F --arm RM65-B:legacy (replaces --arms/--model/--firmware)",
+        help=f"one arm of this model (and firmware, default {DEFAULT_FIRMWARE}); repeat for a "
+        "mixed fleet, e.g. --arm RM75-6F --arm RM65-B:legacy (replaces --arms/--model/--firmware)",
     )
     parser.add_argument(
         "--dof",
         type=int,
-        choices=(6, 7),
-        help="number of joints; must agree with --model (default: 6)",
+        choices=DOFS,
+        help=f"number of joints; must agree with --model (default: {DEFAULT_DOF})",
     )
     parser.add_argument(
         "--force",
-        choices=("six_axis", "one_axis", "none"),
-        help="force sensor; must agree with --model (default: six_axis)",
+        choices=FORCE_TYPES,
+        help=f"force sensor; must agree with --model (default: {DEFAULT_FORCE})",
     )
     parser.add_argument(
         "--firmware",
-        choices=("current", "legacy"),
-        default="current",
+        choices=FIRMWARES,
+        default=DEFAULT_FIRMWARE,
         help='datagram format: current ("err":[codes], rm_plus_*; what the '
         "official SDK needs) or legacy (arm_err/sys_err) (default: %(default)s)",
     )
@@ -125,7 +137,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=frozenset(),
         metavar="LIST",
         help="optional devices the arms have, comma-separated from "
-        f"{','.join(_SECTIONS)}, or 'all' / 'none'; each is pushed only when "
+        f"{','.join(SECTIONS)}, or 'all' / 'none'; each is pushed only when "
         "custom enables it (default: none)",
     )
     parser.add_argument(

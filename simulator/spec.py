@@ -22,11 +22,16 @@ Section = Literal["lift", "expand", "hand", "aloha", "plus"]
 FIRMWARES: tuple[Firmware, ...] = get_args(Firmware)
 FORCE_TYPES: tuple[ForceType, ...] = get_args(ForceType)
 SECTIONS: tuple[Section, ...] = get_args(Section)
+#: what an arm is when nothing else is said (the CLI's defaults too)
+DEFAULT_DOF = 6
+DEFAULT_FORCE: ForceType = "six_axis"
+DEFAULT_FIRMWARE: Firmware = "current"
 
 #: model family prefix -> number of joints
 FAMILY_DOF: dict[str, int] = {"RM65": 6, "RM75": 7, "GEN72": 7}
-#: default family for a DOF when no model is given
+#: default family for a DOF when no model is given; its keys are the DOFs there are
 DOF_FAMILY: dict[int, str] = {6: "RM65", 7: "RM75"}
+DOFS: tuple[int, ...] = tuple(DOF_FAMILY)
 #: model suffix -> force sensor
 SUFFIX_FORCE: dict[str, ForceType] = {"B": "none", "ZF": "one_axis", "6F": "six_axis"}
 FORCE_SUFFIX: dict[ForceType, str] = {v: k for k, v in SUFFIX_FORCE.items()}
@@ -86,7 +91,7 @@ class ArmSpec:
         *,
         dof: int | None = None,
         model: str | None = None,
-        firmware: Firmware = "current",
+        firmware: Firmware = DEFAULT_FIRMWARE,
         force: ForceType | None = None,
         motion: bool = True,
         sections: frozenset[Section] | frozenset[str] = frozenset(),
@@ -119,10 +124,10 @@ def _resolve(
     if force is not None and force not in FORCE_TYPES:
         raise SpecError(f"unknown force type {force!r}: expected one of {FORCE_TYPES}")
     if model is None:
-        resolved_dof = 6 if dof is None else dof
+        resolved_dof = DEFAULT_DOF if dof is None else dof
         if resolved_dof not in DOF_FAMILY:
-            raise SpecError(f"dof must be 6 or 7, not {resolved_dof}")
-        resolved_force: ForceType = "six_axis" if force is None else force
+            raise SpecError(f"dof must be one of {DOFS}, not {resolved_dof}")
+        resolved_force: ForceType = DEFAULT_FORCE if force is None else force
         return (
             resolved_dof,
             resolved_force,

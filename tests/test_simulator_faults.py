@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 import socket
 import subprocess
@@ -16,6 +17,8 @@ from test_simulator import ALL_CUSTOM, DEFAULT_PUSH, Client, Receiver, push_requ
 
 from armada.protocol import DecodeError, decode_datagram
 from simulator import ArmSpec, FaultError, ScenarioError, Simulator, SimulatorThread
+from simulator.cli import add_arguments
+from simulator.spec import DOFS, FAMILY_DOF, FIRMWARES, FORCE_TYPES, SECTIONS, SUFFIX_FORCE
 
 
 @pytest.fixture
@@ -299,6 +302,31 @@ def test_cli_help_explains_every_option() -> None:
         "--print",
     ):
         assert option in result.stdout
+
+
+def test_cli_choices_and_defaults_are_the_specs() -> None:
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    choices = {action.dest: action.choices for action in parser._actions if action.choices}
+    assert choices == {"dof": DOFS, "force": FORCE_TYPES, "firmware": FIRMWARES}
+    defaults = parser.parse_args([])
+    spec = ArmSpec()
+    assert defaults.firmware == spec.firmware
+    assert parser.parse_args(["--sections", "all"]).sections == frozenset(SECTIONS)
+    for firmware in FIRMWARES:
+        assert parser.parse_args(["--arm", f"RM65-B:{firmware}"]).arm_models == [
+            ("RM65-B", firmware)
+        ]
+    assert parser.parse_args(["--arm", "RM65-B"]).arm_models == [("RM65-B", spec.firmware)]
+    model_help = next(a.help for a in parser._actions if a.dest == "model") or ""
+    for family, dof in FAMILY_DOF.items():
+        assert f"{family} {dof}" in model_help
+    for suffix, force in SUFFIX_FORCE.items():
+        assert f"-{suffix} {force}" in model_help
+    dof_help = next(a.help for a in parser._actions if a.dest == "dof") or ""
+    force_help = next(a.help for a in parser._actions if a.dest == "force") or ""
+    assert f"(default: {spec.dof})" in dof_help
+    assert f"(default: {spec.force})" in force_help
 
 
 @pytest.mark.parametrize(
