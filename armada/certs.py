@@ -516,6 +516,37 @@ def _utc_now() -> datetime.datetime:
     return datetime.datetime.now(datetime.UTC)
 
 
+# --- listening beyond loopback -------------------------------------------------------------
+
+#: Zenoh transports that authenticate and encrypt.
+TLS_PROTOCOLS: Final = frozenset({"tls", "quic"})
+
+
+def exposed_without_tls(endpoints: Sequence[str]) -> list[str]:
+    """The listen endpoints that anyone on the network reaches in clear text.
+
+    Those of a protocol without TLS (``tcp``, ``udp``, ``ws``, ...) on a host that is not
+    loopback: the unspecified address, any other address, or a name (it may resolve
+    anywhere; ``localhost`` excepted). For the "listening beyond loopback without TLS"
+    warning of the gateway, the fleet service and ``armada router``.
+    """
+    exposed: list[str] = []
+    for endpoint in endpoints:
+        proto, _, address = endpoint.partition("/")
+        if proto in TLS_PROTOCOLS:
+            continue
+        host = address.split("#", 1)[0].split("?", 1)[0].rpartition(":")[0].strip("[]")
+        if host.lower() == "localhost":
+            continue
+        try:
+            if ipaddress.ip_address(host.split("%", 1)[0]).is_loopback:
+                continue
+        except ValueError:
+            pass
+        exposed.append(endpoint)
+    return exposed
+
+
 # --- passwords for the metrics web config ------------------------------------------------------
 
 

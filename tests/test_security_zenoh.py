@@ -33,6 +33,7 @@ from armada import keys, payloads
 from armada.certs import (
     ROLES,
     CertsError,
+    exposed_without_tls,
     init_site,
     render_json5,
     site_configs,
@@ -242,6 +243,27 @@ def test_hash_password_prints_a_bcrypt_hash_of_standard_input() -> None:
     assert hashed.startswith(b"$2b$10$")
     assert bcrypt.checkpw(b"s3cret", hashed)
     assert not bcrypt.checkpw(b"s3cret\n", hashed)
+
+
+def test_exposed_without_tls_names_clear_text_listens_beyond_loopback() -> None:
+    endpoints = [
+        "tcp/127.0.0.1:7447",
+        "tcp/[::1]:7447",
+        "tcp/localhost:7447",
+        "tls/0.0.0.0:7447",
+        "quic/[::]:7447",
+        "tcp/0.0.0.0:7447",
+        "tcp/[::]:7447",
+        "udp/10.1.2.3:7447",
+        "ws/plant-router:8000",
+        "tcp/127.0.0.1:7447#iface=lo",
+    ]
+    assert exposed_without_tls(endpoints) == [
+        "tcp/0.0.0.0:7447",
+        "tcp/[::]:7447",
+        "udp/10.1.2.3:7447",
+        "ws/plant-router:8000",
+    ]
 
 
 # --- who gets in -----------------------------------------------------------------------------
