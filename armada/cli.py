@@ -27,9 +27,10 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "alarms": ("fleet.cli:alarms", "list the fleet service's alarms (active or history)"),
     "ack": ("fleet.cli:ack", "acknowledge an alarm of the fleet service"),
     "certs": ("armada.certs", "make a site CA, certificates and mTLS Zenoh configs per role"),
-    "certs": ("armada.certs", "make a site CA, certificates and mTLS Zenoh configs per role"),
     "watch": ("armada.watch", "a live view of every arm and alarm of a running deployment"),
     "record": ("armada.record", "record every sample of some keys into an MCAP file"),
+    "replay": ("armada.replay", "publish a recording on Zenoh (or its raw datagrams on UDP) again"),
+    "foxglove": ("armada.foxglove_view", "serve every arm's keys live to Foxglove (WebSocket)"),
 }
 
 

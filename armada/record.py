@@ -3,9 +3,9 @@
     Zenoh subscribers, one per key expression (and a liveliness subscriber on each)
         (Zenoh's threads only append (key, bytes, receive time) to a bounded Inbox;
          what does not fit is counted, never waited for)
-    --> the writer thread: one MCAP channel per key, created on its first sample, with the
-        JSON Schema of its payload type (armada.payloads; a permissive one for other keys);
-        log time = receive time, publish time = the payload's ``ts``
+    --> the writer thread: one MCAP channel per key (topic ``/<key>``), created on its first
+        sample, with the JSON Schema of its payload type (armada.payloads; a permissive one
+        for other keys); log time = receive time, publish time = the payload's ``ts``
     --> McapSink: zstd chunks, each handed to the OS when it is full or 1 s old, so a file
         cut by a crash or a full disk is readable up to its last complete chunk
     main thread: a progress line on stderr; Ctrl-C, SIGTERM or ``--duration`` stop it, and
@@ -50,6 +50,11 @@ SCHEMA_ENCODING = "jsonschema"
 KIND_META = "armada.kind"
 KIND_SAMPLE = "sample"
 KIND_LIVELINESS = "liveliness"
+#: A channel the recorder derives from others (not a key: replay skips it).
+KIND_DERIVED = "derived"
+#: Derived: every active alarm after each transition, for Foxglove's Table panel.
+ACTIVE_ALARMS_TOPIC = "/fleet/active_alarms"
+MAX_ACTIVE_ALARMS = 10_000
 
 #: Bounds on what the bus can make the recorder hold (each documented in docs/recording.md).
 INBOX_MAX_SAMPLES = 200_000
@@ -79,7 +84,16 @@ LIVELINESS_SCHEMA: dict[str, Any] = {
 }
 
 
-# --- JSON Schemas --------------------------------------------------------------------------
+# --- topics and JSON Schemas -----------------------------------------------------------------
+
+
+def topic_for_key(key: str) -> str:
+    """A key's MCAP / Foxglove topic: ``/`` + the key, as Foxglove's message paths want."""
+    return "/" + key
+
+
+def key_for_topic(topic: str) -> str:
+    return topic[1:] if topic.startswith("/") else topic
 
 
 @functools.cache
@@ -164,6 +178,44 @@ def _parsed_ts_ns(data: bytes) -> int | None:
     if isinstance(ts, int | float) and not isinstance(ts, bool) and 0 < ts < 1e11:
         return int(ts * 1e9)
     return None
+
+
+# --- the active alarms, derived from the events ------------------------------------------
+
+
+def active_alarms_schema() -> dict[str, Any]:
+    return {
+        "title": "armada.ActiveAlarms",
+        "description": "the active alarms after a transition, oldest first",
+        "type": "object",
+        "properties": {
+            "alarms": {"type": "array", "items": json_schema(payloads.AlarmEvent)},
+            "count": {"type": "integer"},
+        },
+    }
+
+
+class ActiveAlarms:
+    """The active alarms, kept from the fleet's alarm events (at most MAX_ACTIVE_ALARMS)."""
+
+    def __init__(self, prefix: str = "") -> None:
+        self._head = keys.fleet_alarms_key(prefix) + "/"
+        self._active: dict[str, dict[str, Any]] = {}
+
+    def take(self, key: str, data: bytes) -> bytes | None:
+        """After an alarm event: the active list as a message; ``None`` for other keys."""
+        if not key.startswith(self._head):
+            return None
+        try:
+            event = payloads.AlarmEvent.decode(data)
+        except ValueError:  # pydantic's ValidationError is one
+            return None
+        if event.state == "cleared":
+            self._active.pop(event.id, None)
+        elif event.id in self._active or len(self._active) < MAX_ACTIVE_ALARMS:
+            self._active[event.id] = event.model_dump(exclude_none=True)
+        alarms = sorted(self._active.values(), key=lambda a: a["raised_at"])
+        return orjson.dumps({"alarms": alarms, "count": len(alarms)})
 
 
 # --- Zenoh's threads hand over -------------------------------------------------------------
@@ -262,6 +314,13 @@ class McapSink:
         self._writer.add_metadata("armada", {"prefix": self.prefix, "recorder": LIBRARY})
         self._flush()
 
+    def derived_channel(self, topic: str, schema: dict[str, Any]) -> int:
+        writer = self._require()
+        data = orjson.dumps(schema)
+        schema_id = writer.register_schema(schema["title"], SCHEMA_ENCODING, data)
+        meta = {KIND_META: KIND_DERIVED}
+        return writer.register_channel(topic, MESSAGE_ENCODING, schema_id, meta)
+
     def channel_for(self, key: str, kind: str) -> int:
         writer = self._require()
         schema = LIVELINESS_SCHEMA if kind == KIND_LIVELINESS else schema_for_key(key, self.prefix)
@@ -270,7 +329,8 @@ class McapSink:
         if schema_id is None:
             data = orjson.dumps(schema)
             schema_id = self._schemas[name] = writer.register_schema(name, SCHEMA_ENCODING, data)
-        channel_id = writer.register_channel(key, MESSAGE_ENCODING, schema_id, {KIND_META: kind})
+        topic = topic_for_key(key)
+        channel_id = writer.register_channel(topic, MESSAGE_ENCODING, schema_id, {KIND_META: kind})
         self.channels[key] = channel_id
         return channel_id
 
@@ -339,6 +399,8 @@ class Recorder:
     def __init__(self, *, inbox: Inbox, sink: McapSink) -> None:
         self.inbox = inbox
         self.sink = sink
+        self._active = ActiveAlarms(sink.prefix)
+        self._active_channel: int | None = None
         #: why the writer stopped before it was asked to (a failed write, or a bug)
         self.error: BaseException | None = None
         self._stop = threading.Event()
@@ -388,6 +450,12 @@ class Recorder:
                 channel_id = sink.channel_for(key, kind)
             publish_ns = log_ns if kind == KIND_LIVELINESS else (payload_ts_ns(data) or log_ns)
             sink.write(channel_id, data, log_ns, publish_ns)
+            derived = self._active.take(key, data)
+            if derived is not None:
+                if self._active_channel is None:
+                    topic, schema = ACTIVE_ALARMS_TOPIC, active_alarms_schema()
+                    self._active_channel = sink.derived_channel(topic, schema)
+                sink.write(self._active_channel, derived, log_ns, publish_ns)
             written += 1
             size += len(data)
         counters.written += written

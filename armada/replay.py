@@ -2,7 +2,8 @@
 
     FILE.mcap --read in file order (a file cut by a crash: up to its last complete chunk)
       --> each message waits until  start + (log time - first log time) / speed
-      --> an ``armada record`` file: put on its key (``--key-prefix`` swaps the recorded
+      --> an ``armada record`` file: put on its key (the topic without its leading ``/``;
+          ``--key-prefix`` swaps the recorded
           prefix), liveliness tokens declared and withdrawn as recorded; only the keys
           that ``--keys`` selects (default ``arm/**``: what the gateways published)
       --> an ``armada.rawlog`` file (the gateway's raw datagrams): each arm's datagrams
@@ -38,7 +39,7 @@ from mcap.stream_reader import StreamReader
 
 from armada import keys
 from armada.rawlog import PROFILE as RAW_PROFILE
-from armada.record import KIND_LIVELINESS, KIND_META
+from armada.record import KIND_DERIVED, KIND_LIVELINESS, KIND_META, key_for_topic
 from armada.watch import DEFAULT_CONNECT, open_client
 
 _logger = logging.getLogger(__name__)
@@ -141,8 +142,11 @@ class ZenohOutput:
             selected = self._selected[channel.id] = self._select(channel)
         if not selected:
             return
-        if channel.metadata.get(KIND_META) == KIND_LIVELINESS:
-            self._token(self._key(channel.topic, info), message.data)
+        kind = channel.metadata.get(KIND_META)
+        if kind == KIND_DERIVED:
+            return
+        if kind == KIND_LIVELINESS:
+            self._token(self._key(key_for_topic(channel.topic), info), message.data)
             return
         publisher = self._publishers.get(channel.id)
         if publisher is None:
@@ -156,7 +160,7 @@ class ZenohOutput:
         if len(self._selected) >= MAX_CHANNELS:
             return False
         try:
-            key = zenoh.KeyExpr(channel.topic)
+            key = zenoh.KeyExpr(key_for_topic(channel.topic))
         except zenoh.ZError:
             return False
         return any(key.intersects(zenoh.KeyExpr(s)) for s in self._selectors)
@@ -170,7 +174,8 @@ class ZenohOutput:
     def _declare(self, channel: Channel, info: FileInfo) -> Any:
         import zenoh  # noqa: PLC0415
 
-        parsed = keys.parse_arm_key(channel.topic, info.prefix)
+        key = key_for_topic(channel.topic)
+        parsed = keys.parse_arm_key(key, info.prefix)
         telemetry = parsed is not None and parsed[1] in keys.TELEMETRY_KEYS
         options: dict[str, Any] = (
             {"congestion_control": zenoh.CongestionControl.DROP}
@@ -182,7 +187,7 @@ class ZenohOutput:
             }
         )
         return self._session.declare_publisher(
-            self._key(channel.topic, info), encoding=zenoh.Encoding.APPLICATION_JSON, **options
+            self._key(key, info), encoding=zenoh.Encoding.APPLICATION_JSON, **options
         )
 
     def _token(self, key: str, data: bytes) -> None:

@@ -255,11 +255,12 @@ def test_record_writes_every_sample_on_its_own_channel(tmp_path: Path) -> None:
         reader = make_reader(f, validate_crcs=True)
         summary = reader.get_summary()
         assert summary is not None and summary.statistics is not None
-        assert summary.statistics.message_count == 56
+        assert summary.statistics.message_count == 56 + 2  # + the active alarms, twice
         got: dict[str, list[Any]] = {}
         for schema, channel, message in reader.iter_messages():
-            got.setdefault(channel.topic, []).append((schema, channel, message))
-    assert set(got) == {*sent, keys.alive_key("a1")}
+            assert channel.topic.startswith("/")
+            got.setdefault(channel.topic[1:], []).append((schema, channel, message))
+    assert set(got) == {*sent, keys.alive_key("a1"), record.ACTIVE_ALARMS_TOPIC[1:]}
     for key, bodies in sent.items():
         assert [m.data for _, _, m in got[key]] == bodies, key
     schema, channel, _ = got[jkey][0]
@@ -277,6 +278,11 @@ def test_record_writes_every_sample_on_its_own_channel(tmp_path: Path) -> None:
     alive = got[keys.alive_key("a1")]
     assert [json.loads(m.data) for _, _, m in alive] == [{"alive": True}, {"alive": False}]
     assert alive[0][1].metadata == {"armada.kind": "liveliness"}
+    derived = got[record.ACTIVE_ALARMS_TOPIC[1:]]
+    assert derived[0][1].metadata == {"armada.kind": "derived"}
+    first, second = (json.loads(m.data) for _, _, m in derived)
+    assert first["count"] == 1 and first["alarms"][0]["text"] == "collision detected"
+    assert second == {"alarms": [], "count": 0}
 
 
 def test_record_refuses_to_overwrite_and_says_when_nothing_answers(tmp_path: Path) -> None:
@@ -389,3 +395,102 @@ def test_a_cut_anywhere_loses_only_the_chunk_it_falls_in(
         with cut.open("rb") as f:
             assert sum(1 for _ in iter_messages(f, info)) == len(messages)
         assert info.cut
+
+
+# --- replay into a fresh fleet service -----------------------------------------------------
+
+#: (arm, fault to inject, what clears it, the alarm kinds it raises), played one after another
+SCENARIO: list[tuple[str, dict[str, Any], dict[str, Any], tuple[str, ...]]] = [
+    ("e1", {"fault": "arm_err", "code": 0x100D}, {"fault": "clear"}, ("arm_error",)),
+    ("j1", {"fault": "joint_err", "joint": 3, "bits": 8}, {"fault": "clear"}, ("joint_error",)),
+    ("x1", {"fault": "estop"}, {"fault": "clear"}, ("emergency_stop",)),
+    # the gateway withdraws the arm's liveliness token: replayed from the recording
+    ("q1", {"fault": "stop_push"}, {"fault": "resume_push"}, ("arm_offline",)),
+]
+SCENARIO_ARMS = [arm for arm, *_ in SCENARIO]
+
+
+def _transitions(events: list[payloads.AlarmEvent]) -> list[tuple[Any, ...]]:
+    return [(e.arm, e.kind, e.state, e.severity, e.code, e.joint, e.text) for e in events]
+
+
+def test_a_replayed_incident_raises_and_clears_the_same_alarms(tmp_path: Path) -> None:
+    from fleet_support import alarm_watcher, fleet_config, router_process, zenoh_clients
+
+    from fleet.service import FleetThread
+    from gateway.app import GatewayThread
+    from gateway.config import parse_config
+    from gateway.push import PushPolicy
+    from simulator import ArmSpec, SimulatorThread
+
+    out = tmp_path / "incident.mcap"
+    specs = [ArmSpec(motion=False), ArmSpec(dof=7, motion=False), ArmSpec(), ArmSpec(motion=False)]
+    policy = PushPolicy(check_interval_s=0.5, backoff_initial_s=0.1, backoff_max_s=0.5)
+    with router_process(free_tcp_port()) as live, SimulatorThread(specs, base_port=0) as sim:
+        arms = [
+            {"id": arm, "host": "127.0.0.1", "port": sim.arms[i].tcp_port, "udp_port": 0}
+            | {"cycle": 10, "custom": {"arm_current_status": True}}
+            for i, arm in enumerate(SCENARIO_ARMS)
+        ]
+        gateway = parse_config(
+            {
+                "gateway": {"id": "gw-replay-test", "check_interval": 0.5},
+                "zenoh": {"mode": "client", "connect": [live.endpoint]},
+                "metrics": {"listen": "127.0.0.1:0"},
+                "arms": arms,
+            },
+            source="<test>",
+        )
+        recorded_at = fleet_config(tmp_path / "a.sqlite3", connect=[live.endpoint])
+        with (
+            GatewayThread(gateway, policy=policy),
+            FleetThread(recorded_at),
+            zenoh_clients(live.endpoint) as (session,),
+            alarm_watcher(session) as watcher,
+        ):
+            wait_until(lambda: all(a.datagrams_sent > 40 for a in sim.arms), 20, "every arm")
+            port = int(live.endpoint.rsplit(":", 1)[1])
+            with recorder(port, out) as child:
+                wait_until(lambda: child.samples() > 100, 10, "the stream in the recording")
+                for index, (arm, fault, clear, kinds) in enumerate(SCENARIO):
+                    params = dict(fault)
+                    sim.inject(index, params.pop("fault"), **params)
+                    for kind in kinds:
+                        watcher.wait_for(arm, kind, "raised")
+                    sim.inject(index, clear["fault"])
+                    for kind in kinds:
+                        watcher.wait_for(arm, kind, "cleared")
+                time.sleep(0.3)  # the last events reach the recorder
+                assert child.stop() == 0
+    with out.open("rb") as f:
+        recorded = [
+            payloads.AlarmEvent.decode(m.data)
+            for _, c, m in make_reader(f).iter_messages(log_time_order=False)
+            if c.topic.startswith("/fleet/alarms/")
+        ]
+    expected = _transitions(recorded)
+    assert len(expected) >= 8  # each alarm raised and cleared (and others the faults bring)
+    assert {k for *_, kinds in SCENARIO for k in kinds} <= {e[1] for e in expected}
+
+    with router_process(free_tcp_port()) as fresh:
+        replayed_at = fleet_config(tmp_path / "b.sqlite3", connect=[fresh.endpoint])
+        with (
+            FleetThread(replayed_at),
+            zenoh_clients(fresh.endpoint) as (session,),
+            alarm_watcher(session) as watcher,
+        ):
+            done = subprocess.run(
+                [*ARMADA, "replay", str(out), "--connect", fresh.endpoint],
+                cwd=REPO,
+                capture_output=True,
+                text=True,
+                timeout=60,
+                check=False,
+            )
+            assert done.returncode == 0, done.stderr
+            assert "replaying" in done.stderr and "arm/**" in done.stderr
+            wait_until(lambda: len(watcher.snapshot()) >= len(expected), 10, "the alarms")
+            got = _transitions(watcher.snapshot())
+    # the replay's end withdraws the recorded tokens: arm_offline follows, after the incident
+    assert got[: len(expected)] == expected
+    assert all(t[1] == "arm_offline" and t[2] == "raised" for t in got[len(expected) :])

@@ -1,0 +1,149 @@
+"""``armada foxglove``: the live view, read by a real Foxglove WebSocket client.
+
+simulator -> gateway (a Zenoh peer on 127.0.0.1) -> ``armada foxglove`` (a process, Zenoh
+client of the gateway, WebSocket server on a free port) -> ``node client.mjs``: the
+``@foxglove/ws-protocol`` client (tests/foxglove_client, installed with npm on first use)
+lists the channels, subscribes to one arm's joints and gets the simulator's values.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+from pathlib import Path
+from typing import Any
+
+import pytest
+from fleet_support import REPO, ArmadaProcess, wait_until
+from gateway_support import free_tcp_port, gateway_config
+
+from armada import keys, payloads
+from armada.foxglove_view import parse_listen
+from armada.protocol.decode import decode_datagram
+from armada.record import ACTIVE_ALARMS_TOPIC, active_alarms_schema, json_schema
+from gateway.app import GatewayThread
+from simulator import ArmSpec, SimulatorThread
+
+CLIENT = REPO / "tests" / "foxglove_client"
+LAYOUT = REPO / "config" / "foxglove" / "armada-layout.json"
+
+
+def node_client() -> list[str]:
+    """``node client.mjs``; npm installs its two packages into tests/foxglove_client once."""
+    node, npm = shutil.which("node"), shutil.which("npm")
+    if node is None or npm is None:
+        if os.environ.get("CI"):
+            raise AssertionError("node and npm are needed for the Foxglove client test")
+        pytest.skip("node/npm not installed")
+    if not (CLIENT / "node_modules" / "@foxglove" / "ws-protocol").is_dir():
+        subprocess.run([npm, "ci", "--no-audit", "--no-fund"], cwd=CLIENT, check=True, timeout=300)
+    return [node, str(CLIENT / "client.mjs")]
+
+
+def run_client(url: str, topic: str, count: int) -> list[dict[str, Any]]:
+    done = subprocess.run(
+        [*node_client(), url, topic, str(count), "15000"],
+        capture_output=True,
+        text=True,
+        timeout=30,
+        check=False,
+    )
+    events = [json.loads(line) for line in done.stdout.splitlines() if line.strip()]
+    assert done.returncode == 0, (done.stderr, events[-3:])
+    return events
+
+
+def test_listen_addresses_are_checked() -> None:
+    assert parse_listen("127.0.0.1:8765") == ("127.0.0.1", 8765)
+    assert parse_listen("[::1]:0") == ("::1", 0)
+    for bad in ("8765", "localhost:8765", "127.0.0.1:x", "127.0.0.1:70000"):
+        with pytest.raises(ValueError):
+            parse_listen(bad)
+
+
+def test_a_foxglove_client_gets_an_arms_joints_as_the_simulator_sent_them() -> None:
+    spec = ArmSpec(model="RM75-6F", motion=False)  # constant values: compared exactly
+    with SimulatorThread([spec], host="127.0.0.1", base_port=0) as sim:
+        zenoh_port, ws_port = free_tcp_port(), free_tcp_port()
+        arm = {"id": "a1", "port": sim.arms[0].tcp_port, "cycle": 10}
+        with GatewayThread(gateway_config([arm], zenoh_port=zenoh_port)):
+            wait_until(lambda: sim.arms[0].datagrams_sent > 5, 15, "the push")
+            connect, listen = f"tcp/127.0.0.1:{zenoh_port}", f"127.0.0.1:{ws_port}"
+            view = ArmadaProcess(["foxglove", "--connect", connect, "--listen", listen])
+            try:
+                view.stderr.wait_for("serving")
+                events = run_client(f"ws://127.0.0.1:{ws_port}", "/arm/a1/joints", 5)
+                assert view.stop() == 0, view.stderr.text()
+            finally:
+                view.kill()
+            last = sim.arms[0].last_datagram
+    assert last is not None
+    sent = decode_datagram(last).joints
+
+    assert events[0] == {"event": "serverInfo", "name": events[0]["name"]}
+    assert events[0]["name"].startswith("armada")
+    advertised = {c["topic"]: c for e in events if e["event"] == "advertise" for c in e["channels"]}
+    assert "/arm/a1/joints" in advertised and "/arm/a1/state" in advertised
+    joints = advertised["/arm/a1/joints"]
+    assert (joints["encoding"], joints["schemaEncoding"]) == ("json", "jsonschema")
+    assert json.loads(joints["schema"]) == json_schema(payloads.Joints)
+    assert json.loads(joints["schema"])["properties"]["temperature_c"]["type"] == "array"
+
+    messages = [e for e in events if e["event"] == "message"]
+    assert len(messages) == 5
+    assert {m["topic"] for m in messages} == {"/arm/a1/joints"}
+    for message in messages:
+        body = payloads.Joints.model_validate(message["data"])
+        assert body.arm == "a1"
+        assert body.temperature_c == sent.temperature_c
+        assert body.position_deg == sent.position_deg
+        assert body.current_ma == sent.current_ma
+    seqs = [m["data"]["seq"] for m in messages]
+    assert seqs == sorted(seqs) and len(set(seqs)) == 5
+
+
+def _paths(node: Any) -> list[str]:
+    found: list[str] = []
+    if isinstance(node, dict):
+        for key, value in node.items():
+            if key in ("value", "messagePath", "topicPath") and isinstance(value, str):
+                found.append(value)
+            found.extend(_paths(value))
+    elif isinstance(node, list):
+        for value in node:
+            found.extend(_paths(value))
+    return found
+
+
+def test_the_layout_plots_fields_that_the_payload_schemas_have() -> None:
+    layout = json.loads(LAYOUT.read_text())
+    configs = layout["configById"]
+    kinds = {panel.split("!")[0] for panel in configs}
+    assert {"Plot", "Table"} <= kinds
+    paths = _paths(configs)
+    assert paths
+    for path in paths:
+        topic, _, field = path.partition(".")
+        key = topic.lstrip("/")
+        derived = topic == ACTIVE_ALARMS_TOPIC
+        schema = active_alarms_schema() if derived else json_schema(_model(key))
+        name = field.split("[")[0].split(".")[0].split("{")[0]
+        assert not field or name in schema["properties"], path
+    for name in ("temperature_c", "current_ma", "position_deg"):
+        assert any(f"/joints.{name}[" in p for p in paths), name
+    assert any("/force.force.force_n[" in p for p in paths)
+    assert any(p.startswith("/fleet/active_alarms.alarms") for p in paths)
+
+
+def _model(key: str) -> type[payloads.Payload]:
+    parsed = keys.parse_arm_key(key)
+    if parsed is not None:
+        return payloads.ARM_PAYLOADS[parsed[1]]
+    raise AssertionError(f"the layout names {key!r}, not a key of an arm")
+
+
+def test_the_layout_is_valid_json_in_the_package(tmp_path: Path) -> None:
+    assert LAYOUT.is_file()
+    json.loads(LAYOUT.read_text())
