@@ -15,7 +15,6 @@ import logging
 import socket
 import time
 from collections import Counter
-from dataclasses import dataclass, field
 from typing import Any
 
 import orjson
@@ -23,7 +22,7 @@ from pydantic import ValidationError
 
 from armada.protocol.errors import FrameTooLongError
 from armada.protocol.framing import MAX_LINE_BYTES, LineFramer, encode_line
-from armada.protocol.wire import CUSTOM_KEYS, SetRealtimePush
+from armada.protocol.wire import CUSTOM_KEYS, CommandReply, RealtimePushConfig, SetRealtimePush
 from simulator import commands
 from simulator.errors import FaultError
 from simulator.faults import (
@@ -49,30 +48,39 @@ from simulator.spec import ArmSpec
 
 _logger = logging.getLogger(__name__)
 _READ_BYTES = 65536
-DEFAULT_PUSH_PORT = 8089
 
 
-@dataclass(slots=True)
-class PushConfig:
-    """What ``set_realtime_push`` set; the values after start or reboot are the defaults."""
+def default_push_config() -> RealtimePushConfig:
+    """The config after start and after a reboot: push off, the wire's defaults, no extras.
 
-    cycle: int = 1
-    enable: bool = False
-    port: int = DEFAULT_PUSH_PORT
-    ip: str = ""
-    force_coordinate: int = 0
-    custom: dict[str, bool] = field(default_factory=lambda: dict.fromkeys(CUSTOM_KEYS, False))
+    ``force_coordinate`` 0 is the sensor frame, what a controller reports before any set.
+    """
+    defaults = SetRealtimePush(enable=False)
+    return RealtimePushConfig(
+        cycle=defaults.cycle,
+        enable=defaults.enable,
+        port=defaults.port,
+        ip=defaults.ip,
+        force_coordinate=0,
+        custom=dict.fromkeys(CUSTOM_KEYS, False),
+    )
 
-    def to_reply(self) -> dict[str, Any]:
-        return {
-            "command": "get_realtime_push",
-            "cycle": self.cycle,
-            "enable": self.enable,
-            "port": self.port,
-            "ip": self.ip,
-            "force_coordinate": self.force_coordinate,
-            "custom": dict(self.custom),
-        }
+
+def applied(config: RealtimePushConfig, wanted: SetRealtimePush) -> RealtimePushConfig:
+    """``config`` after ``wanted``: a ``force_coordinate`` or custom key left out is kept."""
+    custom = dict(config.custom or {})
+    if wanted.custom is not None:
+        custom.update(wanted.custom.given())
+    return RealtimePushConfig(
+        cycle=wanted.cycle,
+        enable=wanted.enable,
+        port=wanted.port,
+        ip=wanted.ip,
+        force_coordinate=(
+            config.force_coordinate if wanted.force_coordinate is None else wanted.force_coordinate
+        ),
+        custom=custom,
+    )
 
 
 class ArmController:
@@ -99,8 +107,8 @@ class ArmController:
         self.allow_remote = allow_remote
         self.signals = SignalModel(spec, index=index, start_s=start_s)
         self.faults = FaultState()
-        self.config = PushConfig()
-        self.layout: Layout = layout_for(spec, self.config.custom, self.config.force_coordinate)
+        self.config = default_push_config()
+        self.layout: Layout = layout_for(spec, self.config)
         self.push_target: tuple[str, int] | None = None
         #: the pusher's view: None while stopped, rebooting or without a target
         self.send_target: tuple[str, int] | None = None
@@ -198,9 +206,10 @@ class ArmController:
         self._commands.append(name)
         self.command_counts[name] += 1
         if name == "set_realtime_push":
-            return orjson.dumps({"command": name, "state": self._set_push(request)})
+            verdict = CommandReply(command=name, state=self._set_push(request))
+            return orjson.dumps(verdict.model_dump())
         if name == "get_realtime_push":
-            return orjson.dumps(self.config.to_reply())
+            return orjson.dumps(self.config.model_dump())
         reply = commands.reply(name, self.spec)
         if reply is None:
             return orjson.dumps({"command": name, "state": False, "error": "unknown command"})
@@ -221,18 +230,7 @@ class ArmController:
         if wanted.ip and not self._ip_allowed(wanted.ip):
             _logger.warning("arm %d: set_realtime_push to %s refused", self.index, wanted.ip)
             return False
-        config = self.config
-        config.cycle, config.enable, config.port, config.ip = (
-            wanted.cycle,
-            wanted.enable,
-            wanted.port,
-            wanted.ip,
-        )
-        if wanted.force_coordinate is not None:
-            config.force_coordinate = wanted.force_coordinate
-        if wanted.custom is not None:
-            config.custom.update(wanted.custom.given())
-        self._config_changed()
+        self._config_changed(applied(self.config, wanted))
         return True
 
     def _ip_allowed(self, ip: str) -> bool:
@@ -242,8 +240,9 @@ class ArmController:
             return False
         return address.version == 4 and (self.allow_remote or address.is_loopback)
 
-    def _config_changed(self) -> None:
-        self.layout = layout_for(self.spec, self.config.custom, self.config.force_coordinate)
+    def _config_changed(self, config: RealtimePushConfig) -> None:
+        self.config = config
+        self.layout = layout_for(self.spec, config)
         self._update_target()
 
     def _update_target(self) -> None:
@@ -301,8 +300,9 @@ class ArmController:
     def _takeover(self, ip: str, port: int) -> None:
         if not self._ip_allowed(ip):
             raise FaultError(f"takeover ip {ip!r} refused: loopback IPv4 only")
-        self.config.ip, self.config.port, self.config.enable = ip, port, True
-        self._config_changed()
+        # ip and port are checked (here and by TakeoverFault): no need to validate again
+        taken = {"ip": ip, "port": port, "enable": True}
+        self._config_changed(self.config.model_copy(update=taken))
 
     def _start_reboot(self, down_s: float) -> None:
         if self._reboot_task is not None and not self._reboot_task.done():
@@ -315,9 +315,8 @@ class ArmController:
         """Drop connections, refuse new ones for ``down_s``, come back with defaults."""
         _logger.info("arm %d: rebooting for %.1f s", self.index, down_s)
         self.rebooting = True
-        self.config = PushConfig()
         self.faults = FaultState()
-        self._config_changed()
+        self._config_changed(default_push_config())
         await self._close_server()
         await asyncio.sleep(down_s)
         await self._reopen()

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from armada.protocol import units
-from armada.protocol.wire import DATAGRAM_STATE
+from armada.protocol.wire import DATAGRAM_STATE, RealtimePushConfig
 from simulator.faults import FaultState
 from simulator.spec import ArmSpec
 
@@ -52,8 +52,9 @@ class Layout:
     force_coordinate: int = 0
 
 
-def layout_for(spec: ArmSpec, custom: dict[str, bool], force_coordinate: int) -> Layout:
+def layout_for(spec: ArmSpec, config: RealtimePushConfig) -> Layout:
     """A section is sent only if the arm has it AND ``custom`` enables it; lift beats expand."""
+    custom = config.custom or {}
     has = spec.sections
     plus = "plus" in has and spec.firmware == "current"
     lift = "lift" in has and custom.get("lift_state", False)
@@ -66,7 +67,7 @@ def layout_for(spec: ArmSpec, custom: dict[str, bool], force_coordinate: int) ->
         aloha="aloha" in has and custom.get("aloha_state", False),
         plus_state=plus and custom.get("rm_plus_state", False),
         plus_base=plus and custom.get("rm_plus_base", False),
-        force_coordinate=max(force_coordinate, 0),
+        force_coordinate=max(config.force_coordinate or 0, 0),
     )
 
 

@@ -12,6 +12,7 @@ from typing import Any
 import pytest
 
 from armada.protocol import decode_datagram
+from armada.protocol.wire import CommandReply, RealtimePushConfig, SetRealtimePush
 from simulator import ArmSpec, SimulatorThread
 from simulator.faults import FaultState
 from simulator.signals import Layout, SignalModel
@@ -200,6 +201,26 @@ def test_set_get_round_trip_persists_across_connections(sim7: SimulatorThread) -
     }
     assert sim7.arms[0].push_target == ("127.0.0.1", 40001)
     second.close()
+
+
+def test_push_replies_are_the_wire_models(sim7: SimulatorThread) -> None:
+    client = Client(sim7.arms[0].tcp_port)
+    default = client.call({"command": "get_realtime_push"})
+    assert default == RealtimePushConfig.model_validate(default).model_dump()
+    wire_defaults = SetRealtimePush()
+    assert (default["cycle"], default["port"], default["ip"]) == (
+        wire_defaults.cycle,
+        wire_defaults.port,
+        wire_defaults.ip,
+    )
+    for request in (push_request(40004, custom={"hand": True}), push_request(0)):
+        verdict = client.call(request)
+        assert verdict == CommandReply.model_validate(verdict).model_dump()
+    assert verdict["state"] is False
+    after = client.call({"command": "get_realtime_push"})
+    assert after == RealtimePushConfig.model_validate(after).model_dump()
+    assert after["custom"]["hand"] is True
+    client.close()
 
 
 def test_custom_keys_left_out_keep_their_value(sim7: SimulatorThread) -> None:
