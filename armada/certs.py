@@ -1,12 +1,15 @@
 """``armada certs``: a site CA, one certificate per role, and a ready Zenoh config per role.
 
     armada certs init DIR [--listen tls/HOST:PORT] [--days N] [--key-prefix P] [--san NAME]
+                          [--metrics-host NAME] [--new-ca]
 
 writes, into ``DIR`` (created 0700 when missing)::
 
     ca.pem  ca.key                  the site CA (10 years); its key signs every certificate
     <role>.pem  <role>.key          per role: router, gateway, fleet, operator, reader
     <role>.json5                    the role's Zenoh config (absolute paths to the files above)
+    metrics.pem  prometheus.pem     with --metrics-host: HTTPS for the metrics endpoints, the
+    web-config.yml                  scraper's client certificate, and their web config
 
 The role is the certificate's common name: the router's access control matches its
 subjects on it. Keys are ECDSA P-256, PEM (PKCS#8), written 0600. The router's
@@ -458,6 +461,7 @@ def init_site(
     days: int = DEFAULT_DAYS,
     prefix: str = "",
     extra_names: Sequence[str] = (),
+    metrics_hosts: Sequence[str] = (),
     new_ca: bool = False,
     now: Callable[[], datetime.datetime] | None = None,
 ) -> SiteReport:
@@ -466,8 +470,8 @@ def init_site(
         raise CertsError(f"--days {days}: must be {DAYS_RANGE[0]}..{DAYS_RANGE[1]}")
     host, _ = parse_listen(listen)
     names = [host, *extra_names]
-    for name in names:
-        _general_name(name)  # refuse a bad --san before anything is written
+    for name in (*names, *metrics_hosts):
+        _general_name(name)  # refuse a bad --san or --metrics-host before anything is written
     _check_prefix(prefix)
     moment = (now or _utc_now)()
     directory = directory.absolute()
@@ -507,9 +511,49 @@ def init_site(
             text = render_json5(configs[role], header=header)
             write_file(files.config, text.encode(), mode=0o644)
             written += [files.key, files.cert, files.config]
+        if metrics_hosts:
+            written += _write_metrics_tls(directory, ca, moment, days, metrics_hosts)
     except OSError as exc:
         raise CertsError(f"cannot write into {directory}: {exc.strerror or exc}") from exc
     return SiteReport(new_ca=not reuse, written=tuple(written))
+
+
+#: The web config ``--metrics-host`` writes (the exporter-toolkit format, gateway.webconfig).
+WEB_CONFIG_TEMPLATE: Final = """\
+# Made by `armada certs init`: the metrics endpoint serves HTTPS with metrics.pem
+# (for {names}) and accepts only clients with a certificate of this site's CA
+# (prometheus.pem). `[metrics] web_config` of the gateway and the fleet service.
+# Add a password: basic_auth_users: {{prometheus: <armada certs hash-password>}}
+tls_server_config:
+  cert_file: metrics.pem
+  key_file: metrics.key
+  client_auth_type: RequireAndVerifyClientCert
+  client_ca_file: ca.pem
+"""
+
+
+def _write_metrics_tls(
+    directory: Path, ca: SiteCA, now: datetime.datetime, days: int, hosts: Sequence[str]
+) -> list[Path]:
+    """metrics.pem/.key (a server certificate for ``hosts``), prometheus.pem/.key (its
+    client certificate) and web-config.yml."""
+    written: list[Path] = []
+    for name, server in (("metrics", True), ("prometheus", False)):
+        key, cert = ca.issue(
+            name,
+            now=now,
+            days=days,
+            names=hosts if server else (),
+            server=server,
+            client=not server,
+        )
+        files = RoleFiles.of(directory, name)
+        write_file(files.key, key_pem(key), mode=0o600)
+        write_file(files.cert, cert_pem(cert), mode=0o644)
+        written += [files.key, files.cert]
+    web = directory / "web-config.yml"
+    write_file(web, WEB_CONFIG_TEMPLATE.format(names=", ".join(hosts)).encode(), mode=0o644)
+    return [*written, web]
 
 
 def _utc_now() -> datetime.datetime:
@@ -617,6 +661,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="another IP address or DNS name of the router, repeatable",
     )
     init.add_argument(
+        "--metrics-host",
+        action="append",
+        default=[],
+        metavar="NAME",
+        help="also make metrics.pem (HTTPS for this IP or DNS name, repeatable), "
+        "prometheus.pem (the scraper's client certificate) and web-config.yml",
+    )
+    init.add_argument(
         "--new-ca",
         action="store_true",
         help="replace DIR's CA too (every component must then get the new files)",
@@ -647,6 +699,7 @@ def run(args: argparse.Namespace) -> int:
             days=args.days,
             prefix=args.key_prefix,
             extra_names=args.san,
+            metrics_hosts=args.metrics_host,
             new_ca=args.new_ca,
         )
     except CertsError as exc:

@@ -9,7 +9,6 @@ wrong passwords, missing client certificates and plain HTTP are refused.
 
 from __future__ import annotations
 
-import datetime
 import json
 import logging
 import socket
@@ -29,7 +28,7 @@ from gateway_support import free_tcp_port, wait_for
 from test_metrics import fed, fixture_bytes
 from test_metrics_exporter import require_tool
 
-from armada.certs import SiteCA, cert_pem, hash_password, key_pem, write_file
+from armada.certs import hash_password, init_site
 from fleet.config import parse_fleet_config
 from fleet.metrics import FleetCollector
 from gateway.config import parse_config
@@ -56,21 +55,17 @@ class Certs:
     client_key: Path
 
 
-def _issue(ca: SiteCA, directory: Path, name: str, **options: object) -> tuple[Path, Path]:
-    now = datetime.datetime.now(datetime.UTC)
-    key, cert = ca.issue(name, now=now, days=1, **options)  # type: ignore[arg-type]
-    key_path, cert_path = directory / f"{name}.key", directory / f"{name}.pem"
-    write_file(key_path, key_pem(key), mode=0o600)
-    write_file(cert_path, cert_pem(cert), mode=0o644)
-    return cert_path, key_path
-
-
 def make_certs(directory: Path) -> Certs:
-    ca = SiteCA.create(now=datetime.datetime.now(datetime.UTC))
-    write_file(directory / "ca.pem", cert_pem(ca.cert), mode=0o644)
-    server = _issue(ca, directory, "metrics", names=["127.0.0.1"], server=True, client=False)
-    client = _issue(ca, directory, "prometheus", client=True)
-    return Certs(directory, directory / "ca.pem", *server, *client)
+    """The metrics files of ``armada certs init --metrics-host 127.0.0.1``."""
+    init_site(directory, metrics_hosts=["127.0.0.1"])
+    return Certs(
+        directory,
+        directory / "ca.pem",
+        directory / "metrics.pem",
+        directory / "metrics.key",
+        directory / "prometheus.pem",
+        directory / "prometheus.key",
+    )
 
 
 @pytest.fixture(scope="module")
@@ -265,6 +260,16 @@ def test_prometheus_scrapes_gateway_and_fleet_over_tls_with_client_cert_and_basi
             assert prometheus.query('armada_fleet_up{job="fleet"}') == [0.0]
         finally:
             prometheus.stop()
+
+
+def test_init_writes_a_web_config_that_requires_a_client_certificate(certs: Certs) -> None:
+    generated = load_web_config(certs.directory / "web-config.yml")
+    assert generated.client_auth_type == "RequireAndVerifyClientCert"
+    assert not generated.auth_required
+    with gateway_endpoint(certs.directory / "web-config.yml") as server:
+        assert scrape(server.port, client_context(certs), None).status_code == 200
+        with pytest.raises(httpx.TransportError):
+            scrape(server.port, client_context(certs, with_cert=False), None)
 
 
 # --- what is refused ---------------------------------------------------------------------------
