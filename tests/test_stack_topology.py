@@ -196,6 +196,13 @@ class Stack:
     alertmanager: Server
     webhook: WebhookReceiver
 
+    def assert_running(self) -> None:
+        """Fail with its log when a process of the stack has exited."""
+        processes = {"sim": self.sim.process, "gateway": self.gateway, "fleet": self.fleet}
+        for name, process in processes.items():
+            if process.proc.poll() is not None:
+                raise AssertionError(f"{name} exited: {process.stderr.text()[-3000:]}")
+
     # -- Prometheus --
 
     def query(self, promql: str) -> list[dict[str, Any]]:
@@ -368,17 +375,20 @@ def running_stack(tmp: Path) -> Iterator[Stack]:
 
 def wait_healthy(stack: Stack, timeout_s: float = WAIT_S) -> None:
     """Every arm streams, the fleet service sees them all, and Prometheus has it all."""
+    stack.assert_running()
 
     def streaming() -> bool:
+        stack.assert_running()
         up = [metric_value(stack.gateway_metrics, f'armada_arm_up{{arm="{a}"}}') for a in ARMS]
         return up == [1.0] * len(ARMS)
 
     wait_until("every arm streaming", streaming, timeout_s)
-    wait_until(
-        "the fleet service sees every arm online",
-        lambda: metric_value(stack.fleet_metrics, "armada_fleet_arms_online") == len(ARMS),
-        timeout_s,
-    )
+
+    def all_online() -> bool:
+        stack.assert_running()
+        return metric_value(stack.fleet_metrics, "armada_fleet_arms_online") == len(ARMS)
+
+    wait_until("the fleet service sees every arm online", all_online, timeout_s)
     wait_until(
         "Prometheus: every target up and the fleet service paging",
         lambda: len(stack.query("up == 1")) == 2 and stack.query("armada_fleet:paging"),
