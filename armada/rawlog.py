@@ -60,6 +60,7 @@ WAIT_S = 0.05
 
 @dataclass
 class RawStats:
+    #: in a complete chunk on disk
     written: int = 0
     #: the queue was full, the datagram too large, too many arms, or the disk failed
     dropped: int = 0
@@ -80,35 +81,43 @@ class _File:
         )
         self._writer.start(PROFILE, LIBRARY)
         self._channels: dict[str, int] = {}
-        self._pending = 0
+        #: added to the current chunk, not yet on disk
+        self.pending_messages = 0
+        self._pending_bytes = 0
         self._pending_since = 0.0
 
-    def write(self, arm_id: str, ts_ns: int, data: bytes) -> None:
+    def write(self, arm_id: str, ts_ns: int, data: bytes) -> int:
+        """Add one datagram; the number of datagrams this made safe on disk (a chunk)."""
         channel = self._channels.get(arm_id)
         if channel is None:
             channel = self._writer.register_channel(arm_id, MESSAGE_ENCODING, 0, {"arm": arm_id})
             self._channels[arm_id] = channel
         self._writer.add_message(channel, ts_ns, data, ts_ns)
-        if not self._pending:
+        if not self.pending_messages:
             self._pending_since = time.monotonic()
-        self._pending += len(data) + 31
-        if self._pending >= CHUNK_BYTES:
-            self.flush()
+        self.pending_messages += 1
+        self._pending_bytes += len(data) + 31
+        return self.flush() if self._pending_bytes >= CHUNK_BYTES else 0
 
-    def flush_if_old(self) -> None:
-        if self._pending and time.monotonic() - self._pending_since >= CHUNK_MAX_AGE_S:
-            self.flush()
+    def flush_if_old(self) -> int:
+        if self.pending_messages and time.monotonic() - self._pending_since >= CHUNK_MAX_AGE_S:
+            return self.flush()
+        return 0
 
-    def flush(self) -> None:
+    def flush(self) -> int:
         self._writer.flush()  # type: ignore[no-untyped-call]  # mcap leaves it unannotated
-        self._pending = 0
+        done, self.pending_messages, self._pending_bytes = self.pending_messages, 0, 0
         self.bytes_written = self._stream.tell()
+        return done
 
-    def close(self) -> None:
+    def close(self) -> int:
+        done = self.pending_messages
         self._writer.finish()  # type: ignore[no-untyped-call]
         self._stream.flush()
         self.bytes_written = self._stream.tell()
         self._stream.close()
+        self.pending_messages = 0
+        return done
 
     def abandon(self) -> None:
         """After a failed write: close, and cut back to the last complete chunk."""
@@ -152,6 +161,8 @@ class RawRecorder:
         self._thread: threading.Thread | None = None
         self._file: _File | None = None
         self._serial = 0
+        #: datagrams of the batch being written not yet in a chunk (lost if a write fails)
+        self._unwritten = 0
 
     @classmethod
     def open(
@@ -214,28 +225,29 @@ class RawRecorder:
                 self._write(self._drain())
             self._write(self._drain())
             if self._file is not None:
-                self._file.close()
+                self.stats.written += self._file.close()
                 self._file = None
         except OSError as exc:
             self._fail(exc)
 
-    def _write(self, items: list[tuple[str, int, bytes]]) -> None:
-        for arm_id, ts_ns, data in items:
+    def _write(self, batch: list[tuple[str, int, bytes]]) -> None:
+        self._unwritten = len(batch)
+        for arm_id, ts_ns, data in batch:
             current = self._file
             assert current is not None
-            current.write(arm_id, ts_ns, data)
-            self.stats.written += 1
+            self._unwritten -= 1  # in the chunk now: pending until the chunk is on disk
+            self.stats.written += current.write(arm_id, ts_ns, data)
             if current.bytes_written >= self.max_bytes:
                 self._rotate()
         current = self._file
         assert current is not None
-        current.flush_if_old()
+        self.stats.written += current.flush_if_old()
         if time.monotonic() - current.opened_at >= self.max_age_s:
             self._rotate()
 
     def _rotate(self) -> None:
         if self._file is not None:
-            self._file.close()
+            self.stats.written += self._file.close()
         stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ")
         self._serial += 1
         self._file = _File(path=self.directory / f"raw-{stamp}-{self._serial:04d}.mcap")
@@ -252,10 +264,11 @@ class RawRecorder:
                 _logger.warning("could not delete old raw recording %s: %s", old, exc)
 
     def _fail(self, exc: OSError) -> None:
+        lost = self._unwritten + (self._file.pending_messages if self._file is not None else 0)
         with self._lock:
             self.error = exc
             self.stats.write_errors += 1
-            self.stats.dropped += len(self._items)
+            self.stats.dropped += lost + len(self._items)
             self._items = []
         if self._file is not None:
             self._file.abandon()

@@ -28,7 +28,7 @@ from mcap.exceptions import EndOfFile, McapError
 from mcap.reader import make_reader
 from mcap.stream_reader import StreamReader
 
-from armada import keys, payloads, record
+from armada import keys, payloads, rawlog, record
 from armada.replay import FileInfo, iter_messages
 
 ARMADA = [sys.executable, "-m", "armada.cli"]
@@ -494,3 +494,171 @@ def test_a_replayed_incident_raises_and_clears_the_same_alarms(tmp_path: Path) -
     # the replay's end withdraws the recorded tokens: arm_offline follows, after the incident
     assert got[: len(expected)] == expected
     assert all(t[1] == "arm_offline" and t[2] == "raised" for t in got[len(expected) :])
+
+
+# --- the raw datagram recording ------------------------------------------------------------
+
+
+def _raw_files(directory: Path) -> list[Path]:
+    return sorted(directory.glob(rawlog.FILE_GLOB))
+
+
+def _raw_messages(path: Path) -> list[tuple[str, int, bytes]]:
+    with path.open("rb") as f:
+        reader = make_reader(f, validate_crcs=True)
+        assert reader.get_header().profile == rawlog.PROFILE
+        return [(c.topic, m.log_time, m.data) for _, c, m in reader.iter_messages()]
+
+
+def test_raw_datagrams_are_recorded_per_arm_byte_for_byte(tmp_path: Path) -> None:
+    recorder = rawlog.RawRecorder.open(tmp_path / "raw", 2_000_000, 3600.0)
+    sent = []
+    for i in range(300):
+        arm, data = f"arm{i % 3}", b'{"state":"joint_state","n":%d}' % i
+        recorder.write(arm, 1_800_000_000.0 + i / 100, data)
+        sent.append((arm, int((1_800_000_000.0 + i / 100) * 1e9), data))
+    recorder.write("arm0", 1.0, b"x" * (rawlog.MAX_DATAGRAM_BYTES + 1))  # over the bound
+    recorder.close()
+    assert (recorder.stats.written, recorder.stats.dropped, recorder.error) == (300, 1, None)
+    (path,) = _raw_files(tmp_path / "raw")
+    assert _raw_messages(path) == sent
+    with path.open("rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None
+    assert sorted(c.topic for c in summary.channels.values()) == ["arm0", "arm1", "arm2"]
+    assert {c.message_encoding for c in summary.channels.values()} == {rawlog.MESSAGE_ENCODING}
+
+
+def test_raw_files_rotate_by_size_and_age_and_the_oldest_go(tmp_path: Path) -> None:
+    directory = tmp_path / "raw"
+    recorder = rawlog.RawRecorder.open(directory, rawlog.MIN_FILE_BYTES, 3600.0, max_files=3)
+    for i in range(6000):  # about 7 MB that does not compress: six or more files
+        recorder.write("arm1", 1_800_000_000.0 + i / 200, os.urandom(1200))
+    recorder.close()
+    files = _raw_files(directory)
+    assert recorder.stats.files >= 6 and len(files) == 3  # the newest three kept
+    assert all(len(_raw_messages(f)) > 0 for f in files)
+    assert all(f.stat().st_size < 2 * rawlog.MIN_FILE_BYTES for f in files)
+
+    aged = rawlog.RawRecorder.open(tmp_path / "aged", rawlog.MIN_FILE_BYTES, rawlog.MIN_AGE_S)
+    first = aged.current_file
+    aged.write("arm1", 1.0, b"before")
+    wait_until(lambda: aged.current_file != first, 5, "a new file after max_age_s")
+    aged.write("arm1", 2.0, b"after")
+    aged.close()
+    before, after = _raw_files(tmp_path / "aged")[:2]
+    assert [m[2] for m in _raw_messages(before)] == [b"before"]
+    assert b"after" in [m[2] for m in _raw_messages(after)]
+
+
+def test_a_raw_recording_replays_into_a_gateways_udp_port(tmp_path: Path) -> None:
+    import socket
+
+    from gateway_support import Collector, gateway_config, zenoh_client
+
+    from gateway.app import GatewayThread
+    from simulator.faults import FaultState
+    from simulator.signals import Layout, SignalModel
+    from simulator.spec import ArmSpec
+
+    model = SignalModel(ArmSpec(model="RM75-6F", motion=False), index=0, start_s=0.0)
+    datagrams = [orjson.dumps(model.datagram(i * 0.05, Layout(), FaultState())) for i in range(40)]
+    recorder = rawlog.RawRecorder.open(tmp_path / "raw", 2_000_000, 3600.0)
+    for i, data in enumerate(datagrams):
+        recorder.write("r1", 1_800_000_000.0 + i * 0.05, data)  # 20 Hz for 2 s
+    recorder.close()
+    (path,) = _raw_files(tmp_path / "raw")
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+        probe.bind(("127.0.0.1", 0))
+        udp_port = probe.getsockname()[1]
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as closed:
+        closed.bind(("127.0.0.1", 0))
+        controller_port = closed.getsockname()[1]  # nothing listens: no push, just data
+    zenoh_port = free_tcp_port()
+    arm = {"id": "r1", "port": controller_port, "udp_port": udp_port}
+    with (
+        GatewayThread(gateway_config([arm], zenoh_port=zenoh_port)),
+        zenoh_client(zenoh_port) as session,
+    ):
+        collector = Collector()
+        subscriber = session.declare_subscriber(keys.arm_key("r1", "joints"), collector)
+        started = time.monotonic()
+        done = subprocess.run(
+            [*ARMADA, "replay", str(path), "--udp", f"127.0.0.1:{udp_port}"],
+            cwd=REPO,
+            capture_output=True,
+            text=True,
+            timeout=30,
+            check=False,
+        )
+        elapsed = time.monotonic() - started
+        assert done.returncode == 0, done.stderr
+        assert "replayed 40 datagrams of 40" in done.stderr
+        wait_until(lambda: len(collector.bodies()) >= 40, 10, "the gateway's joints")
+        subscriber.undeclare()
+    assert elapsed >= 1.9  # 2 s of datagrams at their original timing
+    bodies = collector.bodies()
+    assert [b["seq"] for b in bodies] == list(range(1, 41))
+    from armada.protocol.decode import decode_datagram
+
+    assert bodies[-1]["temperature_c"] == decode_datagram(datagrams[-1]).joints.temperature_c
+
+
+def test_raw_replay_sends_to_loopback_only_unless_allowed(tmp_path: Path) -> None:
+    from armada.replay import parse_udp_targets
+
+    assert parse_udp_targets(["127.0.0.1:9"], allow_remote=False) == {"": ("127.0.0.1", 9)}
+    assert parse_udp_targets(["a1=[::1]:9"], allow_remote=False) == {"a1": ("::1", 9)}
+    for bad in ("192.0.2.1:9", "localhost:9", "127.0.0.1", "127.0.0.1:0"):
+        with pytest.raises(ValueError):
+            parse_udp_targets([bad], allow_remote=False)
+    assert parse_udp_targets(["192.0.2.1:9"], allow_remote=True) == {"": ("192.0.2.1", 9)}
+    recorder = rawlog.RawRecorder.open(tmp_path / "raw", 2_000_000, 3600.0)
+    recorder.write("r1", 1.0, b"{}")
+    recorder.close()
+    (path,) = _raw_files(tmp_path / "raw")
+    for args in ([], ["--udp", "192.0.2.1:9"]):
+        done = subprocess.run(
+            [*ARMADA, "replay", str(path), *args],
+            cwd=REPO,
+            capture_output=True,
+            text=True,
+            timeout=30,
+            check=False,
+        )
+        assert done.returncode == 2 and "--udp" in done.stderr, done.stderr
+
+
+RAW_FILL = """
+import os, sys, time
+from pathlib import Path
+from armada import rawlog
+recorder = rawlog.RawRecorder.open(Path(sys.argv[1]), 64_000_000, 3600.0)
+for i in range(4000):
+    recorder.write("arm1", 1_800_000_000.0 + i / 200, os.urandom(1000))
+    time.sleep(0.0002)
+recorder.close()
+print(recorder.stats.written, recorder.stats.dropped, recorder.stats.write_errors)
+"""
+
+
+@pytest.mark.skipif(shutil.which("prlimit") is None and not os.environ.get("CI"), reason="prlimit")
+def test_a_full_disk_ends_the_raw_recording_at_its_last_chunk(tmp_path: Path) -> None:
+    limit = 2_500_000
+    done = subprocess.run(
+        ["prlimit", f"--fsize={limit}", sys.executable, "-c", RAW_FILL, str(tmp_path)],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+    )
+    assert done.returncode == 0, done.stderr
+    written, dropped, errors = (int(n) for n in done.stdout.split())
+    assert errors == 1 and dropped > 0 and written + dropped == 4000
+    assert "raw recording stopped" in done.stderr
+    (path,) = _raw_files(tmp_path)
+    assert path.stat().st_size <= limit
+    messages, cut = stream_messages(path)
+    assert isinstance(cut, EndOfFile) and len(messages) > 1000
