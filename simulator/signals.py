@@ -1,4 +1,13 @@
-"""The motion model: time -> one raw datagram dict, in the controller's raw units.
+"""The motion model: time -> one raw datagram, in the controller's raw units.
+
+Datagrams are built as ``armada.protocol.wire``'s TypedDicts (``DatagramWire`` and its
+parts), so the type checker holds every key and value to the schema the gateway decodes.
+Until wire.py gives its TypedDicts their pydantic config with ``@with_config`` (today
+``__pydantic_config__ = ...``, which mypy takes for a required key), each literal below
+carries ``# type: ignore[typeddict-item]``: mypy then checks the assignments into the
+dicts and where they flow, not the literals' keys. mypy's ``warn_unused_ignores`` flags
+each ignore once wire.py is fixed; until then ``tests/test_simulator.py`` decodes every
+kind of datagram and checks the decoder kept every key.
 
 The arm does point-to-point ``move_J`` moves through a few waypoints around its home
 pose, with an idle pause between moves. Each move follows a cosine profile, so
@@ -21,7 +30,18 @@ from dataclasses import dataclass
 from typing import Any
 
 from armada.protocol import units
-from armada.protocol.wire import DATAGRAM_STATE, RealtimePushConfig
+from armada.protocol.wire import (
+    AlohaWire,
+    DatagramWire,
+    ExpandWire,
+    HandWire,
+    JointStatusWire,
+    LiftWire,
+    OneForceWire,
+    RealtimePushConfig,
+    SixForceWire,
+    WaypointWire,
+)
 from simulator.faults import FaultState
 from simulator.spec import ArmSpec
 
@@ -147,7 +167,7 @@ class SignalModel:
 
     # --- the datagram ----------------------------------------------------------------
 
-    def datagram(self, now_s: float, layout: Layout, faults: FaultState) -> dict[str, Any]:
+    def datagram(self, now_s: float, layout: Layout, faults: FaultState) -> DatagramWire:
         """The raw datagram at ``now_s`` (monotonic seconds)."""
         dof = self._dof
         moving = False
@@ -182,7 +202,7 @@ class SignalModel:
             current.append(round(current_ma * units.CURRENT_RAW_PER_MA))
             voltage.append(_VOLTAGE_MV - round(abs(current_ma) * 0.05))
             speed.append(round(velocity_deg_s / 6.0 * units.SPEED_RAW_PER_RPM))
-        joint_status: dict[str, Any] = {
+        joint_status: JointStatusWire = {  # type: ignore[typeddict-item]
             "joint_position": position,
             "joint_current": current,
             "joint_temperature": [
@@ -199,8 +219,8 @@ class SignalModel:
         }
         if layout.joint_speed:
             joint_status["joint_speed"] = speed
-        body: dict[str, Any] = {
-            "state": DATAGRAM_STATE,
+        body: DatagramWire = {  # type: ignore[typeddict-item]
+            "state": "realtime_arm_joint_state",  # DatagramWire["state"], the one Literal
             "joint_status": joint_status,
             "waypoint": self._waypoint(position),
         }
@@ -229,7 +249,7 @@ class SignalModel:
         t = self._motion_time_s(now_s, False)
         return "move_J" if t - (t // self._period_s) * self._period_s < self._move_s else "idle"
 
-    def _waypoint(self, position_mdeg: list[int]) -> dict[str, list[int]]:
+    def _waypoint(self, position_mdeg: list[int]) -> WaypointWire:
         q = position_mdeg
         elbow, w1, w2, w3 = (q[2], q[3], q[4], q[5]) if self._dof == 6 else (q[3], q[4], q[5], q[6])
         base, shoulder, elbow_r = q[0] * _DEG, q[1] * _DEG, elbow * _DEG
@@ -241,7 +261,7 @@ class SignalModel:
         ry = 0.4 * _wrap(shoulder + elbow_r + w2 * _DEG - _PI)
         rz = _wrap(base + w3 * _DEG)
         quat = _quat_wxyz(rx, ry, rz)
-        return {
+        return {  # type: ignore[typeddict-item]
             "position": [
                 round(reach * math.cos(base) * units.MICROMETRE_PER_M),
                 round(reach * math.sin(base) * units.MICROMETRE_PER_M),
@@ -255,38 +275,41 @@ class SignalModel:
             "quat": [round(c * units.QUAT_RAW_PER_UNIT) for c in quat],
         }
 
-    def _add_force(self, body: dict[str, Any], speed_raw: list[int], layout: Layout) -> None:
+    def _add_force(self, body: DatagramWire, speed_raw: list[int], layout: Layout) -> None:
         force_type = self.spec.force
         if force_type == "none":
             return
         external = [speed_raw[k % self._dof] * (3 if k < 3 else 1) for k in range(6)]
         if force_type == "six_axis":
-            body["six_force_sensor"] = {
+            six: SixForceWire = {  # type: ignore[typeddict-item]
                 "force": [z + e for z, e in zip(_SIX_FORCE_ZERO_MN, external, strict=True)],
                 "zero_force": external,
                 "coordinate": layout.force_coordinate,
             }
+            body["six_force_sensor"] = six
         else:
-            body["one_force_sensor"] = {
+            one: OneForceWire = {  # type: ignore[typeddict-item]
                 "force": [_SIX_FORCE_ZERO_MN[2] + external[2]],
                 "zero_force": [external[2]],
                 "coordinate": layout.force_coordinate,
             }
+            body["one_force_sensor"] = one
 
     def _add_devices(
-        self, body: dict[str, Any], layout: Layout, s: float, moving: bool, segment: int
+        self, body: DatagramWire, layout: Layout, s: float, moving: bool, segment: int
     ) -> None:
         if layout.lift:
             height_mm = 400 + round(200 * s) if segment % 2 else 600 - round(200 * s)
-            body["lift_state"] = {
+            lift: LiftWire = {  # type: ignore[typeddict-item]
                 "height": height_mm,
                 "pos": height_mm * 360,
                 "current": 420 if moving else 180,
                 "err_flag": 0,
                 "en_flag": 1,
             }
+            body["lift_state"] = lift
         if layout.expand:
-            body["expand_state"] = {
+            expand: ExpandWire = {  # type: ignore[typeddict-item]
                 "pos": round(90_000 * s),
                 "current": 350 if moving else 120,
                 "err_flag": 0,
@@ -294,17 +317,20 @@ class SignalModel:
                 "mode": 2 if moving else 0,
                 "joint_id": 8,
             }
+            body["expand_state"] = expand
         if layout.hand:
             grip = round(1000 * s) if segment % 2 else 1000 - round(1000 * s)
-            body["hand"] = {
+            hand: HandWire = {  # type: ignore[typeddict-item]
                 "hand_pos": [grip] * 6,
                 "hand_angle": [grip * 2] * 6,
                 "hand_force": [round(150 * s)] * 6,
                 "hand_state": [1 if moving else 2] * 6,
                 "hand_err": 0,
             }
+            body["hand"] = hand
         if layout.aloha:
-            body["aloha_state"] = {"io1_state": segment % 2, "io2_state": 0}
+            aloha: AlohaWire = {"io1_state": segment % 2, "io2_state": 0}  # type: ignore[typeddict-item]
+            body["aloha_state"] = aloha
 
 
 def _plus_base_info() -> dict[str, Any]:

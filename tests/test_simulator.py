@@ -9,13 +9,15 @@ import time
 from collections.abc import Iterator
 from typing import Any
 
+import orjson
 import pytest
 
 from armada.protocol import decode_datagram
 from armada.protocol.wire import CommandReply, RealtimePushConfig, SetRealtimePush
 from simulator import ArmSpec, SimulatorThread
-from simulator.faults import FaultState
-from simulator.signals import Layout, SignalModel
+from simulator.faults import FaultState, TemperatureRamp
+from simulator.signals import Layout, SignalModel, layout_for
+from simulator.spec import FIRMWARES, SECTIONS, Firmware
 
 ALL_CUSTOM = {
     "joint_speed": True,
@@ -446,6 +448,58 @@ def test_both_firmware_formats_decode(receiver: Receiver, firmware: str, dof: in
         assert raw["arm_err"] == 0
         assert raw["sys_err"] == 0
         assert "err" not in raw
+
+
+def faults_on() -> FaultState:
+    """Every fault that changes a datagram's values (corrupt and drop change none)."""
+    return FaultState(
+        arm_err=0x100D,
+        sys_err=0x5003,
+        err_codes=(0x2003,),
+        joint_err={1: 8},
+        temp_ramps={0: TemperatureRamp(start_c=30.0, to_c=90.0, start_s=0.0, over_s=5.0)},
+        estop=True,
+    )
+
+
+FORCE_KEYS = {"six_axis": {"six_force_sensor"}, "one_axis": {"one_force_sensor"}, "none": set()}
+
+
+@pytest.mark.parametrize("firmware", FIRMWARES)
+@pytest.mark.parametrize("model", ["RM75-6F", "RM65-ZF", "GEN72-B"])
+def test_every_kind_of_datagram_decodes_and_keeps_every_key(firmware: Firmware, model: str) -> None:
+    """What the pusher sends (orjson of ``SignalModel.datagram``) is all in the wire schema.
+
+    The decoder drops keys outside the schema, so ``state.raw == raw`` also fails for a
+    misspelled or unknown key the simulator adds.
+    """
+    spec = ArmSpec(model=model, firmware=firmware, sections=frozenset(SECTIONS))
+    customs = [ALL_CUSTOM, {**ALL_CUSTOM, "lift_state": False}, DEFAULT_CUSTOM]
+    seen: set[str] = set()
+    decoded = 0
+    for custom in customs:
+        config = RealtimePushConfig(
+            cycle=1, enable=True, port=8089, ip="", force_coordinate=1, custom=custom
+        )
+        layout = layout_for(spec, config)
+        for faults in (FaultState(), faults_on()):
+            signals = SignalModel(spec, index=2, start_s=0.0)
+            for step_ms in range(0, 12_000, 45):
+                raw = signals.datagram(step_ms / 1000.0, layout, faults)
+                state = decode_datagram(orjson.dumps(raw))
+                assert state.raw == raw
+                assert state.firmware_format == firmware
+                assert state.dof == spec.dof
+                codes = {error.code for error in state.errors}
+                assert codes >= ({0x100D, 0x5003} if faults.estop else set())
+                seen |= raw.keys() | raw["joint_status"].keys()
+                decoded += 1
+    optional = {"joint_speed", "arm_current_status", "lift_state", "expand_state", "hand"}
+    optional |= {"aloha_state", *FORCE_KEYS[spec.force]}
+    optional |= {"err", "rm_plus_state", "rm_plus_base"} if firmware == "current" else set()
+    optional |= {"arm_err", "sys_err"} if firmware == "legacy" else set()
+    assert optional <= seen
+    assert decoded > 1500
 
 
 def test_motion_false_publishes_constant_values(receiver: Receiver) -> None:
