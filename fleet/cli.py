@@ -229,7 +229,9 @@ def ask(
         timeout=max(0.1, deadline - time.monotonic()),
     )
     try:
-        while not querier.matching_status:  # declarations reach a new client after a moment
+        # declarations reach a new client after a moment; the stub says matching_status is a
+        # bool, but it is a MatchingStatus object (always truthy): read its .matching
+        while not querier.matching_status.matching:  # type: ignore[attr-defined]
             if time.monotonic() >= deadline:
                 raise UnreachableError(f"no fleet service answered on {key}")
             time.sleep(MATCH_POLL_S)

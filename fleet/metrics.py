@@ -26,6 +26,7 @@ import logging
 from collections import Counter
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, Metric
 from prometheus_client.registry import Collector
@@ -160,11 +161,17 @@ def _counter(name: str, documentation: str, value: float) -> CounterMetricFamily
 
 
 def start_metrics_server(
-    source: Callable[[], FleetSnapshot | None], *, host: str, port: int
+    source: Callable[[], FleetSnapshot | None],
+    *,
+    host: str,
+    port: int,
+    web_config: Path | None = None,
 ) -> MetricsServer:
     """Serve the fleet metrics on host:port (0: a free port) with the gateway's hardened
-    HTTP server (timeouts, bounded connections); ``MetricsListenError`` when it cannot bind.
+    HTTP server (timeouts, bounded connections, TLS and basic auth from ``web_config``);
+    ``MetricsListenError`` when it cannot bind.
     """
-    server = serve_collector(FleetCollector(source), host=host, port=port)
-    _logger.info("fleet metrics on http://%s:%d/metrics", host, server.port)
+    server = serve_collector(FleetCollector(source), host=host, port=port, web_config=web_config)
+    scheme = "https" if server.tls else "http"
+    _logger.info("fleet metrics on %s://%s:%d/metrics", scheme, host, server.port)
     return server

@@ -319,7 +319,9 @@ class FleetService:
     def _start_metrics(self) -> MetricsServer:
         m = self.config.metrics
         try:
-            server = start_metrics_server(self.snapshot, host=m.listen_host, port=m.listen_port)
+            server = start_metrics_server(
+                self.snapshot, host=m.listen_host, port=m.listen_port, web_config=m.web_config
+            )
         except GatewayError as exc:
             raise FleetServiceError(str(exc)) from exc
         self.metrics_port = server.port
