@@ -246,6 +246,7 @@ class Gateway:
             sink=publisher,
             relays=list(cfg.relay),
         )
+        publisher.open()
         try:
             udp_port = receiver.open(bind_host=UDP_BIND_HOST, port=cfg.udp_port)
         except OSError as exc:

@@ -1,9 +1,12 @@
 """Per-arm runtime state: the latest decoded datagram, link health and counters.
 
 One ``ArmMonitor`` per configured arm. The receiver writes it once per datagram
-(``accept``); the push owner writes the TCP link phase; the publisher and the metrics
-collector read it. Everything runs on the gateway's event loop except the metrics
-collector, which reads plain attributes (a consistent-enough snapshot for a scrape).
+(``accept``, which records and notifies nobody); the push owner writes the TCP link
+phase and the sources it learns; the publisher and the metrics collector read it.
+Transition listeners run from ``refresh`` only, never inside ``accept``: the receiver
+calls ``refresh`` after its receive when ``accept`` says one is due. Everything runs on
+the gateway's event loop except the metrics collector, which reads plain attributes (a
+consistent-enough snapshot for a scrape).
 
 Push states (``push_state``), derived from the link phase and the data flow::
 
@@ -129,15 +132,22 @@ class ArmMonitor:
 
     # --- written by the receiver, once per datagram --------------------------------------
 
-    def accept(self, state: ArmState, ts: float) -> None:
-        """Record one decoded datagram read from the socket at ``ts`` (wall clock)."""
+    def accepts(self, source_ip: str) -> bool:
+        """Datagrams from ``source_ip`` belong to this arm."""
+        return source_ip in self.sources
+
+    def accept(self, state: ArmState, ts: float) -> bool:
+        """Record one decoded datagram read from the socket at ``ts`` (wall clock).
+
+        Returns True when the push state is due for a ``refresh`` (data arrives while
+        it is not ``streaming``); the caller refreshes once its receive is done.
+        """
         self.latest = state
         self.seq += 1
         self.counters.datagrams += 1
         self.last_datagram_ts = ts
         self._last_datagram_mono = self._clock()
-        if self.push_state != "streaming" and not self.in_conflict:
-            self.refresh("datagrams arriving")
+        return self.push_state != "streaming" and not self.in_conflict
 
     def reject_undecodable(self, data: bytes, error: DecodeError) -> None:
         self.counters.decode_errors[error.reason] += 1

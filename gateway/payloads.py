@@ -1,12 +1,21 @@
 """The JSON bodies published on Zenoh, built from a decoded ``ArmState``.
 
 Every payload starts with ``arm`` (id), ``ts`` (gateway receive time, Unix seconds) and
-``seq`` (per-arm datagram counter); field names carry their unit.
+``seq`` (per-arm datagram counter); field names carry their unit. The bodies are those of
+``armada.payloads`` (a test holds the published bytes to those models), built here as
+plain dicts and serialised with orjson, without the models, because this is the hot path.
+
+``DatagramPayloads`` holds one datagram's telemetry payloads and serialises each when
+first asked for: the publisher asks only for the keys someone subscribes to, a ``get``
+for the others.
 """
 
 from __future__ import annotations
 
-from typing import Any
+from collections.abc import Callable
+from typing import Any, Final
+
+import orjson
 
 from armada.protocol import ArmState
 from armada.protocol.codes import ActiveError
@@ -147,3 +156,151 @@ def optional_sections(state: ArmState) -> list[tuple[str, Body]]:
     if (plus := plus_body(state)) is not None:
         found.append(("plus", plus))
     return found
+
+
+# --- one datagram's telemetry payloads, serialised on demand -----------------------------
+
+#: Sections that only some datagrams carry, by the raw keys that carry them.
+CONDITIONAL_SECTIONS: Final[dict[str, str]] = {
+    "six_force_sensor": "force",
+    "one_force_sensor": "force",
+    "lift_state": "lift",
+    "expand_state": "expand",
+    "hand": "hand",
+    "aloha_state": "aloha",
+    "rm_plus_state": "plus",
+    "rm_plus_base": "plus",
+}
+CONDITIONAL_RAW_KEYS: Final = frozenset(CONDITIONAL_SECTIONS)
+
+
+def _force(state: ArmState) -> Body | None:
+    force = state.force
+    return None if force is None else force_body(force)
+
+
+def _lift(state: ArmState) -> Body | None:
+    lift = state.lift if "lift_state" in state.raw else None
+    return None if lift is None else lift_body(lift)
+
+
+def _expand(state: ArmState) -> Body | None:
+    expand = state.expand if "expand_state" in state.raw else None
+    return None if expand is None else expand_body(expand)
+
+
+def _hand(state: ArmState) -> Body | None:
+    hand = state.hand if "hand" in state.raw else None
+    return None if hand is None else hand_body(hand)
+
+
+def _aloha(state: ArmState) -> Body | None:
+    aloha = state.aloha if "aloha_state" in state.raw else None
+    return None if aloha is None else aloha_body(aloha)
+
+
+#: Every section in the order ``state`` lists them; None when the datagram has none.
+SECTIONS: Final[dict[str, Callable[[ArmState], Body | None]]] = {
+    "joints": lambda state: joints_body(state.joints),
+    "pose": lambda state: pose_body(state.pose),
+    "force": _force,
+    "lift": _lift,
+    "expand": _expand,
+    "hand": _hand,
+    "aloha": _aloha,
+    "plus": plus_body,
+}
+_ABSENT = b""
+
+
+def encode_header(arm: str, ts: float, seq: int) -> bytes:
+    """``{"arm":..,"ts":..,"seq":n`` (no closing brace): the start of every payload."""
+    return orjson.dumps({"arm": arm, "ts": ts, "seq": seq})[:-1]
+
+
+def splice(head: bytes, body: bytes) -> bytes:
+    """``{"arm":..,"seq":n`` + ``{"a":1}`` -> ``{"arm":..,"seq":n,"a":1}``."""
+    return head + b"}" if body == b"{}" else head + b"," + body[1:]
+
+
+def encode_summary(state: ArmState) -> bytes:
+    """``"dof":..,"firmware_format":..,"status":..`` of ``state`` (changes with the status)."""
+    body = {"dof": state.dof, "firmware_format": state.firmware_format, "status": state.status}
+    return orjson.dumps(body)[1:-1]
+
+
+class DatagramPayloads:
+    """The telemetry payloads of one datagram (``state``, ``joints``, ...), each built once.
+
+    ``summary`` and ``errors`` are the publisher's current bytes (they change with the
+    status and the error list, not per datagram): ``state`` splices them in.
+    """
+
+    __slots__ = (
+        "_arm",
+        "_errors",
+        "_head",
+        "_payloads",
+        "_sections",
+        "_summary",
+        "seq",
+        "state",
+        "ts",
+    )
+
+    def __init__(  # noqa: PLR0917 - one call per datagram: positional is cheaper
+        self, arm: str, state: ArmState, ts: float, seq: int, summary: bytes, errors: bytes
+    ) -> None:
+        self._arm = arm
+        self.state = state
+        self.ts = ts
+        self.seq = seq
+        self._summary = summary
+        self._errors = errors
+        self._head: bytes | None = None
+        self._sections: dict[str, bytes] = {}
+        self._payloads: dict[str, bytes] = {}
+
+    @property
+    def head(self) -> bytes:
+        if self._head is None:
+            self._head = encode_header(self._arm, self.ts, self.seq)
+        return self._head
+
+    def section(self, name: str) -> bytes | None:
+        """The section's JSON body, or None when this datagram does not carry it."""
+        encoded = self._sections.get(name)
+        if encoded is None:
+            body = SECTIONS[name](self.state)
+            encoded = _ABSENT if body is None else orjson.dumps(body)
+            self._sections[name] = encoded
+        return encoded or None
+
+    def payload(self, name: str) -> bytes | None:
+        """The payload of key ``name`` (a telemetry key), or None when absent."""
+        payload = self._payloads.get(name)
+        if payload is None:
+            payload = self._whole() if name == "state" else self._one(name)
+            if payload is None:
+                return None
+            self._payloads[name] = payload
+        return payload
+
+    def _one(self, name: str) -> bytes | None:
+        encoded = self._sections.get(name)
+        if encoded is not None:  # serialised for ``state`` already: splice it
+            return splice(self.head, encoded) if encoded else None
+        body = SECTIONS[name](self.state)  # else one orjson call for header and body
+        if body is None:
+            self._sections[name] = _ABSENT
+            return None
+        return orjson.dumps({"arm": self._arm, "ts": self.ts, "seq": self.seq, **body})
+
+    def _whole(self) -> bytes:
+        parts = [self.head, b",", self._summary]
+        for name in SECTIONS:
+            encoded = self.section(name)
+            if encoded is not None:
+                parts += (b',"', name.encode(), b'":', encoded)
+        parts += (b",", self._errors[1:])  # "ok":..,"errors":[..]}
+        return b"".join(parts)

@@ -13,8 +13,15 @@
     <prefix>arm/<id>/alive   liveliness token while the arm streams
     <prefix>arm/<id>/**      queryable: the latest sample of every key
 
-Zenoh callbacks (the queryable) only hand the query to the event loop; all Zenoh
-calls happen on the loop or the sender thread, never inside a callback.
+Pay only for what someone listens to: each telemetry publisher has a Zenoh matching
+listener, and a datagram is serialised and put only on the keys that have a subscriber
+somewhere. The latest datagram of every key is kept as it came (``DatagramPayloads``,
+nothing serialised), so that a ``get`` still answers every key: its payloads are built
+when asked for, and only once.
+
+Zenoh callbacks (the queryable, the matching listeners) only hand over (the query to the
+event loop; a matching flag); all Zenoh calls happen on the loop or the sender thread,
+never inside a callback.
 """
 
 from __future__ import annotations
@@ -33,6 +40,7 @@ from armada.protocol import ArmState
 from gateway import payloads
 from gateway.faults import FaultLatch
 from gateway.monitor import ArmMonitor
+from gateway.payloads import CONDITIONAL_RAW_KEYS, CONDITIONAL_SECTIONS, DatagramPayloads, splice
 
 _logger = logging.getLogger(__name__)
 
@@ -112,13 +120,27 @@ def _error_signature(raw: Any) -> tuple[Any, ...]:
     )
 
 
-def _splice(head: bytes, body: bytes) -> bytes:
-    """``{"arm":..,"seq":n`` + ``{"a":1}`` -> ``{"arm":..,"seq":n,"a":1}``."""
-    return head + b"}" if body == b"{}" else head + b"," + body[1:]
+def _matching(publisher: zenoh.Publisher) -> bool:
+    """Whether a subscriber matches now (zenoh-python returns a ``MatchingStatus`` here,
+    though its stub says ``bool``)."""
+    status: Any = publisher.matching_status
+    return bool(getattr(status, "matching", status))
+
+
+#: Telemetry keys put per datagram, ``state`` last (it splices the others' bytes).
+_PUT_ORDER: tuple[keys.TelemetryKey, ...] = (
+    *(name for name in keys.TELEMETRY_KEYS if name != "state"),
+    "state",
+)
 
 
 class ArmPublisher:
-    """Zenoh publishers, liveliness and the latest-sample queryable of one arm."""
+    """Zenoh publishers, liveliness and the latest-sample queryable of one arm.
+
+    The constructor declares nothing; ``open`` declares every publisher, matching
+    listener and the queryable and starts the sender thread; ``request_close`` and
+    ``close`` undo it.
+    """
 
     def __init__(
         self,
@@ -132,21 +154,49 @@ class ArmPublisher:
         self._session = session
         self._monitor = monitor
         self._loop = loop
+        self._express = express
         self._arm = monitor.arm_id
         self._prefix = key_prefix
         self.base_key = keys.arm_base(self._arm, key_prefix)
         self.keys: dict[str, str] = {
             name: keys.arm_key(self._arm, name, key_prefix) for name in keys.ARM_KEYS
         }
+        self._key_exprs = {name: zenoh.KeyExpr(key) for name, key in self.keys.items()}
         self._sender = EventSender(self._arm, monitor)
         self._publishers: dict[str, zenoh.Publisher] = {}
+        self._listeners: list[Any] = []
+        self._matching: dict[str, bool] = dict.fromkeys(keys.TELEMETRY_KEYS, False)
+        #: telemetry keys with a subscriber, in put order (written by Zenoh's threads)
+        self._wanted: tuple[str, ...] = ()
+        #: the latest datagram that carried each telemetry key, serialised on demand
+        self._latest: dict[str, DatagramPayloads] = {}
+        #: the latest payload of each reliable key
+        self._events: dict[str, bytes] = {}
+        #: telemetry puts per key (what subscribers cost; tests and benchmarks read it)
+        self.puts: dict[str, int] = dict.fromkeys(keys.TELEMETRY_KEYS, 0)
+        self._error_signature: tuple[Any, ...] | None = None
+        self._errors_body = b'{"ok":true,"errors":[]}'
+        self._status: str | None = None
+        self._summary_key: tuple[int, str, str | None] | None = None
+        self._summary = b""
+        self._token: zenoh.LivelinessToken | None = None
+        self._queryable: zenoh.Queryable[None] | None = None
+
+    def open(self) -> None:
+        """Declare the publishers, their matching listeners and the queryable; start sending."""
+        session = self._session
         for telemetry in keys.TELEMETRY_KEYS:
-            self._publishers[telemetry] = session.declare_publisher(
+            publisher = session.declare_publisher(
                 self.keys[telemetry],
                 encoding=_JSON,
                 congestion_control=zenoh.CongestionControl.DROP,
-                express=express,
+                express=self._express,
             )
+            self._publishers[telemetry] = publisher
+            self._listeners.append(
+                publisher.declare_matching_listener(self._matching_callback(telemetry))
+            )
+            self._set_matching(telemetry, _matching(publisher))
         for event in keys.EVENT_KEYS:
             self._publishers[event] = session.declare_publisher(
                 self.keys[event],
@@ -154,62 +204,64 @@ class ArmPublisher:
                 congestion_control=zenoh.CongestionControl.BLOCK,
                 priority=zenoh.Priority.INTERACTIVE_HIGH,
             )
-        self._key_exprs = {name: zenoh.KeyExpr(key) for name, key in self.keys.items()}
-        #: the latest payload of each key, answered to ``get``
-        self.latest: dict[str, bytes] = {}
-        self._error_signature: tuple[Any, ...] | None = None
-        self._errors_body = b'{"ok":true,"errors":[]}'
-        self._status: str | None = None
-        self._summary_key: tuple[int, str, str | None] | None = None
-        self._summary = b""
-        self._token: zenoh.LivelinessToken | None = None
         self._queryable = session.declare_queryable(f"{self.base_key}/**", self._on_query)
         self._sender.start()
 
+    # --- who listens (Zenoh threads: set a flag, nothing else) --------------------------
+
+    def _matching_callback(self, name: str) -> Any:
+        def changed(status: zenoh.MatchingStatus) -> None:
+            self._set_matching(name, status.matching)
+
+        return changed
+
+    def _set_matching(self, name: str, matching: bool) -> None:
+        self._matching[name] = matching
+        self._wanted = tuple(n for n in _PUT_ORDER if self._matching[n])
+
     # --- per datagram (event loop) ------------------------------------------------------
 
-    def publish_datagram(self, monitor: ArmMonitor, state: ArmState, ts: float) -> None:
-        """Every telemetry key, plus errors/status when they changed.
+    def publish_datagram(self, state: ArmState, ts: float, seq: int) -> None:
+        """Keep the datagram for ``get``; put the telemetry keys that have a subscriber,
+        and errors/status when they changed.
 
-        Each section is serialised once; a key's payload is the common header spliced
-        with the section's bytes, and ``state`` is spliced from the same bytes.
+        Each section is serialised at most once; a key's payload is the common header
+        spliced with the section's bytes, and ``state`` is spliced from the same bytes.
         """
-        head = orjson.dumps({"arm": self._arm, "ts": ts, "seq": monitor.seq})[:-1]
         signature = _error_signature(state.raw)
-        if signature != self._error_signature:
+        errors_changed = signature != self._error_signature
+        if errors_changed:
             self._error_signature = signature
             self._errors_body = orjson.dumps(payloads.errors_body(state))
-            self._put_event("errors", _splice(head, self._errors_body))
-        if state.status != self._status:
-            self._status = state.status
-            self._put_event("status", _splice(head, orjson.dumps({"status": state.status})))
         summary_key = (state.dof, state.firmware_format, state.status)
         if summary_key != self._summary_key:  # changes with the status, not per datagram
             self._summary_key = summary_key
-            dof, firmware_format, status = summary_key
-            body = {"dof": dof, "firmware_format": firmware_format, "status": status}
-            self._summary = orjson.dumps(body)[1:-1]
-        whole = [head, b",", self._summary]
-        sections = [
-            ("joints", payloads.joints_body(state.joints)),
-            ("pose", payloads.pose_body(state.pose)),
-        ]
-        if (force := state.force) is not None:
-            sections.append(("force", payloads.force_body(force)))
-        sections.extend(payloads.optional_sections(state))
-        for name, body in sections:
-            encoded = orjson.dumps(body)
-            self._put(name, _splice(head, encoded))
-            whole += (b',"', name.encode(), b'":', encoded)
-        whole += (b",", self._errors_body[1:])  # "ok":..,"errors":[..]}
-        self._put("state", b"".join(whole))
-
-    def _put(self, name: str, payload: bytes) -> None:
-        self.latest[name] = payload
-        self._publishers[name].put(payload)
+            self._summary = payloads.encode_summary(state)
+        datagram = DatagramPayloads(self._arm, state, ts, seq, self._summary, self._errors_body)
+        latest = self._latest
+        latest["state"] = latest["joints"] = latest["pose"] = datagram
+        for raw_key in CONDITIONAL_RAW_KEYS.intersection(state.raw):
+            latest[CONDITIONAL_SECTIONS[raw_key]] = datagram
+        if errors_changed:
+            self._put_event("errors", splice(datagram.head, self._errors_body))
+        if state.status != self._status:
+            self._status = state.status
+            status = orjson.dumps({"status": state.status})
+            self._put_event("status", splice(datagram.head, status))
+        wanted = self._wanted
+        if not wanted:
+            return
+        if wanted[-1] == "state":  # serialise each section once, for state and its own key
+            datagram.payload("state")
+        publishers, puts = self._publishers, self.puts
+        for name in wanted:
+            payload = datagram.payload(name)
+            if payload is not None:
+                publishers[name].put(payload)
+                puts[name] += 1
 
     def _put_event(self, name: str, payload: bytes) -> None:
-        self.latest[name] = payload
+        self._events[name] = payload
         self._sender.put(name, self._publishers[name], payload)
 
     # --- once a second and on link changes (event loop) ---------------------------------
@@ -244,6 +296,13 @@ class ArmPublisher:
 
     # --- the queryable ------------------------------------------------------------------
 
+    def latest_payload(self, name: str) -> bytes | None:
+        """What a ``get`` answers for key ``name`` (built now if nobody subscribed)."""
+        if name in self._events:
+            return self._events[name]
+        datagram = self._latest.get(name)
+        return None if datagram is None else datagram.payload(name)
+
     def _on_query(self, query: zenoh.Query) -> None:
         # Zenoh thread: hand over, never call Zenoh here.
         self._loop.call_soon_threadsafe(self._answer, query)
@@ -251,9 +310,8 @@ class ArmPublisher:
     def _answer(self, query: zenoh.Query) -> None:
         wanted = query.key_expr
         try:
-            for name, payload in list(self.latest.items()):
-                key = self._key_exprs[name]
-                if wanted.intersects(key):
+            for name, key in self._key_exprs.items():
+                if wanted.intersects(key) and (payload := self.latest_payload(name)) is not None:
                     query.reply(key, payload, encoding=_JSON)
         except zenoh.ZError as exc:
             _logger.debug("arm %s: reply failed: %s", self._arm, exc)
@@ -263,7 +321,12 @@ class ArmPublisher:
     def request_close(self) -> None:
         """Withdraw liveliness and the queryable; the sender flushes what it holds."""
         self.set_alive(False)
-        self._queryable.undeclare()
+        if self._queryable is not None:
+            self._queryable.undeclare()
+            self._queryable = None
+        for listener in self._listeners:
+            listener.undeclare()
+        self._listeners.clear()
         self._sender.request_close()
 
     def close(self, flush_timeout_s: float) -> None:

@@ -1,4 +1,18 @@
-"""The UDP socket of one arm: source filter -> relay -> decode -> state -> publish.
+"""The UDP socket of one arm: one datagram, read top to bottom.
+
+    socket --> source filter --> relay --> decode --> state --> publish
+               (monitor.accepts)            |        (monitor    (sink: the
+                                            v         .accept)    Zenoh publisher)
+                                     refused: counted                  |
+                                     per reason, kept                  v
+                                                       push state due? -> refreshed after
+                                                       the batch, as its own loop callback
+
+State changes flow one way, down the path: the receiver writes the arm's state once per
+datagram and hands the decoded datagram to the publisher; nothing it calls publishes
+``link`` or toggles liveliness. When the first datagram after a pause makes the push
+state due for a change, the refresh (and what it publishes) runs as a separate event
+loop callback once the receive is done.
 
 The socket is non-blocking and registered with the event loop's selector; each time it
 is readable the receiver drains up to ``MAX_BATCH`` datagrams (asyncio's datagram
@@ -31,9 +45,9 @@ _MAX_DATAGRAM = 65536
 
 
 class TelemetrySink(Protocol):
-    """Where decoded datagrams go (the Zenoh publisher)."""
+    """Where decoded datagrams go (the Zenoh publisher): ``seq`` is the arm's counter."""
 
-    def publish_datagram(self, monitor: ArmMonitor, state: ArmState, ts: float) -> None: ...
+    def publish_datagram(self, state: ArmState, ts: float, seq: int) -> None: ...
 
 
 class ArmReceiver:
@@ -46,10 +60,10 @@ class ArmReceiver:
     ) -> None:
         self._monitor = monitor
         self._sink = sink
-        self._sources = monitor.sources  # the same set the push owner adds to
         self._relays = relays
         self._sock: socket.socket | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
+        self._refresh_pending = False
         self._faults = FaultLatch(_logger, f"arm {monitor.arm_id}: publishing a datagram")
 
     def open(self, *, bind_host: str, port: int) -> int:
@@ -90,7 +104,7 @@ class ArmReceiver:
     def datagram_received(self, data: bytes, addr: tuple[str, int], ts: float) -> None:
         """One datagram, ``ts`` the wall-clock time it was read from the socket."""
         monitor = self._monitor
-        if addr[0] not in self._sources:
+        if not monitor.accepts(addr[0]):
             monitor.counters.rejected += 1
             return
         if self._relays:
@@ -100,15 +114,23 @@ class ArmReceiver:
         except DecodeError as exc:
             monitor.reject_undecodable(data, exc)
             return
-        monitor.accept(state, ts)
+        refresh_due = monitor.accept(state, ts)
         try:
-            self._sink.publish_datagram(monitor, state, ts)
+            self._sink.publish_datagram(state, ts, monitor.seq)
         except Exception as exc:  # counted and logged once; the next datagram tries again
             monitor.counters.publish_errors += 1
             self._faults.failed(exc)
         else:
             if self._faults.failing:
                 self._faults.ok()
+        if refresh_due and not self._refresh_pending and self._loop is not None:
+            self._refresh_pending = True
+            self._loop.call_soon(self._refresh)
+
+    def _refresh(self) -> None:
+        """After the receive: the push state catches up with the data (listeners run here)."""
+        self._refresh_pending = False
+        self._monitor.refresh("datagrams arriving")
 
     def _relay(self, data: bytes) -> None:
         sock = self._sock

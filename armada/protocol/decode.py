@@ -25,7 +25,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Final, Generic, Literal, TypeVar, overload
+from typing import Any, Final, Generic, Literal, TypeVar, cast, overload
 
 import msgspec
 from pydantic import ValidationError
@@ -419,13 +419,16 @@ def _validated_by_pydantic(data: bytes) -> DatagramWire:
 def _checked(raw: DatagramWire) -> ArmState:
     """What the schema cannot say: equal joint counts, an error field of either generation."""
     js = raw["joint_status"]
-    dof = len(js["joint_position"])
-    for key in _JOINT_KEYS:
-        values = js.get(key)
-        if values is not None and len(values) != dof:
-            raise DecodeError(
-                "bad_length", f"joint_status.{key}: {len(values)} values, joint_position has {dof}"
-            )
+    arrays = cast("dict[str, list[int]]", js)  # every key left in js is a joint array
+    if len({len(values) for values in arrays.values()}) != 1:
+        dof = len(js["joint_position"])
+        for key in _JOINT_KEYS:
+            values = js.get(key)
+            if values is not None and len(values) != dof:
+                raise DecodeError(
+                    "bad_length",
+                    f"joint_status.{key}: {len(values)} values, joint_position has {dof}",
+                )
     if "err" not in raw and "arm_err" not in raw and "sys_err" not in raw:
         raise DecodeError("missing_field", "neither err (current) nor arm_err/sys_err (legacy)")
     return ArmState(raw)
