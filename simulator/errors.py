@@ -18,9 +18,14 @@ class FaultError(SimulatorError, ValueError):
 
 
 class ScenarioError(SimulatorError, ValueError):
-    """A scenario file that cannot be read or whose events are invalid."""
+    """A scenario file that cannot be read or whose events are invalid.
 
-    def __init__(self, path: str, detail: str) -> None:
-        super().__init__(f"scenario {path}: {detail}")
+    ``str(err)`` is one ``scenario <path>: <problem>`` line per problem; ``detail`` is the
+    first problem, ``problems`` all of them.
+    """
+
+    def __init__(self, path: str, detail: str, *more: str) -> None:
         self.path = path
         self.detail = detail
+        self.problems: tuple[str, ...] = (detail, *more)
+        super().__init__("\n".join(f"scenario {path}: {problem}" for problem in self.problems))

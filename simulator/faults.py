@@ -13,16 +13,35 @@ A request is ``{"fault": <kind>, ...params}``, the same from the Python API
 Kinds: arm_err, sys_err, err (codes list), joint_err (1-based joint, bits),
 temp_ramp (joint, to_c, over_s), estop, stop_push, resume_push, reboot (down_s),
 drop (percent), corrupt (percent, mode), takeover (ip, port), clear.
+
+A scenario file is validated by ``ScenarioFile`` (at most ``MAX_SCENARIO_EVENTS`` events;
+other top-level keys are ignored); every problem is named by its key as written in the
+file, tables counted from 0 like ``arm``::
+
+    scenario s.toml: event[3].code: missing
+    scenario s.toml: event[0].fault: unknown fault 'boom': expected one of arm_err, ...
 """
 
 from __future__ import annotations
 
 import tomllib
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Final, Literal, get_args
 
-from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, TypeAdapter, ValidationError
+from pydantic import (
+    BaseModel,
+    BeforeValidator,
+    ConfigDict,
+    Field,
+    TypeAdapter,
+    ValidationError,
+    ValidatorFunctionWrapHandler,
+    WrapValidator,
+    model_validator,
+)
+from pydantic_core import ErrorDetails, PydanticCustomError
 
 from simulator.errors import FaultError, ScenarioError
 
@@ -132,34 +151,23 @@ FaultRequest = Annotated[
     Field(discriminator="fault"),
 ]
 _FAULT_ADAPTER: TypeAdapter[FaultRequest] = TypeAdapter(FaultRequest)
-FAULT_KINDS: tuple[str, ...] = (
-    "arm_err",
-    "sys_err",
-    "err",
-    "joint_err",
-    "temp_ramp",
-    "estop",
-    "stop_push",
-    "resume_push",
-    "reboot",
-    "drop",
-    "corrupt",
-    "takeover",
-    "clear",
+#: every fault kind, in the union's order: each model's ``fault`` Literal
+FAULT_KINDS: tuple[str, ...] = tuple(
+    get_args(model.model_fields["fault"].annotation)[0]
+    for model in get_args(get_args(FaultRequest)[0])
 )
 ArmSelector = int | Literal["all"]
 
 
 def parse_fault(kind: str, params: dict[str, Any]) -> FaultRequest:
     """Validate one fault request; FaultError with the first problem."""
-    if kind not in FAULT_KINDS:
-        raise FaultError(f"unknown fault {kind!r}: expected one of {', '.join(FAULT_KINDS)}")
     try:
         return _FAULT_ADAPTER.validate_python({**params, "fault": kind})
     except ValidationError as exc:
-        first = exc.errors(include_url=False, include_input=False)[0]
-        where = ".".join(str(p) for p in first["loc"][1:]) or kind
-        raise FaultError(f"{kind}: {where}: {first['msg']}") from exc
+        first = exc.errors(include_url=False)[0]
+        where, problem = _where_and_what(first, ("request", *first["loc"]))
+        about_kind = where in ("", "fault")
+        raise FaultError(problem if about_kind else f"{kind}: {where}: {problem}") from exc
 
 
 def parse_arm_selector(value: Any, arm_count: int) -> list[int]:
@@ -233,13 +241,57 @@ class FaultState:
         return found
 
 
-@dataclass(frozen=True, slots=True)
-class ScenarioEvent:
-    """One timed fault: ``at_s`` after start, on the arms named by ``arm``."""
+#: Events in one scenario file.
+MAX_SCENARIO_EVENTS: Final = 10_000
 
-    at_s: float
-    arm: ArmSelector
+
+def _one_arm_error(value: Any, handler: ValidatorFunctionWrapHandler) -> Any:
+    """One clear error for ``arm``, not one per branch of ``int | "all"``."""
+    try:
+        return handler(value)
+    except ValidationError:
+        raise PydanticCustomError(
+            "arm_selector",
+            "must be an arm index (0, 1, ...) or 'all', not {value}",
+            {"value": repr(value)},
+        ) from None
+
+
+class ScenarioEvent(BaseModel):
+    """One ``[[event]]`` table: ``at`` seconds after the start, on ``arm``, one fault.
+
+    The table holds the fault's kind and parameters beside ``at`` and ``arm``
+    (``fault = "arm_err"``, ``code = 0x100D``); they are validated as a ``FaultRequest``.
+    From Python: ``ScenarioEvent(at_s=2.0, arm=0, request=parse_fault("clear", {}))``.
+    """
+
+    model_config = ConfigDict(extra="forbid", frozen=True, validate_by_name=True)
+
+    at_s: Annotated[float, Field(alias="at", strict=True, ge=0.0, allow_inf_nan=False)]
+    arm: Annotated[
+        Annotated[int, Field(strict=True, ge=0)] | Literal["all"], WrapValidator(_one_arm_error)
+    ] = "all"
     request: FaultRequest
+
+    @model_validator(mode="before")
+    @classmethod
+    def _fault_with_its_parameters(cls, data: Any) -> Any:
+        """``{at, arm, fault, **params}`` (a table) -> ``{at, arm, request: {fault, **params}}``."""
+        if not isinstance(data, dict) or ("request" in data and "fault" not in data):
+            return data
+        event = {key: data[key] for key in ("at", "arm") if key in data}
+        event["request"] = {k: v for k, v in data.items() if k not in ("at", "arm")}
+        return event
+
+
+class ScenarioFile(BaseModel):
+    """A scenario file: its ``[[event]]`` tables; other top-level keys are ignored."""
+
+    model_config = ConfigDict(extra="ignore", frozen=True)
+
+    event: Annotated[list[ScenarioEvent], Field(max_length=MAX_SCENARIO_EVENTS)] = Field(
+        default_factory=list
+    )
 
 
 def load_scenario(path: str | Path) -> list[ScenarioEvent]:
@@ -252,30 +304,77 @@ def load_scenario(path: str | Path) -> list[ScenarioEvent]:
         raise ScenarioError(name, f"cannot read: {exc.strerror}") from exc
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError(name, f"not TOML: {exc}") from exc
-    raw_events = document.get("event", [])
-    if not isinstance(raw_events, list):
-        raise ScenarioError(name, "'event' must be an array of tables ([[event]])")
-    return sorted(
-        (_scenario_event(name, number, raw) for number, raw in enumerate(raw_events, 1)),
-        key=lambda event: event.at_s,
-    )
-
-
-def _scenario_event(name: str, number: int, raw: Any) -> ScenarioEvent:
-    if not isinstance(raw, dict):
-        raise ScenarioError(name, f"event {number}: not a table")
-    params = dict(raw)
-    at_s = params.pop("at", None)
-    arm = params.pop("arm", "all")
-    kind = params.pop("fault", None)
-    if isinstance(at_s, bool) or not isinstance(at_s, int | float) or at_s < 0:
-        raise ScenarioError(name, f"event {number}: 'at' must be seconds >= 0, not {at_s!r}")
-    if arm != "all" and (isinstance(arm, bool) or not isinstance(arm, int) or arm < 0):
-        raise ScenarioError(name, f"event {number}: 'arm' must be an index or 'all'")
-    if not isinstance(kind, str):
-        raise ScenarioError(name, f"event {number}: 'fault' missing")
     try:
-        request = parse_fault(kind, params)
-    except FaultError as exc:
-        raise ScenarioError(name, f"event {number}: {exc}") from exc
-    return ScenarioEvent(float(at_s), arm, request)
+        scenario = ScenarioFile.model_validate(document)
+    except ValidationError as exc:
+        problems = [
+            ": ".join(_where_and_what(detail, detail["loc"]))
+            for detail in exc.errors(include_url=False)
+        ]
+        raise ScenarioError(name, *problems) from exc
+    return sorted(scenario.event, key=lambda event: event.at_s)
+
+
+# --- validation errors as the file's keys ----------------------------------------------
+
+_HINTS = {
+    "at": "seconds after the start (a number >= 0)",
+    "fault": f"the fault to inject, one of {', '.join(FAULT_KINDS)}",
+}
+
+
+def _where_and_what(detail: ErrorDetails, loc: Sequence[int | str]) -> tuple[str, str]:
+    """Where (as in the file) and what; ``loc`` is the full path, ``request`` and tag in it."""
+    if detail["type"].startswith("union_tag_"):  # the union's key is the table's ``fault``
+        loc = (*loc, "fault")
+    return _dotted(loc), _describe(detail, loc)
+
+
+def _dotted(loc: Sequence[int | str]) -> str:
+    """A location as written in the file: ``("event", 3, "request", "arm_err", "code")``
+    -> ``event[3].code``. The ``request`` field and the fault union's tag are the models',
+    not the file's, so they are left out."""
+    text = ""
+    after_request = False
+    for part in loc:
+        if part == "request":
+            after_request = True
+            continue
+        if after_request and part in FAULT_KINDS:
+            after_request = False
+            continue
+        text += f"[{part}]" if isinstance(part, int) else (f".{part}" if text else str(part))
+    return text
+
+
+def _describe(detail: ErrorDetails, loc: Sequence[int | str]) -> str:
+    kind = detail["type"]
+    key = next((p for p in reversed(loc) if isinstance(p, str)), "")
+    if kind in ("missing", "union_tag_not_found"):
+        hint = _HINTS.get(key)
+        return f"missing: {hint}" if hint else "missing"
+    if kind == "union_tag_invalid":
+        tag = detail.get("ctx", {}).get("tag")
+        return f"unknown fault {tag!r}: expected one of {', '.join(FAULT_KINDS)}"
+    if kind == "extra_forbidden":
+        return f"unknown parameter of {_fault_kind(loc)}"
+    if kind in ("model_type", "dict_type") and len(loc) == 2 and loc[0] == "event":
+        return "must be a table ([[event]])"
+    if kind == "list_type" and tuple(loc) == ("event",):
+        return "must be an array of tables ([[event]])"
+    if kind == "arm_selector":
+        return detail["msg"]
+    return f"{detail['msg']}, not {_shown(detail['input'])}"
+
+
+def _fault_kind(loc: Sequence[int | str]) -> str:
+    """The fault a location is inside: the union's tag, right after ``request``."""
+    parts = list(loc)
+    if "request" in parts and parts.index("request") + 1 < len(parts):
+        return str(parts[parts.index("request") + 1])
+    return "the fault"
+
+
+def _shown(value: Any) -> str:
+    text = repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."

@@ -18,6 +18,7 @@ from test_simulator import ALL_CUSTOM, DEFAULT_PUSH, Client, Receiver, push_requ
 from armada.protocol import DecodeError, decode_datagram
 from simulator import ArmSpec, FaultError, ScenarioError, Simulator, SimulatorThread
 from simulator.cli import add_arguments
+from simulator.faults import ScenarioEvent, load_scenario, parse_fault
 from simulator.spec import DOFS, FAMILY_DOF, FIRMWARES, FORCE_TYPES, SECTIONS, SUFFIX_FORCE
 
 
@@ -255,17 +256,58 @@ def test_scenario_events_fire_at_their_time(tmp_path: Path, receiver: Receiver) 
 @pytest.mark.parametrize(
     ("text", "message"),
     [
-        ("[[event]]\nat = 1\nfault = 'boom'\n", "unknown fault"),
-        ("[[event]]\nfault = 'clear'\n", "'at'"),
+        ("[[event]]\nat = 1\nfault = 'boom'\n", "event[0].fault: unknown fault 'boom': expected"),
+        ("[[event]]\nfault = 'clear'\n", "event[0].at: missing: seconds after the start"),
+        ("[[event]]\nat = 1\n", "event[0].fault: missing: the fault to inject, one of arm_err"),
         ("[[event]\n", "not TOML"),
-        ("[[event]]\nat = 1\nfault = 'drop'\npercent = 120\n", "percent"),
+        ("[[event]]\nat = 1\nfault = 'drop'\npercent = 120\n", "event[0].percent: "),
+        ("[[event]]\nat = nan\nfault = 'clear'\n", "event[0].at: "),
+        ("[[event]]\nat = true\nfault = 'clear'\n", "event[0].at: "),
+        ("[[event]]\nat = 1\narm = -1\nfault = 'clear'\n", "event[0].arm: must be an arm index"),
+        ("[[event]]\nat = 1\nfault = 'err'\ncodes = [1, 'x']\n", "event[0].codes[1]: "),
+        ("event = 3\n", "event: must be an array of tables ([[event]])"),
+        ("event = [1]\n", "event[0]: must be a table ([[event]])"),
     ],
 )
 def test_bad_scenario_files_are_refused(tmp_path: Path, text: str, message: str) -> None:
     scenario = tmp_path / "bad.toml"
     scenario.write_text(text)
-    with pytest.raises(ScenarioError, match=message):
+    with pytest.raises(ScenarioError) as caught:
         Simulator([ArmSpec()], scenario=scenario)
+    assert str(caught.value) == f"scenario {scenario}: {caught.value.detail}"
+    assert caught.value.detail.startswith(message)
+
+
+def test_every_problem_of_a_scenario_file_is_named_by_its_key(tmp_path: Path) -> None:
+    scenario = tmp_path / "bad.toml"
+    scenario.write_text(
+        "[[event]]\nat = 1\nfault = 'clear'\n\n"
+        "[[event]]\nat = -1\narm = 'x'\nfault = 'arm_err'\ncod = 3\n"
+    )
+    with pytest.raises(ScenarioError) as caught:
+        Simulator([ArmSpec()], scenario=scenario)
+    problems = caught.value.problems
+    assert problems[0].startswith("event[1].at: ")
+    assert problems[1:] == (
+        "event[1].arm: must be an arm index (0, 1, ...) or 'all', not 'x'",
+        "event[1].code: missing",
+        "event[1].cod: unknown parameter of arm_err",
+    )
+    assert str(caught.value).splitlines() == [f"scenario {scenario}: {p}" for p in problems]
+
+
+def test_scenario_events_are_the_fault_models_sorted_by_time(tmp_path: Path) -> None:
+    scenario = tmp_path / "good.toml"
+    scenario.write_text(
+        "title = 'ignored'\n"
+        "[[event]]\nat = 2\narm = 1\nfault = 'clear'\n\n"
+        "[[event]]\nat = 0.5\nfault = 'joint_err'\njoint = 2\nbits = '0x40'\n"
+    )
+    joint_err = parse_fault("joint_err", {"joint": 2, "bits": 64})
+    assert load_scenario(scenario) == [
+        ScenarioEvent(at_s=0.5, arm="all", request=joint_err),
+        ScenarioEvent(at_s=2.0, arm=1, request=parse_fault("clear", {})),
+    ]
 
 
 def test_scenario_naming_a_missing_arm_is_refused(tmp_path: Path) -> None:
