@@ -31,6 +31,7 @@ from pathlib import Path
 from types import FrameType
 from typing import TYPE_CHECKING
 
+from armada.certs import exposed_without_tls
 from armada.errors import ArmadaError
 
 if TYPE_CHECKING:
@@ -147,6 +148,13 @@ def run(args: argparse.Namespace) -> int:
         return EXIT_FAILED
     try:
         print(f"armada router {session.info.zid()} listening on {', '.join(endpoints)}", flush=True)
+        if exposed := exposed_without_tls(endpoints):
+            print(
+                f"armada router: warning: {', '.join(exposed)} reach(es) beyond loopback without "
+                "TLS: anyone on that network can read and publish (docs/security.md)",
+                file=sys.stderr,
+                flush=True,
+            )
         while not stop.wait(STOP_POLL_S):
             pass
     finally:

@@ -22,16 +22,17 @@ from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from datetime import datetime
+from pathlib import Path
 from typing import Any, TextIO
 
 from pydantic import ValidationError
 
-from armada import keys, payloads
+from armada import keys, payloads, zclient
 
 _logger = logging.getLogger(__name__)
 
-DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
 #: Samples waiting to be decoded at most; older ones are dropped (the view shows the latest).
+DEFAULT_CONNECT = zclient.DEFAULT_CONNECT
 INBOX_LIMIT = 10_000
 #: Alarm transitions the feed shows.
 FEED_LIMIT = 12
@@ -46,12 +47,7 @@ _EVENT_NAMES: tuple[keys.EventKey, ...] = ("link", "status", "errors", "thermal"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument(
-        "--connect",
-        action="append",
-        metavar="ENDPOINT",
-        help=f"Zenoh endpoint of a router or gateway peer, repeatable (default: {DEFAULT_CONNECT})",
-    )
+    zclient.add_arguments(parser, what="a router or gateway peer")
     parser.add_argument("--prefix", default="", help="the deployment's key_prefix (default: none)")
     parser.add_argument(
         "--plain", action="store_true", help="plain lines even on a terminal (default: auto)"
@@ -245,23 +241,14 @@ class Inbox:
         return items
 
 
-def client_config(endpoints: list[str]) -> Any:
+def open_client(endpoints: list[str], config_file: Path | None = None) -> Any:
+    """A Zenoh client session; retries while the router is not up yet."""
     import zenoh  # noqa: PLC0415 - the CLI parser must not import Zenoh
 
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"client"')
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5("connect/endpoints", json.dumps(endpoints))
-    return conf
-
-
-def open_client(endpoints: list[str]) -> Any:
-    """A Zenoh client session; retries while the router is not up yet."""
-    import zenoh  # noqa: PLC0415
-
+    conf = zclient.client_config(endpoints, config_file)
     for attempt in range(OPEN_ATTEMPTS):
         try:
-            return zenoh.open(client_config(endpoints))
+            return zenoh.open(conf)
         except zenoh.ZError:
             if attempt == OPEN_ATTEMPTS - 1:
                 raise
@@ -347,11 +334,11 @@ def _plain_loop(board: Board, inbox: Inbox, *, out: TextIO, until: Callable[[], 
 def run(args: argparse.Namespace) -> int:
     import zenoh  # noqa: PLC0415
 
-    endpoints = args.connect or [DEFAULT_CONNECT]
     try:
-        session = open_client(endpoints)
+        session = open_client(args.connect, args.zenoh_config)
     except zenoh.ZError as exc:
-        print(f"armada watch: cannot reach {', '.join(endpoints)}: {exc}", file=sys.stderr)
+        where = zclient.endpoints_text(args.connect, args.zenoh_config)
+        print(f"armada watch: cannot reach {where}: {exc}", file=sys.stderr)
         return 1
     board = Board(prefix=args.prefix)
     inbox = Inbox()

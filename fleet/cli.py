@@ -23,7 +23,7 @@ from datetime import datetime
 from pathlib import Path
 from typing import TYPE_CHECKING, NamedTuple
 
-from armada import keys, payloads
+from armada import keys, payloads, zclient
 from fleet.errors import FleetError
 
 if TYPE_CHECKING:
@@ -32,7 +32,7 @@ if TYPE_CHECKING:
 EXIT_REFUSED = 1
 EXIT_CONFIG = 2
 EXIT_UNREACHABLE = 3
-DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
+DEFAULT_CONNECT = zclient.DEFAULT_CONNECT
 DEFAULT_TIMEOUT_S = 3.0
 #: Pause between two attempts to open the client session while the router is not up.
 RETRY_DELAY_S = 0.2
@@ -133,14 +133,7 @@ def _parameter_argument(text: str) -> str:
 
 
 def _add_connection_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument(
-        "--connect",
-        action="append",
-        default=[],
-        metavar="ENDPOINT",
-        help=f"Zenoh endpoint that reaches the fleet service, repeatable "
-        f"(default: {DEFAULT_CONNECT})",
-    )
+    zclient.add_arguments(parser, what="the fleet service")
     parser.add_argument(
         "--prefix", default="", metavar="P", help="the service's [zenoh] key_prefix (default: none)"
     )
@@ -182,32 +175,28 @@ def _add_ack_arguments(parser: argparse.ArgumentParser) -> None:
 # --- the client ----------------------------------------------------------------------------
 
 
-def _client_config(connect: Sequence[str]) -> zenoh.Config:
-    import zenoh  # noqa: PLC0415
-
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"client"')
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
-    return conf
-
-
 @contextmanager
-def client_session(connect: Sequence[str], deadline: float) -> Iterator[zenoh.Session]:
+def client_session(
+    connect: Sequence[str], deadline: float, config_file: Path | None = None
+) -> Iterator[zenoh.Session]:
     """A Zenoh client of ``connect``, retried until ``deadline`` (monotonic) while it is down."""
     import zenoh  # noqa: PLC0415
 
     from armada.router import zenoh_error_text  # noqa: PLC0415
 
-    conf = _client_config(connect)  # a bad endpoint fails here, once
+    try:
+        conf = zclient.client_config(connect, config_file)  # a bad endpoint fails here, once
+    except zenoh.ZError as exc:
+        raise RefusedError(f"cannot use the Zenoh client config: {exc}") from exc
     while True:
         try:
             session = zenoh.open(conf)
             break
         except zenoh.ZError as exc:
             if time.monotonic() + RETRY_DELAY_S >= deadline:
+                where = zclient.endpoints_text(connect, config_file)
                 raise UnreachableError(
-                    f"no Zenoh router reachable at {', '.join(connect)}: {zenoh_error_text(exc)}"
+                    f"no Zenoh router reachable at {where}: {zenoh_error_text(exc)}"
                 ) from exc
             time.sleep(RETRY_DELAY_S)
     try:
@@ -302,6 +291,7 @@ def list_alarms(
     arm: str | None,
     since: float | None,
     as_json: bool,
+    config_file: Path | None = None,
 ) -> int:
     parameters: dict[str, str] = {}
     if not active:
@@ -312,7 +302,7 @@ def list_alarms(
         parameters["since"] = f"{since:.3f}"
     deadline = time.monotonic() + timeout_s
     try:
-        with client_session(connect, deadline) as session:
+        with client_session(connect, deadline, config_file) as session:
             answers = ask(session, keys.fleet_alarms_key(prefix), parameters, deadline)
         events = [payloads.AlarmEvent.model_validate(e) for a in answers for e in json.loads(a)]
     except UnreachableError as exc:
@@ -330,11 +320,17 @@ def list_alarms(
 
 
 def acknowledge(
-    alarm_id: str, *, by: str, connect: Sequence[str], prefix: str, timeout_s: float
+    alarm_id: str,
+    *,
+    by: str,
+    connect: Sequence[str],
+    prefix: str,
+    timeout_s: float,
+    config_file: Path | None = None,
 ) -> int:
     deadline = time.monotonic() + timeout_s
     try:
-        with client_session(connect, deadline) as session:
+        with client_session(connect, deadline, config_file) as session:
             answers = ask(session, keys.fleet_ack_key(prefix), {"id": alarm_id, "by": by}, deadline)
         replies = [payloads.AckReply.decode(answer) for answer in answers]
     except UnreachableError as exc:
@@ -362,7 +358,8 @@ def _default_user() -> str:
 
 def _run_alarms(args: argparse.Namespace) -> int:
     return list_alarms(
-        connect=args.connect or [DEFAULT_CONNECT],
+        connect=args.connect,
+        config_file=args.zenoh_config,
         prefix=args.prefix,
         timeout_s=args.timeout,
         active=args.active,
@@ -376,7 +373,8 @@ def _run_ack(args: argparse.Namespace) -> int:
     return acknowledge(
         args.alarm_id,
         by=args.by or _default_user(),
-        connect=args.connect or [DEFAULT_CONNECT],
+        connect=args.connect,
+        config_file=args.zenoh_config,
         prefix=args.prefix,
         timeout_s=args.timeout,
     )

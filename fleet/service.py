@@ -39,7 +39,7 @@ from fleet.metrics import FleetSnapshot, start_metrics_server
 from fleet.rules import MAX_ACKED_BY_CHARS, AlarmEngine
 from gateway.errors import GatewayError
 from gateway.metrics import MetricsServer
-from gateway.session import build_zenoh_config
+from gateway.session import build_zenoh_config, warn_if_exposed
 
 _logger = logging.getLogger(__name__)
 
@@ -259,6 +259,7 @@ class FleetService:
         """The Zenoh session; a client waits (interruptibly) until its router is up."""
         assert self._stop is not None
         cfg = self.config.zenoh
+        warn_if_exposed(cfg, f"fleet {self.config.fleet.id}")
         attempt = 0
         while not self._stop.is_set():
             attempt += 1
@@ -269,8 +270,9 @@ class FleetService:
                     raise FleetServiceError(f"cannot open the Zenoh session: {exc}") from exc
                 level = logging.WARNING if attempt == 1 else logging.DEBUG
                 _logger.log(level, "zenoh router not reachable yet (attempt %d): %s", attempt, exc)
-            with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(self._stop.wait(), OPEN_RETRY_S)
+            with contextlib.suppress(TimeoutError):  # not wait_for: 3.11's can lose a cancel
+                async with asyncio.timeout(OPEN_RETRY_S):
+                    await self._stop.wait()
         return None
 
     def _restore(self, journal: Journal) -> None:

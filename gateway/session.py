@@ -8,6 +8,7 @@ import threading
 
 import zenoh
 
+from armada.certs import exposed_without_tls
 from gateway.config import ZenohConfig
 from gateway.errors import GatewayError
 
@@ -49,6 +50,19 @@ def build_zenoh_config(cfg: ZenohConfig) -> zenoh.Config:
 def _file_sets(conf: zenoh.Config, path: str) -> bool:
     """The config file gave ``path`` a value other than Zenoh's default."""
     return bool(conf.get_json(path) != zenoh.Config().get_json(path))
+
+
+def warn_if_exposed(cfg: ZenohConfig, who: str) -> None:
+    """One warning when the session listens beyond loopback without TLS."""
+    listen = json.loads(build_zenoh_config(cfg).get_json("listen/endpoints"))
+    endpoints = listen if isinstance(listen, list) else []
+    if exposed := exposed_without_tls([str(e) for e in endpoints]):
+        _logger.warning(
+            "%s: zenoh listens on %s beyond loopback without TLS: anyone on that network can "
+            "read and publish (see docs/security.md)",
+            who,
+            ", ".join(exposed),
+        )
 
 
 def describe_endpoints(cfg: ZenohConfig) -> str:

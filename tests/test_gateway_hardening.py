@@ -342,3 +342,18 @@ def test_a_blocked_reliable_put_of_one_arm_stalls_no_other_arm_and_queues_one_pe
     assert len(arrivals) >= 3, arrivals
     assert max(gaps) < 1.6, f"a2's link stalled for {max(gaps):.1f}s"
     assert counters.events_coalesced > 100  # what waited was one payload per key
+
+
+def test_a_listen_beyond_loopback_without_tls_is_warned_once(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    from gateway.config import ZenohConfig
+    from gateway.session import warn_if_exposed
+
+    caplog.set_level(logging.WARNING)
+    warn_if_exposed(ZenohConfig(listen=["tcp/127.0.0.1:7447"]), "gateway g")
+    warn_if_exposed(ZenohConfig(listen=["tls/0.0.0.0:7447"]), "gateway g")
+    assert not caplog.records
+    warn_if_exposed(ZenohConfig(listen=["tcp/0.0.0.0:7447", "tcp/127.0.0.1:7448"]), "gateway g")
+    [record] = caplog.records
+    assert "tcp/0.0.0.0:7447 beyond loopback without TLS" in record.getMessage()
