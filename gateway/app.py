@@ -20,6 +20,7 @@ import asyncio
 import contextlib
 import logging
 import socket
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -46,6 +47,12 @@ PERIODIC_PUBLISH_S = 1.0
 STOP_GRACE_S = 1.0
 #: The receive socket listens on every local address; the controller only knows report_ip.
 UDP_BIND_HOST = "0.0.0.0"
+#: How long another Python thread may hold the GIL while the event loop waits for it
+#: (Python's default is 5 ms). A scrape renders on a metrics thread for tens of ms; at
+#: 5 ms slices it stalls the receive path by up to 5 ms each time the loop gives up the GIL
+#: in a syscall (p99 of datagram latency 24 ms with a 100-arm scrape every second, against
+#: 1.3 ms at 0.5 ms: benchmarks/scrape_stall.py), so the loop takes it back sooner.
+GIL_SWITCH_INTERVAL_S = 0.0005
 
 _T = TypeVar("_T")
 
@@ -155,6 +162,8 @@ class Gateway:
 
     async def run(self) -> None:
         """Serve until stopped; a stop ends this within ``STOP_GRACE_S`` plus closing."""
+        if sys.getswitchinterval() > GIL_SWITCH_INTERVAL_S:  # process-wide; never raised
+            sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
         self._loop = asyncio.get_running_loop()
         self._stop = asyncio.Event()
         if self._stop_early.is_set():
