@@ -50,13 +50,21 @@ _logger = logging.getLogger(__name__)
 _READ_BYTES = 65536
 
 
-def default_push_config() -> RealtimePushConfig:
+class PushConfig(RealtimePushConfig):
+    """One arm's push config: the wire's ``get_realtime_push`` reply model, as it is now."""
+
+    def to_reply(self) -> dict[str, Any]:
+        """The ``get_realtime_push`` reply."""
+        return self.model_dump()
+
+
+def default_push_config() -> PushConfig:
     """The config after start and after a reboot: push off, the wire's defaults, no extras.
 
     ``force_coordinate`` 0 is the sensor frame, what a controller reports before any set.
     """
     defaults = SetRealtimePush(enable=False)
-    return RealtimePushConfig(
+    return PushConfig(
         cycle=defaults.cycle,
         enable=defaults.enable,
         port=defaults.port,
@@ -66,12 +74,12 @@ def default_push_config() -> RealtimePushConfig:
     )
 
 
-def applied(config: RealtimePushConfig, wanted: SetRealtimePush) -> RealtimePushConfig:
+def applied(config: PushConfig, wanted: SetRealtimePush) -> PushConfig:
     """``config`` after ``wanted``: a ``force_coordinate`` or custom key left out is kept."""
     custom = dict(config.custom or {})
     if wanted.custom is not None:
         custom.update(wanted.custom.given())
-    return RealtimePushConfig(
+    return PushConfig(
         cycle=wanted.cycle,
         enable=wanted.enable,
         port=wanted.port,
@@ -209,7 +217,7 @@ class ArmController:
             verdict = CommandReply(command=name, state=self._set_push(request))
             return orjson.dumps(verdict.model_dump())
         if name == "get_realtime_push":
-            return orjson.dumps(self.config.model_dump())
+            return orjson.dumps(self.config.to_reply())
         reply = commands.reply(name, self.spec)
         if reply is None:
             return orjson.dumps({"command": name, "state": False, "error": "unknown command"})
@@ -240,7 +248,7 @@ class ArmController:
             return False
         return address.version == 4 and (self.allow_remote or address.is_loopback)
 
-    def _config_changed(self, config: RealtimePushConfig) -> None:
+    def _config_changed(self, config: PushConfig) -> None:
         self.config = config
         self.layout = layout_for(self.spec, config)
         self._update_target()
