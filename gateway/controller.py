@@ -13,9 +13,10 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
-from typing import Any
+from typing import Any, TypeVar
 
 import orjson
+from pydantic import BaseModel, ValidationError
 
 from armada.protocol.errors import FrameTooLongError
 from armada.protocol.framing import LineFramer, encode_line
@@ -33,6 +34,10 @@ ALLOWED_COMMANDS = frozenset(
     }
 )
 _READ_SIZE = 65536
+#: Characters of a refused reply value quoted in a ControllerError's reason.
+_SHOWN_CHARS = 40
+
+_Reply = TypeVar("_Reply", bound=BaseModel)
 
 
 class ControllerError(GatewayError):
@@ -106,6 +111,15 @@ class ControllerLink:
         except (OSError, EOFError) as exc:
             raise ControllerError(self.arm_id, f"link lost during {name}: {exc!r}") from exc
 
+    async def request_as(self, command: dict[str, Any], model: type[_Reply]) -> _Reply:
+        """``request``, its reply parsed as ``model``; ControllerError when it does not fit."""
+        reply = await self.request(command)
+        try:
+            return model.model_validate(reply)
+        except ValidationError as exc:
+            reason = f"bad {command['command']} reply: {_first_problem(exc)}"
+            raise ControllerError(self.arm_id, reason) from exc
+
     async def _reply_to(self, name: str) -> dict[str, Any]:
         state_name = name.removeprefix("get_")
         while True:
@@ -133,6 +147,18 @@ class ControllerLink:
         self._writer.close()
         with contextlib.suppress(OSError, ConnectionError):
             await self._writer.wait_closed()
+
+
+def _first_problem(error: ValidationError) -> str:
+    """``enable: Input should be a valid boolean, got 'yes' (and 1 more)``."""
+    first = error.errors(include_url=False)[0]
+    where = ".".join(str(part) for part in first["loc"]) or "reply"
+    shown = repr(first["input"])
+    if len(shown) > _SHOWN_CHARS:
+        shown = shown[: _SHOWN_CHARS - 3] + "..."
+    got = "" if first["type"] == "missing" else f", got {shown}"
+    more = f" (and {error.error_count() - 1} more)" if error.error_count() > 1 else ""
+    return f"{where}: {first['msg']}{got}{more}"
 
 
 __all__ = [

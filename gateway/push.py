@@ -25,8 +25,10 @@ import time
 from dataclasses import dataclass
 from typing import Any
 
+from pydantic import BaseModel, ConfigDict, Field, StrictStr
+
 from armada.protocol.errors import FrameTooLongError
-from armada.protocol.wire import PushCustom, RealtimePushConfig, SetRealtimePush
+from armada.protocol.wire import CommandReply, PushCustom, RealtimePushConfig, SetRealtimePush
 from gateway.controller import ControllerError, ControllerLink
 from gateway.faults import FaultLatch
 from gateway.monitor import ArmMonitor, PushState, ReassertReason
@@ -35,6 +37,17 @@ _logger = logging.getLogger(__name__)
 
 #: The controller's ``Product_version`` is kept up to this many characters.
 MAX_MODEL_CHARS = 64
+
+
+class SoftwareInfo(BaseModel):
+    """The reply to ``get_arm_software_info``: the part the gateway reads.
+
+    ``{"state":"arm_software_info","Product_version":"RM75-B",...}``
+    """
+
+    model_config = ConfigDict(extra="ignore", frozen=True)
+
+    product_version: StrictStr = Field(alias="Product_version")
 
 
 @dataclass(frozen=True, slots=True)
@@ -167,13 +180,11 @@ class PushOwner:
 
     async def _read_info(self, link: ControllerLink) -> None:
         try:
-            reply = await link.request({"command": "get_arm_software_info"})
+            info = await link.request_as({"command": "get_arm_software_info"}, SoftwareInfo)
         except ControllerError as exc:
             _logger.info("arm %s: no software info (%s)", self._monitor.arm_id, exc.reason)
             return
-        model = reply.get("Product_version")
-        if isinstance(model, str):
-            self._monitor.info.model = model[:MAX_MODEL_CHARS]
+        self._monitor.info.model = info.product_version[:MAX_MODEL_CHARS]
 
     def _set_command(self) -> dict[str, Any]:
         req = self._request
@@ -192,9 +203,9 @@ class PushOwner:
         self._last_assert = time.monotonic()
         if reason is not None:
             self._monitor.counters.reassertions[reason] += 1
-        reply = await link.request(self._set_command())
-        if reply.get("state") is not True:
-            raise ControllerError(arm_id, f"controller refused set_realtime_push: {reply}")
+        verdict = await link.request_as(self._set_command(), CommandReply)
+        if not verdict.state:
+            raise ControllerError(arm_id, "controller refused set_realtime_push")
         config = await self._get_config(link)
         problem = self._mismatch(config)
         self._ours_once = True
@@ -219,13 +230,7 @@ class PushOwner:
         return f"{self._target}:{self._request.udp_port}"
 
     async def _get_config(self, link: ControllerLink) -> RealtimePushConfig:
-        reply = await link.request({"command": "get_realtime_push"})
-        try:
-            config = RealtimePushConfig.model_validate(reply)
-        except ValueError as exc:
-            raise ControllerError(
-                self._monitor.arm_id, f"bad get_realtime_push reply: {exc}"
-            ) from exc
+        config = await link.request_as({"command": "get_realtime_push"}, RealtimePushConfig)
         self._monitor.info.push_target = f"{config.ip}:{config.port}" if config.enable else ""
         return config
 
