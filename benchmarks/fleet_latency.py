@@ -70,11 +70,20 @@ from datetime import datetime
 from pathlib import Path
 from typing import Any
 
-from gateway_throughput import Sim, cpu_seconds, free_ports, machine_ticks, percentile, rss_mb
+from harness import (
+    HOST,
+    STARTUP_TIMEOUT_S,
+    Sim,
+    cpu_seconds,
+    free_ports,
+    machine_pct,
+    machine_ticks,
+    percentile,
+    rss_mb,
+)
 
 _ARMADA = Path(sys.executable).with_name("armada")
-_HOST = "127.0.0.1"
-STARTUP_TIMEOUT_S = 60.0
+_HOST = HOST
 #: after the last injection of a phase, how long the events may still take
 SETTLE_TIMEOUT_S = 10.0
 FIRST_CODE = 0x7001
@@ -410,9 +419,7 @@ class Reading:
         return used_s / (self.wall - before.wall) * 100
 
     def machine_pct(self, before: Reading) -> float:
-        busy = self.machine[0] - before.machine[0]
-        total = max(self.machine[1] - before.machine[1], 1)
-        return busy / total * 100 * (os.cpu_count() or 1)
+        return machine_pct(before.machine, self.machine)
 
 
 @dataclass
