@@ -1,7 +1,8 @@
 """Composition: N controllers, one pusher, the control channel, the scenario, the printout.
 
 ``Simulator`` runs on an asyncio loop (``async with Simulator(specs) as sim``);
-``SimulatorThread`` runs one in a background thread for synchronous tests.
+``SimulatorThread`` runs one in a background thread for synchronous tests, through
+anyio's blocking portal (the one thread bridge).
 """
 
 from __future__ import annotations
@@ -9,15 +10,16 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import functools
 import logging
 import signal
 import sys
-import threading
 import time
 from collections.abc import Coroutine, Sequence
 from pathlib import Path
-from types import TracebackType
 from typing import Any, TextIO
+
+from anyio.from_thread import BlockingPortal, start_blocking_portal
 
 from simulator.control import ControlServer
 from simulator.controller import ArmController
@@ -36,7 +38,12 @@ _logger = logging.getLogger(__name__)
 
 
 class Simulator:
-    """Simulated controllers on ``host``; arm i listens on ``base_port + i`` (0: ephemeral)."""
+    """Simulated controllers on ``host``; arm i listens on ``base_port + i`` (0: ephemeral).
+
+    The constructor checks the arguments and reads the scenario; ``async with`` binds
+    every port and starts the pusher, and undoes exactly that on exit, also when one
+    step of the start fails.
+    """
 
     def __init__(
         self,
@@ -67,42 +74,36 @@ class Simulator:
         self.control: ControlServer | None = None
         self.started_s = 0.0
         self._tasks: list[asyncio.Task[None]] = []
+        self._running: contextlib.AsyncExitStack | None = None
 
     async def __aenter__(self) -> Simulator:
-        await self.start()
-        return self
-
-    async def __aexit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        await self.stop()
-
-    async def start(self) -> None:
-        self.started_s = time.monotonic()
-        for index, spec in enumerate(self.specs):
-            port = self.base_port + index if self.base_port else 0
-            arm = ArmController(
-                spec,
-                index=index,
-                host=self.host,
-                port=port,
-                start_s=self.started_s,
-                allow_remote=self._allow_remote,
-            )
-            self.arms.append(arm)
-            await arm.start()
-        if self.control_port is not None:
-            self.control = ControlServer(self, host="127.0.0.1", port=self.control_port)
-            await self.control.start()
-        self.pusher = Pusher(self.arms)
-        self._spawn(self.pusher.run(), "pusher")
-        if self.events:
-            self._spawn(self._play_scenario(), "scenario")
-        if self._printout is not None:
-            self._spawn(self._print_loop(self._printout), "printout")
+        if self._running is not None:
+            raise SimulatorError("this simulator is running already")
+        async with contextlib.AsyncExitStack() as stack:
+            self.started_s = time.monotonic()
+            self.arms = []
+            for index, spec in enumerate(self.specs):
+                port = self.base_port + index if self.base_port else 0
+                arm = ArmController(
+                    spec,
+                    index=index,
+                    host=self.host,
+                    port=port,
+                    start_s=self.started_s,
+                    allow_remote=self._allow_remote,
+                )
+                self.arms.append(await stack.enter_async_context(arm))
+            if self.control_port is not None:
+                control = ControlServer(self, host="127.0.0.1", port=self.control_port)
+                self.control = await stack.enter_async_context(control)
+            stack.push_async_callback(self._cancel_tasks)
+            self.pusher = Pusher(self.arms)
+            self._spawn(self.pusher.run(), "pusher")
+            if self.events:
+                self._spawn(self._play_scenario(), "scenario")
+            if self._printout is not None:
+                self._spawn(self._print_loop(self._printout), "printout")
+            self._running = stack.pop_all()
         _logger.info(
             "simulating %d arms on %s ports %s",
             len(self.arms),
@@ -110,18 +111,20 @@ class Simulator:
             ",".join(str(a.tcp_port) for a in self.arms[:8])
             + ("..." if len(self.arms) > 8 else ""),
         )
+        return self
 
-    async def stop(self) -> None:
-        for task in self._tasks:
+    async def __aexit__(self, *exc_info: object) -> None:
+        running, self._running = self._running, None
+        if running is not None:
+            await running.aclose()
+
+    async def _cancel_tasks(self) -> None:
+        tasks, self._tasks = self._tasks, []
+        for task in tasks:
             task.cancel()
-        for task in self._tasks:
+        for task in tasks:
             with contextlib.suppress(asyncio.CancelledError):
                 await task
-        self._tasks.clear()
-        if self.control is not None:
-            await self.control.stop()
-        for arm in self.arms:
-            await arm.stop()
 
     def _spawn(self, coro: Coroutine[Any, Any, None], name: str) -> None:
         task = asyncio.get_running_loop().create_task(coro, name=f"simulator.{name}")
@@ -190,16 +193,15 @@ class SimulatorThread:
     """A ``Simulator`` on its own event loop in a background thread.
 
     ``with SimulatorThread(specs, base_port=0) as sim: sim.arms[0].tcp_port``;
-    ``inject`` is thread-safe and raises FaultError like ``Simulator.inject``.
+    ``inject`` is thread-safe and raises FaultError like ``Simulator.inject``. The
+    thread and its loop are anyio's blocking portal; the simulator runs in it as an
+    async context manager, entered by ``start`` and left by ``stop``.
     """
 
     def __init__(self, specs: Sequence[ArmSpec], **options: Any) -> None:
         self._simulator = Simulator(specs, **options)
-        self._loop: asyncio.AbstractEventLoop | None = None
-        self._stopping: asyncio.Event | None = None
-        self._ready = threading.Event()
-        self._error: BaseException | None = None
-        self._thread = threading.Thread(target=self._run, name="simulator", daemon=True)
+        self._portal: BlockingPortal | None = None
+        self._running = contextlib.ExitStack()
 
     @property
     def arms(self) -> list[ArmController]:
@@ -213,59 +215,29 @@ class SimulatorThread:
         self.start()
         return self
 
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
+    def __exit__(self, *exc_info: object) -> None:
         self.stop()
 
-    def start(self, timeout_s: float = 10.0) -> None:
-        """Start the thread and wait until every port is bound (no-op when started)."""
-        if self._thread.ident is not None:
+    def start(self) -> None:
+        """Start the thread and wait until every port is bound (no-op when running)."""
+        if self._portal is not None:
             return
-        self._thread.start()
-        if not self._ready.wait(timeout_s):
-            raise SimulatorError(f"simulator did not start within {timeout_s} s")
-        if self._error is not None:
-            raise self._error
+        with contextlib.ExitStack() as stack:
+            portal = stack.enter_context(start_blocking_portal(name="simulator"))
+            stack.enter_context(portal.wrap_async_context_manager(self._simulator))
+            self._portal, self._running = portal, stack.pop_all()
 
-    def stop(self, timeout_s: float = 5.0) -> None:
-        loop, stopping = self._loop, self._stopping
-        if loop is not None and stopping is not None and not loop.is_closed():
-            with contextlib.suppress(RuntimeError):
-                loop.call_soon_threadsafe(stopping.set)
-        self._thread.join(timeout_s)
+    def stop(self) -> None:
+        """Stop the simulator and end its thread (no-op when not running)."""
+        self._portal = None
+        self._running.close()
 
     def inject(self, arm: int | str, kind: str, **params: Any) -> None:
         """Apply a fault on the simulator's loop and wait until it is applied."""
-        if self._loop is None:
+        portal = self._portal
+        if portal is None:
             raise SimulatorError("simulator not running")
-
-        async def apply() -> None:
-            self._simulator.inject(arm, kind, **params)
-
-        asyncio.run_coroutine_threadsafe(apply(), self._loop).result(timeout=5.0)
-
-    def _run(self) -> None:
-        asyncio.run(self._main())
-
-    async def _main(self) -> None:
-        self._loop = asyncio.get_running_loop()
-        self._stopping = asyncio.Event()
-        try:
-            await self._simulator.start()
-        except BaseException as exc:
-            self._error = exc
-            self._ready.set()
-            await self._simulator.stop()
-            return
-        self._ready.set()
-        try:
-            await self._stopping.wait()
-        finally:
-            await self._simulator.stop()
+        portal.call(functools.partial(self._simulator.inject, arm, kind, **params))
 
 
 _EXIT_USAGE = 2

@@ -36,7 +36,7 @@ class Controllable(Protocol):
 
 
 class ControlServer:
-    """Serves the control channel for one simulator."""
+    """Serves the control channel for one simulator while in ``async with``."""
 
     def __init__(self, target: Controllable, *, host: str, port: int) -> None:
         self._target = target
@@ -45,19 +45,21 @@ class ControlServer:
         self._server: asyncio.Server | None = None
         self._writers: set[asyncio.StreamWriter] = set()
 
-    async def start(self) -> None:
+    async def __aenter__(self) -> ControlServer:
         self._server = await asyncio.start_server(
             self._serve, self._host, self.port, limit=MAX_CONTROL_LINE
         )
         self.port = self._server.sockets[0].getsockname()[1]
+        return self
 
-    async def stop(self) -> None:
-        if self._server is not None:
-            self._server.close()
+    async def __aexit__(self, *exc_info: object) -> None:
+        server, self._server = self._server, None
+        if server is not None:
+            server.close()
         for writer in list(self._writers):
             writer.close()
-        if self._server is not None:
-            await self._server.wait_closed()
+        if server is not None:
+            await server.wait_closed()
 
     async def _serve(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         self._writers.add(writer)

@@ -131,9 +131,8 @@ class ArmController:
         self._clients: list[tuple[asyncio.StreamWriter, str]] = []
         self._server: asyncio.Server | None = None
         self._reboot_task: asyncio.Task[None] | None = None
-        self.udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.udp.setblocking(False)
-        self.udp.bind((host, 0))
+        #: the pusher's send socket, bound to ``host`` while the arm runs (``async with``)
+        self.udp: socket.socket | None = None
 
     @property
     def commands_received(self) -> list[str]:
@@ -147,19 +146,34 @@ class ArmController:
 
     # --- life cycle ------------------------------------------------------------------
 
-    async def start(self) -> None:
-        self._server = await asyncio.start_server(
-            self._serve, self.host, self.tcp_port, limit=MAX_LINE_BYTES * 2
-        )
-        self.tcp_port = self._server.sockets[0].getsockname()[1]
+    async def __aenter__(self) -> ArmController:
+        """Bind the UDP send socket and listen on TCP; undone as far as done if one fails."""
+        udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            udp.setblocking(False)
+            udp.bind((self.host, 0))
+            await self._listen()
+        except BaseException:
+            udp.close()
+            raise
+        self.udp = udp
+        return self
 
-    async def stop(self) -> None:
+    async def __aexit__(self, *exc_info: object) -> None:
         if self._reboot_task is not None:
             self._reboot_task.cancel()
             with contextlib.suppress(asyncio.CancelledError):
                 await self._reboot_task
         await self._close_server()
-        self.udp.close()
+        udp, self.udp = self.udp, None
+        if udp is not None:
+            udp.close()
+
+    async def _listen(self) -> None:
+        self._server = await asyncio.start_server(
+            self._serve, self.host, self.tcp_port, limit=MAX_LINE_BYTES * 2
+        )
+        self.tcp_port = self._server.sockets[0].getsockname()[1]
 
     async def _close_server(self) -> None:
         server, self._server = self._server, None
@@ -335,7 +349,7 @@ class ArmController:
     async def _reopen(self) -> None:
         for _ in range(50):
             try:
-                await self.start()
+                await self._listen()
                 return
             except OSError as exc:  # the port may linger a moment
                 _logger.debug("arm %d: rebind failed: %s", self.index, exc)

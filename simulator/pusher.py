@@ -78,8 +78,8 @@ class Pusher:
         rng = self._rng
         dumps = orjson.dumps
         for arm in self._arms:
-            target = arm.send_target
-            if target is None or tick % arm.config.cycle:
+            target, udp = arm.send_target, arm.udp
+            if target is None or udp is None or tick % arm.config.cycle:
                 continue
             faults = arm.faults
             payload = dumps(arm.signals.datagram(now_s, arm.layout, faults))
@@ -90,7 +90,7 @@ class Pusher:
                 payload = corrupt(payload, faults.corrupt_mode, rng)
                 arm.datagrams_corrupted += 1
             try:
-                arm.udp.sendto(payload, target)
+                udp.sendto(payload, target)
             except OSError:  # ECONNREFUSED, EAGAIN, ...: count it, never stop the loop
                 arm.send_errors += 1
                 continue

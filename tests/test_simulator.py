@@ -2,19 +2,22 @@
 
 from __future__ import annotations
 
+import asyncio
 import json
 import math
 import socket
+import threading
 import time
 from collections.abc import Iterator
 from typing import Any
 
 import orjson
+import psutil
 import pytest
 
 from armada.protocol import decode_datagram
 from armada.protocol.wire import CommandReply, RealtimePushConfig, SetRealtimePush
-from simulator import ArmSpec, SimulatorThread
+from simulator import ArmController, ArmSpec, Simulator, SimulatorError, SimulatorThread
 from simulator.faults import FaultState, TemperatureRamp
 from simulator.signals import Layout, SignalModel, layout_for
 from simulator.spec import FIRMWARES, SECTIONS, Firmware
@@ -576,3 +579,79 @@ def test_simulator_thread_stops_quickly() -> None:
     with pytest.raises(OSError):
         Client(sim.arms[1].tcp_port)
     client.close()
+
+
+def inet_sockets() -> int:
+    return len(psutil.Process().net_connections(kind="inet"))
+
+
+def test_constructors_start_nothing() -> None:
+    threads, sockets = threading.active_count(), inet_sockets()
+    sim = SimulatorThread([ArmSpec()] * 3, base_port=0, control_port=0)
+    arm = ArmController(ArmSpec(), index=0, host="127.0.0.1", port=0, start_s=0.0)
+    assert (threading.active_count(), inet_sockets()) == (threads, sockets)
+    assert sim.arms == []
+    assert arm.udp is None
+    sim.stop()  # not started: nothing to stop
+    with pytest.raises(SimulatorError, match="not running"):
+        sim.inject(0, "clear")
+
+
+def _port_pair() -> tuple[int, socket.socket]:
+    """A free port P and a listening socket on P + 1, both on 127.0.0.1."""
+    for _ in range(50):
+        blocker = socket.socket()
+        blocker.bind(("127.0.0.1", 0))
+        blocker.listen()
+        base = blocker.getsockname()[1] - 1
+        with socket.socket() as probe:
+            try:
+                probe.bind(("127.0.0.1", base))
+            except OSError:
+                blocker.close()
+                continue
+        return base, blocker
+    raise AssertionError("no two adjacent free ports")
+
+
+def test_a_start_that_fails_halfway_undoes_what_it_did() -> None:
+    threads, sockets = threading.active_count(), inet_sockets()
+    base, blocker = _port_pair()  # arm 1's port is taken: arm 0 is up when it fails
+
+    simulator = Simulator([ArmSpec()] * 3, base_port=base, control_port=0)  # kept alive
+
+    async def enter() -> None:
+        async with simulator:
+            raise AssertionError("arm 1 cannot listen")
+
+    with pytest.raises(OSError):
+        asyncio.run(enter())
+    sim = SimulatorThread([ArmSpec()] * 3, base_port=base)
+    with pytest.raises(OSError):
+        sim.start()
+    blocker.close()
+    assert (threading.active_count(), inet_sockets()) == (threads, sockets)
+    assert all(arm.udp is None for arm in simulator.arms)
+    with socket.socket() as again:  # arm 0 had listened on base: released
+        again.bind(("127.0.0.1", base))
+    with pytest.raises(SimulatorError, match="not running"):
+        sim.inject(0, "clear")
+
+
+def test_a_simulator_runs_once_at_a_time_and_again_after_it_stopped() -> None:
+    async def main() -> None:
+        simulator = Simulator([ArmSpec()], base_port=0)
+        async with simulator:
+            with pytest.raises(SimulatorError, match="running already"):
+                await simulator.__aenter__()
+            first_port = simulator.arms[0].tcp_port
+        assert simulator.arms[0].udp is None
+        async with simulator:
+            assert len(simulator.arms) == 1
+            reader, writer = await asyncio.open_connection("127.0.0.1", simulator.arms[0].tcp_port)
+            writer.write(b'{"command":"get_install_pose"}\r\n')
+            assert b"install_pose" in await reader.readline()
+            writer.close()
+        assert first_port > 0
+
+    asyncio.run(main())
