@@ -64,6 +64,8 @@ class ArmReceiver:
         self._sock: socket.socket | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._refresh_pending = False
+        #: datagrams to read at the next wake-up (adapts to how many are queued)
+        self._batch = 1
         self._faults = FaultLatch(_logger, f"arm {monitor.arm_id}: publishing a datagram")
 
     def open(self, *, bind_host: str, port: int) -> int:
@@ -89,17 +91,24 @@ class ArmReceiver:
             self._sock = None
 
     def _on_readable(self) -> None:
+        """Read up to ``_batch`` datagrams: as many as were queued last time, doubled when
+        all of them were there (up to ``MAX_BATCH``). A read that finds the queue empty
+        costs a syscall and an exception; at one datagram per wake-up (many arms, each at
+        200 Hz) this reads one and stops, and the selector wakes us again if more came."""
         sock = self._sock
         assert sock is not None
-        for _ in range(MAX_BATCH):
+        limit = self._batch
+        for count in range(limit):
             try:
                 data, addr = sock.recvfrom(_MAX_DATAGRAM)
             except (BlockingIOError, InterruptedError):
+                self._batch = max(1, count)
                 return
             except OSError:  # ICMP errors of relay sends surface here (ECONNREFUSED)
                 self._monitor.counters.relay_errors += 1
                 continue
             self.datagram_received(data, addr, time.time())
+        self._batch = min(2 * limit, MAX_BATCH)
 
     def datagram_received(self, data: bytes, addr: tuple[str, int], ts: float) -> None:
         """One datagram, ``ts`` the wall-clock time it was read from the socket."""
