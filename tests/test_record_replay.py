@@ -305,12 +305,12 @@ def _flood(session: zenoh.Session, child: Child, until_bytes: int, timeout_s: fl
     block = zenoh.CongestionControl.BLOCK  # paced by the recorder: nothing lost on the way
     pub = session.declare_publisher(keys.arm_key("a1", "state"), congestion_control=block)
     matched(pub)
-    filler = os.urandom(600).hex()  # 1.2 kB that zstd cannot squeeze away
     seq = 0
     deadline = time.monotonic() + timeout_s
     while child.proc.poll() is None and time.monotonic() < deadline:
         for _ in range(200):
-            body = b'{"arm":"a1","ts":%r,"seq":%d,"x":"%s"}' % (time.time(), seq, filler.encode())
+            filler = os.urandom(300).hex().encode()  # 600 bytes that zstd cannot squeeze away
+            body = b'{"arm":"a1","ts":%r,"seq":%d,"x":"%s"}' % (time.time(), seq, filler)
             pub.put(body)
             seq += 1
         if _written_bytes(child) >= until_bytes:
@@ -662,3 +662,70 @@ def test_a_full_disk_ends_the_raw_recording_at_its_last_chunk(tmp_path: Path) ->
     assert path.stat().st_size <= limit
     messages, cut = stream_messages(path)
     assert isinstance(cut, EndOfFile) and len(messages) > 1000
+
+
+def _small_recording(path: Path, prefix: str) -> list[bytes]:
+    """A file as ``armada record --prefix`` writes it: joints 0.1 s apart, a token, a derived."""
+    sink = record.McapSink(path=path, prefix=prefix)
+    sink.open()
+    key = keys.arm_key("a1", "joints", prefix)
+    channel = sink.channel_for(key, record.KIND_SAMPLE)
+    token = sink.channel_for(keys.alive_key("a1", prefix), record.KIND_LIVELINESS)
+    derived = sink.derived_channel(record.ACTIVE_ALARMS_TOPIC, record.active_alarms_schema())
+    start_ns = 1_800_000_000 * 10**9
+    sink.write(token, b'{"alive":true}', start_ns, start_ns)
+    sink.write(derived, b'{"alarms":[],"count":0}', start_ns, start_ns)
+    bodies = [joints("a1", seq, 1_800_000_000.0 + seq / 10).encode() for seq in range(11)]
+    for seq, body in enumerate(bodies):
+        at_ns = start_ns + seq * 10**8
+        sink.write(channel, body, at_ns, at_ns)
+    sink.close()
+    return bodies
+
+
+def test_replay_moves_keys_to_another_prefix_keeps_time_and_loops(tmp_path: Path) -> None:
+    path = tmp_path / "site.mcap"
+    bodies = _small_recording(path, "site-a")
+    port = free_tcp_port()
+    got: list[tuple[str, bytes, float]] = []
+    tokens: list[str] = []
+    with peer(port) as session:
+        subscriber = session.declare_subscriber(
+            "**", lambda s: got.append((str(s.key_expr), s.payload.to_bytes(), time.monotonic()))
+        )
+        liveliness = session.liveliness().declare_subscriber(
+            "replay/arm/*/alive",
+            lambda s: tokens.append(
+                f"{'PUT' if s.kind == zenoh.SampleKind.PUT else 'DEL'}:{s.key_expr}"
+            ),
+        )
+        options = ["--key-prefix", "replay", "--speed", "2", "--loop"]
+        replay = Child(
+            [*ARMADA, "replay", str(path), "--connect", f"tcp/127.0.0.1:{port}", *options]
+        )
+        try:
+            wait_until(lambda: len(got) >= 3 * len(bodies), 15, "three passes")
+            assert replay.stop() == 0, replay.stderr.text()
+        finally:
+            replay.stop(signal.SIGKILL)
+        subscriber.undeclare()
+        liveliness.undeclare()
+    assert {key for key, _, _ in got} == {"replay/arm/a1/joints"}  # no derived, no site-a
+    first = [data for _, data, _ in got[: len(bodies)]]
+    assert first == bodies and [d for _, d, _ in got[len(bodies) : 2 * len(bodies)]] == bodies
+    span_s = got[len(bodies) - 1][2] - got[0][2]
+    assert 0.4 <= span_s < 0.9  # 1 s of recording at speed 2
+    assert tokens[0] == "PUT:replay/arm/a1/alive" and "DEL:replay/arm/a1/alive" in tokens
+
+
+def test_record_stops_after_its_duration_with_a_valid_file(tmp_path: Path) -> None:
+    port, out = free_tcp_port(), tmp_path / "short.mcap"
+    with peer(port):
+        options = ["--out", str(out), "--duration", "0.5", "--keys", "nothing/here"]
+        child = Child([*ARMADA, "record", "--connect", f"tcp/127.0.0.1:{port}", *options])
+        assert child.proc.wait(STOP_TIMEOUT_S) == 0, child.stderr.text()
+    assert "recorded 0 samples on 0 channels" in child.stderr.text()
+    with out.open("rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None and summary.statistics is not None
+    assert summary.statistics.message_count == 0
