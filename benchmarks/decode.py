@@ -3,8 +3,9 @@
     .venv/bin/python benchmarks/decode.py [--runs N] [--batch N]
 
 Figures: (a) ``orjson.loads`` of the legacy 7-joint sample, (b) ``decode_datagram`` of the
-same bytes, (c) decode plus reading every section, (d) (b) and (c) for a ~1.7 KB
-current-format 7-joint datagram with ``rm_plus_*``. Each figure is the median over
+same bytes (msgspec on the hot path), (b') ``decode_datagram_reference`` (pydantic alone,
+the decoder before msgspec), (c) decode plus reading every section, (d) the same for a
+~1.7 KB current-format 7-joint datagram with ``rm_plus_*``. Each figure is the median over
 ``--runs`` batches of ``--batch`` calls timed with ``time.perf_counter_ns``; ratios are to
 (a). The target is (b) within 4x of (a).
 """
@@ -23,7 +24,7 @@ from pathlib import Path
 
 import orjson
 
-from armada.protocol.decode import decode_datagram
+from armada.protocol.decode import decode_datagram, decode_datagram_reference
 
 DATA_DIR = Path(__file__).resolve().parent.parent / "tests" / "data"
 LEGACY_7DOF = DATA_DIR / "legacy-7dof.json"
@@ -88,6 +89,7 @@ def main(argv: list[str] | None = None) -> int:
         data = path.read_bytes()
         loads_us = time_it(partial(orjson.loads, data))
         decode_us = time_it(partial(decode_datagram, data))
+        reference_us = time_it(partial(decode_datagram_reference, data))
         read_us = time_it(partial(read_everything, data))
         if path is LEGACY_7DOF:
             legacy_loads_us, decode_ratio = loads_us, decode_us / loads_us
@@ -95,6 +97,7 @@ def main(argv: list[str] | None = None) -> int:
         for label, micros in (
             ("orjson.loads", loads_us),
             ("decode_datagram", decode_us),
+            ("  pydantic alone (reference)", reference_us),
             ("decode + read every section", read_us),
         ):
             print(

@@ -177,7 +177,7 @@ class ArmPublisher:
         self._error_signature: tuple[Any, ...] | None = None
         self._errors_body = b'{"ok":true,"errors":[]}'
         self._status: str | None = None
-        self._summary_key: tuple[int, str, str | None] | None = None
+        self._summary_key: tuple[int, bool, str | None] | None = None
         self._summary = b""
         self._token: zenoh.LivelinessToken | None = None
         self._queryable: zenoh.Queryable[None] | None = None
@@ -233,7 +233,7 @@ class ArmPublisher:
         if errors_changed:
             self._error_signature = signature
             self._errors_body = orjson.dumps(payloads.errors_body(state))
-        summary_key = (state.dof, state.firmware_format, state.status)
+        summary_key = (state.dof, "err" in state.raw, state.status)  # "err": current format
         if summary_key != self._summary_key:  # changes with the status, not per datagram
             self._summary_key = summary_key
             self._summary = payloads.encode_summary(state)

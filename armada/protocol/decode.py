@@ -420,7 +420,7 @@ def _checked(raw: DatagramWire) -> ArmState:
     """What the schema cannot say: equal joint counts, an error field of either generation."""
     js = raw["joint_status"]
     arrays = cast("dict[str, list[int]]", js)  # every key left in js is a joint array
-    if len({len(values) for values in arrays.values()}) != 1:
+    if len(set(map(len, arrays.values()))) != 1:
         dof = len(js["joint_position"])
         for key in _JOINT_KEYS:
             values = js.get(key)
