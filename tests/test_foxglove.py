@@ -75,7 +75,7 @@ def test_a_foxglove_client_gets_an_arms_joints_as_the_simulator_sent_them() -> N
             try:
                 view.stderr.wait_for("serving")
                 events = run_client(f"ws://127.0.0.1:{ws_port}", "/arm/a1/joints", 5)
-                assert view.stop() == 0, view.stderr.text()
+                assert view.stop(timeout_s=10) == 0, view.stderr.text()
             finally:
                 view.kill()
             last = sim.arms[0].last_datagram
