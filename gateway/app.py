@@ -37,7 +37,12 @@ from gateway.monitor import ArmMonitor, PushState
 from gateway.publisher import CLOSE_FLUSH_S, ArmPublisher
 from gateway.push import PushOwner, PushPolicy, PushRequest
 from gateway.receiver import ArmReceiver
-from gateway.session import ZenohSessionError, describe_endpoints, open_session
+from gateway.session import (
+    ZenohSessionError,
+    describe_endpoints,
+    open_session,
+    warn_if_exposed,
+)
 
 _logger = logging.getLogger(__name__)
 
@@ -191,6 +196,7 @@ class Gateway:
                 return
             raise
         _logger.info("zenoh %s", describe_endpoints(self.config.zenoh))
+        warn_if_exposed(self.config.zenoh, f"gateway {self.config.gateway.id}")
         try:
             await self._serve(session)
         finally:
@@ -219,6 +225,7 @@ class Gateway:
             [arm.monitor for arm in self.arms.values()],
             host=metrics.listen_host,
             port=metrics.listen_port,
+            web_config=metrics.web_config,
         )
         self.metrics_port = self._metrics.port
         _logger.info(

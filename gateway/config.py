@@ -40,8 +40,10 @@ from pydantic import (
 )
 from pydantic_core import ErrorDetails, PydanticCustomError
 
+from armada.protocol.units import PUSH_CYCLE_S
 from armada.protocol.wire import PushCustom
 from gateway.errors import ConfigError, ConfigProblem
+from gateway.push import PushPolicy
 from gateway.webconfig import WebConfigError, load_web_config
 
 _logger = logging.getLogger(__name__)
@@ -50,8 +52,10 @@ _logger = logging.getLogger(__name__)
 CUSTOM_SWITCHES: tuple[str, ...] = tuple(PushCustom.model_fields)
 #: Transports accepted in Zenoh endpoints (``<proto>/<host>:<port>``).
 ZENOH_PROTOCOLS = frozenset({"tcp", "udp", "tls", "quic", "ws"})
-#: Push period of ``cycle = 1``.
-CYCLE_PERIOD_S = 0.005
+#: Push period of ``cycle = 1`` (the protocol's unit).
+CYCLE_PERIOD_S = PUSH_CYCLE_S
+#: The push owner's timing defaults are its own; the config's defaults are read from them.
+_POLICY = PushPolicy()
 
 # Ranges of every duration (seconds, inclusive), documented in config/gateway.example.toml
 # and docs/gateway.md "Limits and defaults". Beyond them a config cannot work: a check
@@ -286,16 +290,22 @@ class GatewaySection(_Section):
     id: GatewayId = Field(default_factory=socket.gethostname, validate_default=True)
     #: How often each arm's push target is re-read with ``get_realtime_push``.
     check_interval_s: float = Field(
-        default=5.0,
+        default=_POLICY.check_interval_s,
         ge=CHECK_INTERVAL_RANGE_S[0],
         le=CHECK_INTERVAL_RANGE_S[1],
         alias="check_interval",
     )
     connect_timeout_s: float = Field(
-        default=2.0, ge=TIMEOUT_RANGE_S[0], le=TIMEOUT_RANGE_S[1], alias="connect_timeout"
+        default=_POLICY.connect_timeout_s,
+        ge=TIMEOUT_RANGE_S[0],
+        le=TIMEOUT_RANGE_S[1],
+        alias="connect_timeout",
     )
     reply_timeout_s: float = Field(
-        default=1.0, ge=TIMEOUT_RANGE_S[0], le=TIMEOUT_RANGE_S[1], alias="reply_timeout"
+        default=_POLICY.reply_timeout_s,
+        ge=TIMEOUT_RANGE_S[0],
+        le=TIMEOUT_RANGE_S[1],
+        alias="reply_timeout",
     )
 
 
