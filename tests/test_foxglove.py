@@ -17,7 +17,7 @@ from typing import Any
 
 import pytest
 from fleet_support import REPO, ArmadaProcess, wait_until
-from gateway_support import free_tcp_port, gateway_config
+from gateway_support import free_tcp_port, gateway_config, zenoh_client
 
 from armada import keys, payloads
 from armada.foxglove_view import parse_listen
@@ -42,17 +42,38 @@ def node_client() -> list[str]:
     return [node, str(CLIENT / "client.mjs")]
 
 
-def run_client(url: str, topic: str, count: int) -> list[dict[str, Any]]:
+def run_client(
+    url: str, topic: str, count: int, *, timeout_ms: int = 15000, ok_codes: tuple[int, ...] = (0,)
+) -> list[dict[str, Any]]:
     done = subprocess.run(
-        [*node_client(), url, topic, str(count), "15000"],
+        [*node_client(), url, topic, str(count), str(timeout_ms)],
         capture_output=True,
         text=True,
         timeout=30,
         check=False,
     )
     events = [json.loads(line) for line in done.stdout.splitlines() if line.strip()]
-    assert done.returncode == 0, (done.stderr, events[-3:])
+    assert done.returncode in ok_codes, (done.stderr, events[-3:])
     return events
+
+
+ALARM = payloads.AlarmEvent(
+    id="0123456789abcdef",
+    arm="a1",
+    kind="arm_error",
+    state="raised",
+    severity="critical",
+    code=0x100D,
+    hex="0x100D",
+    text="collision detected",
+    raised_at=1_800_000_000.0,
+)
+
+
+def _advertised(ws_port: int) -> str:
+    """The topics a client is told of, as one string (a client that only lists them)."""
+    events = run_client(f"ws://127.0.0.1:{ws_port}", "-", 0, timeout_ms=1000, ok_codes=(0, 2))
+    return " ".join(c["topic"] for e in events if e["event"] == "advertise" for c in e["channels"])
 
 
 def test_listen_addresses_are_checked() -> None:
@@ -74,6 +95,9 @@ def test_a_foxglove_client_gets_an_arms_joints_as_the_simulator_sent_them() -> N
             view = ArmadaProcess(["foxglove", "--connect", connect, "--listen", listen])
             try:
                 view.stderr.wait_for("serving")
+                with zenoh_client(zenoh_port) as session:  # an alarm event, as the fleet's
+                    session.put(keys.fleet_alarm_key("a1", "arm_error"), ALARM.encode())
+                    wait_until(lambda: "alarm" in _advertised(ws_port), 10, "the alarm channel")
                 events = run_client(f"ws://127.0.0.1:{ws_port}", "/arm/a1/joints", 5)
                 assert view.stop(timeout_s=10) == 0, view.stderr.text()
             finally:
@@ -86,6 +110,11 @@ def test_a_foxglove_client_gets_an_arms_joints_as_the_simulator_sent_them() -> N
     assert events[0]["name"].startswith("armada")
     advertised = {c["topic"]: c for e in events if e["event"] == "advertise" for c in e["channels"]}
     assert "/arm/a1/joints" in advertised and "/arm/a1/state" in advertised
+    alarms = advertised["/fleet/alarms/a1/arm_error"]
+    assert json.loads(alarms["schema"])["title"] == "armada.payloads.AlarmEvent"
+    assert (
+        json.loads(advertised["/fleet/active_alarms"]["schema"])["title"] == "armada.ActiveAlarms"
+    )
     joints = advertised["/arm/a1/joints"]
     assert (joints["encoding"], joints["schemaEncoding"]) == ("json", "jsonschema")
     assert json.loads(joints["schema"]) == json_schema(payloads.Joints)
