@@ -301,7 +301,10 @@ class McapSink:
         self._stream: IO[bytes] | None = None
         self._writer: Writer | None = None
         self._pending_bytes = 0
+        self._pending_messages = 0
         self._pending_since = 0.0
+        #: messages in complete chunks handed to the OS (what a cut file keeps)
+        self.messages_on_disk = 0
 
     def open(self, *, overwrite: bool = False) -> None:
         self._stream = open(self.path, "wb" if overwrite else "xb")  # noqa: SIM115 - closed in close()
@@ -337,6 +340,7 @@ class McapSink:
     def write(self, channel_id: int, data: bytes, log_ns: int, publish_ns: int) -> None:
         writer = self._require()
         writer.add_message(channel_id, log_ns, data, publish_ns)
+        self._pending_messages += 1
         if not self._pending_bytes:
             self._pending_since = time.monotonic()
         self._pending_bytes += len(data) + 31  # the message record's own fields
@@ -356,6 +360,8 @@ class McapSink:
             self._fail(exc)
             raise
         self._pending_bytes = 0
+        self.messages_on_disk += self._pending_messages
+        self._pending_messages = 0
         self.bytes_written = stream.tell()
 
     def _fail(self, exc: OSError) -> None:
@@ -619,7 +625,7 @@ def _summary(args: argparse.Namespace, recorder: Recorder, started: float) -> in
     if recorder.error is not None:
         print(
             f"armada record: {args.out}: {recorder.error}; the file is readable up to its "
-            "last complete chunk",
+            f"last complete chunk ({sink.messages_on_disk} samples)",
             file=sys.stderr,
         )
         return 1

@@ -363,6 +363,7 @@ def test_a_full_disk_stops_the_recording_and_leaves_a_readable_file(tmp_path: Pa
     messages, cut = stream_messages(out)
     assert isinstance(cut, EndOfFile)  # cut back to a record boundary: nothing half-written
     assert len(messages) > 500
+    assert f"last complete chunk ({len(messages)} samples)" in text
     _assert_contiguous(messages)
 
 
