@@ -147,8 +147,7 @@ def test_reboot_reestablishes_the_push() -> None:
         wait_for(lambda: streaming(gateway), timeout_s=15, what="streaming again")
         assert monitor.counters.reassertions["reconnect"] >= 1
         before = monitor.counters.datagrams
-        time.sleep(0.3)
-        assert monitor.counters.datagrams > before
+        wait_for(lambda: monitor.counters.datagrams > before + 10, what="datagrams again")
 
 
 def test_takeover_is_reasserted_then_conflict_backs_off() -> None:
@@ -186,7 +185,8 @@ def test_datagrams_from_another_source_are_dropped_and_counted() -> None:
         with zenoh_client(port) as session:
             got = Collector()
             sub = session.declare_subscriber("arm/a1/joints", got)
-            time.sleep(0.3)
+            matched = arm.publisher._matching  # the gateway knows of the subscriber
+            wait_for(lambda: matched["joints"], what="the subscriber reaching the gateway")
             sent = sim.arms[0].last_datagram
             assert sent is not None
             with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as spoof:
@@ -213,7 +213,7 @@ def test_relay_targets_get_identical_bytes() -> None:
             decoded = [decode_datagram(d) for d in received]  # every relayed datagram is whole
             assert all(d.dof == 7 for d in decoded)
             sim.inject(0, "stop_push")
-            time.sleep(0.3)
+            wait_for(lambda: gateway.arms["a1"].monitor.push_state == "stale", what="stale")
             relay.settimeout(0.2)
             drained: list[bytes] = []
             with pytest.raises(TimeoutError):
@@ -225,10 +225,15 @@ def test_relay_targets_get_identical_bytes() -> None:
 def test_late_client_gets_the_latest_state_by_get() -> None:
     with stack([ArmSpec(model="RM75-6F", motion=False)]) as (_sim, gateway, port):
         wait_for(lambda: streaming(gateway), what="streaming")
-        time.sleep(1.2)  # one periodic round: errors, status, link
         with zenoh_client(port) as session:
-            replies = list(session.get("arm/a1/**", timeout=3.0))
-            keys = {str(r.ok.key_expr) for r in replies if r.ok is not None}
+
+            def answered() -> set[str]:
+                replies = list(session.get("arm/a1/**", timeout=3.0))
+                return {str(r.ok.key_expr) for r in replies if r.ok is not None}
+
+            periodic = {"arm/a1/errors", "arm/a1/status", "arm/a1/link"}
+            wait_for(lambda: periodic <= answered(), what="one periodic round")
+            keys = answered()
             assert {"arm/a1/state", "arm/a1/joints", "arm/a1/pose", "arm/a1/force"} <= keys
             assert {"arm/a1/errors", "arm/a1/status", "arm/a1/link"} <= keys
             only = list(session.get("arm/a1/joints", timeout=3.0))
@@ -286,8 +291,8 @@ def test_gateway_sends_only_allowed_commands() -> None:
     with stack([ArmSpec(model="RM65-B")]) as (sim, gateway, _port):
         wait_for(lambda: streaming(gateway), what="streaming")
         sim.inject(0, "takeover", port=free_tcp_port())
-        wait_for(lambda: gateway.arms["a1"].monitor.counters.takeovers >= 1, what="takeover")
-        time.sleep(1.0)
+        counters = gateway.arms["a1"].monitor.counters
+        wait_for(lambda: counters.reassertions["takeover"] >= 1, what="takeover answered")
         sent = set(sim.arms[0].commands_received)
     assert sent <= ALLOWED_COMMANDS
     assert {"set_realtime_push", "get_realtime_push"} <= sent
