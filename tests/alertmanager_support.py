@@ -11,8 +11,6 @@ from __future__ import annotations
 
 import asyncio
 import json
-import os
-import shutil
 import subprocess
 import threading
 import time
@@ -23,8 +21,7 @@ from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 from typing import Any
 
-import pytest
-from gateway_support import free_tcp_port
+from gateway_support import free_tcp_port, require_tool
 
 from armada.payloads import AlarmEvent
 from fleet.alertmanager import AlertmanagerNotifier
@@ -46,19 +43,6 @@ receivers:
       - url: {webhook_url}
         send_resolved: true
 """
-
-
-def require_tool(name: str) -> str:
-    """The tool's path; skip without it, but fail in CI."""
-    path = shutil.which(name) or shutil.which(name, path="/usr/bin")
-    if path is not None:
-        return path
-    message = (
-        f"{name} not found (Debian package 'prometheus-alertmanager'; ./dev setup installs it)"
-    )
-    if os.environ.get("CI", "").lower() == "true":
-        pytest.fail(message)
-    pytest.skip(message)
 
 
 def shipped_inhibit_rules() -> str:

@@ -1,18 +1,49 @@
-"""Shared pieces of the gateway tests: free ports, configs, Zenoh subscribers, waiting."""
+"""Shared pieces of the tests: the armada command, tools, free ports, configs, Zenoh
+subscribers, waiting on conditions, a fast push policy."""
 
 from __future__ import annotations
 
 import json
+import os
+import shutil
 import socket
+import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from typing import Any
 
+import pytest
 import zenoh
 
 from gateway.config import GatewayConfig, parse_config
+from gateway.push import PushPolicy
+
+#: The ``armada`` command, run from this checkout's interpreter.
+ARMADA = [sys.executable, "-m", "armada.cli"]
+#: Push timing short enough for tests: checks twice a second, reconnects within 0.2 s.
+FAST = PushPolicy(check_interval_s=0.5, backoff_initial_s=0.05, backoff_max_s=0.2)
+#: The Debian package of each tool the tests use.
+TOOL_PACKAGES = {
+    "promtool": "prometheus",
+    "prometheus": "prometheus",
+    "prometheus-alertmanager": "prometheus-alertmanager",
+    "amtool": "prometheus-alertmanager",
+    "systemd-analyze": "systemd",
+}
+
+
+def require_tool(name: str) -> str:
+    """The tool's path; skip without it, but fail in CI (``./dev setup`` installs it)."""
+    path = shutil.which(name) or shutil.which(name, path="/usr/bin")
+    if path is not None:
+        return path
+    package = TOOL_PACKAGES.get(name, name)
+    message = f"{name} not found (Debian package {package!r}; ./dev setup installs it)"
+    if os.environ.get("CI", "").lower() == "true":
+        pytest.fail(message)
+    pytest.skip(message)
 
 
 def free_tcp_port() -> int:

@@ -23,7 +23,6 @@ import json
 import os
 import re
 import shlex
-import shutil
 import subprocess
 import sys
 import tomllib
@@ -36,6 +35,7 @@ from urllib.parse import urlsplit
 import pytest
 import yaml
 import zenoh
+from gateway_support import require_tool
 from prometheus_client.core import GaugeMetricFamily, Metric
 from prometheus_client.registry import Collector
 
@@ -60,24 +60,6 @@ SYSTEMD_UNITS = sorted((CONFIG / "systemd").glob("*.service"))
 SERVICES = {"zenoh", "gateway", "fleet", "sim", "prometheus", "alertmanager", "grafana"}
 #: Dashboard variables and what the tests put in their place.
 DASHBOARD_VARIABLES = {"$arm", "$__rate_interval"}
-TOOL_PACKAGES = {
-    "promtool": "prometheus",
-    "prometheus": "prometheus",
-    "amtool": "prometheus-alertmanager",
-    "prometheus-alertmanager": "prometheus-alertmanager",
-    "systemd-analyze": "systemd",
-}
-
-
-def require_tool(name: str) -> str:
-    """The tool's path; skip without it, but fail in CI."""
-    path = shutil.which(name) or shutil.which(name, path="/usr/bin")
-    if path is not None:
-        return path
-    message = f"{name} not found (Debian package {TOOL_PACKAGES.get(name, name)!r})"
-    if os.environ.get("CI", "").lower() == "true":
-        pytest.fail(message)
-    pytest.skip(message)
 
 
 def run_tool(*args: str, timeout_s: float = 30.0) -> subprocess.CompletedProcess[str]:

@@ -7,7 +7,6 @@ import json
 import signal
 import socket
 import subprocess
-import sys
 import threading
 import time
 from collections.abc import Iterator
@@ -15,14 +14,12 @@ from pathlib import Path
 from typing import Self
 
 import pytest
-from gateway_support import Collector, free_tcp_port, gateway_config, wait_for, zenoh_client
+from gateway_support import ARMADA, Collector, free_tcp_port, gateway_config, wait_for, zenoh_client
 
 from armada.protocol.framing import MAX_LINE_BYTES
 from gateway.app import GatewayThread
 from gateway.push import PushPolicy
 from simulator import ArmSpec, SimulatorThread
-
-ARMADA = [sys.executable, "-m", "armada.cli"]
 
 
 def write_config(path: Path, *, arm_port: int, zenoh_port: int, extra: str = "") -> Path:

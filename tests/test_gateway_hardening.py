@@ -13,7 +13,6 @@ import signal
 import socket
 import struct
 import subprocess
-import sys
 import threading
 import time
 from collections.abc import Iterator
@@ -23,16 +22,21 @@ from typing import Any
 
 import psutil
 import pytest
-from gateway_support import Collector, free_tcp_port, gateway_config, wait_for, zenoh_client
+from gateway_support import (
+    ARMADA,
+    FAST,
+    Collector,
+    free_tcp_port,
+    gateway_config,
+    wait_for,
+    zenoh_client,
+)
 
 from armada import keys
 from gateway.app import GatewayThread
 from gateway.controller import ControllerError, ControllerLink
-from gateway.push import PushPolicy
 from simulator import ArmSpec, SimulatorThread
 
-ARMADA = [sys.executable, "-m", "armada.cli"]
-FAST = PushPolicy(check_interval_s=0.5, backoff_initial_s=0.05, backoff_max_s=0.2)
 #: A stop signal must end the gateway within this long, in every state.
 STOP_BOUND_S = 2.0
 

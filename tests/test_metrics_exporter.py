@@ -10,7 +10,6 @@ from __future__ import annotations
 import gzip
 import http.client
 import json
-import os
 import shutil
 import socket
 import subprocess
@@ -24,7 +23,7 @@ from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
-from gateway_support import free_tcp_port, gateway_config, wait_for
+from gateway_support import FAST, free_tcp_port, gateway_config, require_tool, wait_for
 from prometheus_client import CollectorRegistry, generate_latest
 from prometheus_client.core import GaugeMetricFamily, Metric
 from prometheus_client.openmetrics.exposition import generate_latest as generate_openmetrics
@@ -46,21 +45,7 @@ from gateway.metrics import (
     start_metrics_server,
 )
 from gateway.monitor import ArmMonitor
-from gateway.push import PushPolicy
 from simulator import ArmSpec, SimulatorThread
-
-FAST = PushPolicy(check_interval_s=0.5, backoff_initial_s=0.1, backoff_max_s=0.5)
-
-
-def require_tool(name: str) -> str:
-    """The tool's path; skip without it, but fail in CI."""
-    path = shutil.which(name) or shutil.which(name, path="/usr/bin")
-    if path is not None:
-        return path
-    message = f"{name} not found (Debian package 'prometheus'; ./dev setup installs it)"
-    if os.environ.get("CI", "").lower() == "true":
-        pytest.fail(message)
-    pytest.skip(message)
 
 
 def every_fixture_monitors() -> list[ArmMonitor]:

@@ -3,18 +3,15 @@
 from __future__ import annotations
 
 import subprocess
-import sys
 import time
 from pathlib import Path
 
-from gateway_support import free_tcp_port, gateway_config, wait_for, zenoh_client
+from gateway_support import ARMADA, free_tcp_port, gateway_config, wait_for, zenoh_client
 
 from armada import keys, payloads
 from armada.watch import Board, event_line, render, summary_line
 from gateway.app import GatewayThread
 from simulator import ArmSpec, SimulatorThread
-
-ARMADA = [sys.executable, "-m", "armada.cli"]
 
 
 def alarm(state: payloads.AlarmState = "raised", **fields: object) -> payloads.AlarmEvent:
