@@ -341,12 +341,14 @@ def ratio_table(results: Sequence[Result]) -> str:
     return markdown_table(headers, rows) + f"\nRatios are to the floor: {FLOOR_DEFINITION}.\n"
 
 
-def context_line(args: argparse.Namespace, started: tuple[float, ...]) -> str:
-    ended = load_average()
+def context_line(
+    args: argparse.Namespace, started: tuple[float, ...], results: Sequence[Result]
+) -> str:
+    ended = results[-1].load_1m if results else load_average()[0]  # read after the last case
     return (
         f"Window {args.seconds:g} s after {args.warmup:g} s warm-up; model {args.model}; "
         f"{os.cpu_count()} CPUs, Python {platform.python_version()}; load average (1 min) "
-        f"{started[0]:.2f} at the start, {ended[0]:.2f} at the end"
+        f"{started[0]:.2f} at the start, {ended:.2f} at the end"
         + (f"; /metrics scraped every {args.scrape_every:g} s" if args.scrape_every else "")
         + ". The machine is shared with other engineers running tests: their load is in "
         "the machine CPU column beside the roles' own."
@@ -359,13 +361,14 @@ def render(results: Sequence[Result], args: argparse.Namespace, started: tuple[f
         + "\n"
         + results_table(results)
         + "\n"
-        + context_line(args, started)
+        + context_line(args, started, results)
         + "\n"
     )
 
 
-def plot(results: Sequence[Result], path: Path) -> None:
-    """CPU per datagram and p99 latency against arms, one line per target."""
+def plot(results: Sequence[Result], path: Path, before: Sequence[Result] = ()) -> None:
+    """CPU per datagram and p99 latency against arms, one line per target (``before``:
+    an earlier sweep's gateway lines, faint, for comparison)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -373,19 +376,22 @@ def plot(results: Sequence[Result], path: Path) -> None:
 
     figure, (cpu, p99) = plt.subplots(1, 2, figsize=(11, 4.2))
     styles = {"floor": "k--", "gateway-all": "C0-o", "gateway-joints": "C1-s"}
-    for target in dict.fromkeys(r.target for r in results):
-        mine = sorted((r for r in results if r.target == target), key=lambda r: r.arms)
-        arms = [r.arms for r in mine]
-        style = styles.get(target, "C2-^")
-        cpu.plot(arms, [r.cpu_us for r in mine], style, label=target)
-        p99.plot(arms, [r.p99_ms for r in mine], style, label=target)
+    runs = [(results, "", 1.0), ([r for r in before if r.target != "floor"], " (before)", 0.35)]
+    for found, suffix, alpha in runs:
+        for target in dict.fromkeys(r.target for r in found):
+            mine = sorted((r for r in found if r.target == target), key=lambda r: r.arms)
+            arms = [r.arms for r in mine]
+            style = styles.get(target, "C2-^")
+            label = target + suffix
+            cpu.plot(arms, [r.cpu_us for r in mine], style, label=label, alpha=alpha)
+            p99.plot(arms, [r.p99_ms for r in mine], style, label=label, alpha=alpha)
     for axes, label in ((cpu, "CPU µs per datagram"), (p99, "p99 UDP arrival -> subscriber, ms")):
         axes.set_xscale("log")
         axes.set_xlabel("arms at 5 ms (one gateway process)")
         axes.set_ylabel(label)
         axes.grid(True, which="both", alpha=0.3)
-        axes.legend()
-    cpu.set_ylim(bottom=0)
+        axes.legend(fontsize="small")
+    cpu.set_yscale("log")
     p99.set_yscale("log")
     figure.suptitle("Gateway vs floor (recvfrom + orjson.loads + one batched put), 2 cores, shared")
     figure.tight_layout()
@@ -415,6 +421,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--from-json", type=Path, help="render earlier results, run nothing")
     parser.add_argument("--markdown", type=Path, help="write the tables")
     parser.add_argument("--plot", type=Path, help="write the PNG plot")
+    parser.add_argument("--before", type=Path, help="--json of an earlier sweep, to plot beside")
     parser.add_argument("--doc", type=Path, help="replace the sweep section of this page")
     parser.add_argument("--keep-logs", action="store_true")
     args = parser.parse_args(argv)
@@ -433,7 +440,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.markdown:
         args.markdown.write_text(text)
     if args.plot:
-        plot(results, args.plot)
+        before = json.loads(args.before.read_text())["results"] if args.before else []
+        plot(results, args.plot, [Result(**row) for row in before])
     if args.doc:
         write_doc(args.doc, text)
     return 0
