@@ -31,6 +31,7 @@ from pydantic import ValidationError
 from zenoh import ext
 
 from armada import keys, payloads
+from armada.validation import location
 from fleet.alertmanager import AlertmanagerNotifier
 from fleet.config import FleetConfig
 from fleet.errors import FleetError, JournalError, UnknownAlarmError
@@ -105,7 +106,7 @@ class PayloadInputs:
             message = self._models[name].decode(data)
         except ValidationError as exc:
             first = exc.errors(include_url=False)[0]
-            where = ".".join(str(p) for p in first["loc"]) or "payload"
+            where = location(first["loc"], default="payload")
             return f"{where}: {first['msg']}"
         if message.arm != arm:
             return f"arm {message.arm!r} in the payload of {arm!r}"

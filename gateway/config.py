@@ -42,6 +42,7 @@ from pydantic_core import ErrorDetails, PydanticCustomError
 
 from armada.protocol.units import PUSH_CYCLE_S
 from armada.protocol.wire import PushCustom
+from armada.validation import location
 from gateway.errors import ConfigError, ConfigProblem
 from gateway.push import PushPolicy
 from gateway.webconfig import WebConfigError, load_web_config
@@ -597,10 +598,7 @@ def _problems_from(error: ValidationError) -> list[ConfigProblem]:
 
 def _dotted(loc: Loc) -> str:
     """``("arms", 1, "id")`` -> ``"arms[1].id"``."""
-    text = ""
-    for part in loc:
-        text += f"[{part}]" if isinstance(part, int) else (f".{part}" if text else str(part))
-    return text
+    return location(loc)
 
 
 def _describe(detail: ErrorDetails) -> str:

@@ -20,6 +20,7 @@ from pydantic import BaseModel, ValidationError
 
 from armada.protocol.errors import FrameTooLongError
 from armada.protocol.framing import LineFramer, encode_line
+from armada.validation import location
 from gateway.errors import GatewayError
 
 _logger = logging.getLogger(__name__)
@@ -152,7 +153,7 @@ class ControllerLink:
 def _first_problem(error: ValidationError) -> str:
     """``enable: Input should be a valid boolean, got 'yes' (and 1 more)``."""
     first = error.errors(include_url=False)[0]
-    where = ".".join(str(part) for part in first["loc"]) or "reply"
+    where = location(first["loc"], default="reply")
     shown = repr(first["input"])
     if len(shown) > _SHOWN_CHARS:
         shown = shown[: _SHOWN_CHARS - 3] + "..."

@@ -43,6 +43,7 @@ from pydantic import (
 )
 from pydantic_core import ErrorDetails, PydanticCustomError
 
+from armada.validation import location
 from simulator.errors import FaultError, ScenarioError
 
 
@@ -334,7 +335,7 @@ def _dotted(loc: Sequence[int | str]) -> str:
     """A location as written in the file: ``("event", 3, "request", "arm_err", "code")``
     -> ``event[3].code``. The ``request`` field and the fault union's tag are the models',
     not the file's, so they are left out."""
-    text = ""
+    kept: list[int | str] = []
     after_request = False
     for part in loc:
         if part == "request":
@@ -343,8 +344,8 @@ def _dotted(loc: Sequence[int | str]) -> str:
         if after_request and part in FAULT_KINDS:
             after_request = False
             continue
-        text += f"[{part}]" if isinstance(part, int) else (f".{part}" if text else str(part))
-    return text
+        kept.append(part)
+    return location(kept)
 
 
 def _describe(detail: ErrorDetails, loc: Sequence[int | str]) -> str:
