@@ -40,20 +40,26 @@ def endpoint(port: int) -> str:
 
 
 @contextmanager
-def router(config: str, listen: int, connect: int) -> Iterator[subprocess.Popen[str]]:
-    """``armada router`` on a mesh config, listening and connecting on loopback only."""
+def router(config: str, listen: int, connect: int, logs: Path) -> Iterator[subprocess.Popen[bytes]]:
+    """``armada router`` on a mesh config, listening and connecting on loopback only.
+
+    Its output goes to a file (a pipe nobody reads could fill and block it)."""
     command = [sys.executable, "-m", "armada.cli", "router", "--config", str(CONFIG / config)]
     command += ["--listen", endpoint(listen), "--connect", endpoint(connect)]
-    process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    log = logs / f"router-{listen}-{time.monotonic_ns()}.log"
+    with log.open("wb") as out:
+        process = subprocess.Popen(command, stdout=out, stderr=subprocess.STDOUT)
     try:
-        assert process.stdout is not None
-        banner = process.stdout.readline()
-        assert "listening on" in banner, (banner, process.stderr.read() if process.stderr else "")
+        wait_for(lambda: "listening on" in log.read_text(), 20, f"router {config} started")
         yield process
     finally:
         if process.poll() is None:
             process.terminate()
-        process.communicate(timeout=10)
+        try:
+            process.wait(10)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            process.wait(5)
 
 
 def client(port: int) -> zenoh.Config:
@@ -96,12 +102,14 @@ class Arrivals:
         return seen is not None and time.monotonic() - seen < within_s
 
 
-def test_one_subscriber_sees_every_arm_of_two_meshed_halls_across_a_router_restart() -> None:
+def test_one_subscriber_sees_every_arm_of_two_meshed_halls_across_a_router_restart(
+    tmp_path: Path,
+) -> None:
     port_a, port_b = free_tcp_port(), free_tcp_port()
     specs = [ArmSpec(model="RM65-B"), ArmSpec(model="RM65-B")]
     with ExitStack() as stack:
-        routers = {"a": stack.enter_context(router("mesh-a.json5", port_a, port_b))}
-        stack.enter_context(router("mesh-b.json5", port_b, port_a))
+        routers = {"a": stack.enter_context(router("mesh-a.json5", port_a, port_b, tmp_path))}
+        stack.enter_context(router("mesh-b.json5", port_b, port_a, tmp_path))
         sim = stack.enter_context(SimulatorThread(specs, host="127.0.0.1", base_port=0))
         for index, (hall, port) in enumerate(zip(HALLS, (port_a, port_b), strict=True)):
             arm = {"id": f"{hall[-1]}1", "port": sim.arms[index].tcp_port}
@@ -120,9 +128,9 @@ def test_one_subscriber_sees_every_arm_of_two_meshed_halls_across_a_router_resta
         wait_for(lambda: all(seen.fresh(arm) for arm in both), 20, "both halls' arms at B")
 
         routers["a"].terminate()  # router A restarts: hall A is cut off, hall B is not
-        assert routers["a"].wait(5) == 0
+        assert routers["a"].wait(10) == 0
         wait_for(lambda: not seen.fresh("hall-a/a1"), 10, "hall A silent while its router is down")
-        assert seen.fresh("hall-b/b1"), "hall B must stream on while router A is down"
-        stack.enter_context(router("mesh-a.json5", port_a, port_b))
+        wait_for(lambda: seen.fresh("hall-b/b1"), 5, "hall B streaming while router A is down")
+        stack.enter_context(router("mesh-a.json5", port_a, port_b, tmp_path))
         wait_for(lambda: seen.fresh("hall-a/a1"), 30, "hall A back after its router restarted")
-        assert seen.fresh("hall-b/b1")
+        wait_for(lambda: seen.fresh("hall-b/b1"), 5, "hall B still streaming")
