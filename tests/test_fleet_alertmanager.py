@@ -19,9 +19,8 @@ from alertmanager_support import (
     NotifierThread,
     alarm,
     alertmanager_with_webhook,
-    require_tool,
 )
-from gateway_support import free_tcp_port, wait_for
+from gateway_support import free_tcp_port, require_tool, wait_for
 
 from armada.payloads import AlarmKind
 from fleet.alertmanager import (
