@@ -12,7 +12,7 @@ for the others.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import Any, Final
 
 import orjson
@@ -210,6 +210,15 @@ SECTIONS: Final[dict[str, Callable[[ArmState], Body | None]]] = {
     "aloha": _aloha,
     "plus": plus_body,
 }
+#: The raw keys that carry each section; joints and pose are in every datagram.
+SECTION_RAW_KEYS: Final[dict[str, tuple[str, ...]]] = {
+    "force": ("six_force_sensor", "one_force_sensor"),
+    "lift": ("lift_state",),
+    "expand": ("expand_state",),
+    "hand": ("hand",),
+    "aloha": ("aloha_state",),
+    "plus": ("rm_plus_state", "rm_plus_base"),
+}
 _ABSENT = b""
 
 
@@ -227,6 +236,14 @@ def encode_summary(state: ArmState) -> bytes:
     """``"dof":..,"firmware_format":..,"status":..`` of ``state`` (changes with the status)."""
     body = {"dof": state.dof, "firmware_format": state.firmware_format, "status": state.status}
     return orjson.dumps(body)[1:-1]
+
+
+def _carried(raw: Mapping[str, object], carriers: tuple[str, ...]) -> bool:
+    """``raw`` has one of the keys that carry a section (a loop: cheaper than any())."""
+    for key in carriers:  # noqa: SIM110 - any() makes a generator per call
+        if key in raw:
+            return True
+    return False
 
 
 class DatagramPayloads:
@@ -298,7 +315,11 @@ class DatagramPayloads:
 
     def _whole(self) -> bytes:
         parts = [self.head, b",", self._summary]
+        raw = self.state.raw
         for name in SECTIONS:
+            carriers = SECTION_RAW_KEYS.get(name)
+            if carriers is not None and not _carried(raw, carriers):
+                continue  # not in this datagram: no builder call
             encoded = self.section(name)
             if encoded is not None:
                 parts += (b',"', name.encode(), b'":', encoded)
