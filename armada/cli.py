@@ -69,6 +69,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",
         stream=sys.stderr,
     )
+    # httpx logs every request at INFO: one line per Alertmanager POST and status probe
+    logging.getLogger("httpx").setLevel(max(logging.WARNING, logging.getLogger().level))
     code: int = _program(args._module).run(args)
     return code
 
