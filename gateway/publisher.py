@@ -166,6 +166,7 @@ class ArmPublisher:
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._listeners: list[Any] = []
         self._matching: dict[str, bool] = dict.fromkeys(keys.TELEMETRY_KEYS, False)
+        self._matching_lock = threading.Lock()
         #: telemetry keys with a subscriber, in put order (written by Zenoh's threads)
         self._wanted: tuple[str, ...] = ()
         #: the latest datagram that carried each telemetry key, serialised on demand
@@ -216,8 +217,9 @@ class ArmPublisher:
         return changed
 
     def _set_matching(self, name: str, matching: bool) -> None:
-        self._matching[name] = matching
-        self._wanted = tuple(n for n in _PUT_ORDER if self._matching[n])
+        with self._matching_lock:  # two keys' listeners may fire at once, on two threads
+            self._matching[name] = matching
+            self._wanted = tuple(n for n in _PUT_ORDER if self._matching[n])
 
     # --- per datagram (event loop) ------------------------------------------------------
 
