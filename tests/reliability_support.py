@@ -1,0 +1,1239 @@
+"""The running system for the reliability tests and scripts: processes, faults, figures.
+
+Everything runs on 127.0.0.1, each program as its own process, started by the caller::
+
+    armada sim --control-port P    simulated controllers; faults through the control channel
+        |  UDP push  ^ TCP (directly, or through a TcpRelay that can cut the link)
+        v            |
+    armada gateway --config        Zenoh client of the router; /metrics on a fixed free port
+        |  Zenoh
+    armada router  <-->  armada fleet --config   (client; journal in the work dir; /metrics)
+        |
+    this process                   a Zenoh client: StreamWatch (joints, link), AlarmWatcher
+
+A scenario (in tests/test_reliability_*.py) builds what it needs with :func:`running_stack`,
+injects its faults, and returns a :class:`Result`: what was done, its figures and its
+checks. A test asserts the checks (``result.assert_passed()``); the scripts under
+benchmarks/reliability/ run the same scenario at full size and write the Result as JSON,
+from which benchmarks/reliability/report.py writes docs/reliability.md.
+
+Every wait here has a deadline and every loop a bound.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import importlib.metadata
+import itertools
+import json
+import math
+import os
+import platform
+import random
+import select
+import socket
+import sqlite3
+import subprocess
+import sys
+import threading
+import time
+from collections import deque
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import httpx
+import orjson
+import psutil
+import zenoh
+from fleet_support import (
+    REPO,
+    AlarmWatcher,
+    ArmadaProcess,
+    fleet_raw_config,
+    open_client,
+    query,
+    write_toml,
+)
+from gateway_support import free_tcp_port
+from prometheus_client.parser import text_string_to_metric_families
+
+from armada import keys, payloads
+
+#: How long a process may take to say it is up (a loaded 2-core machine).
+START_TIMEOUT_S = 30.0
+#: Where the scripts write their JSON results (one file per scenario).
+RESULTS_DIR = REPO / "benchmarks" / "reliability" / "results"
+
+
+# --- results -----------------------------------------------------------------------------
+
+
+@dataclass
+class Check:
+    """One condition a scenario verified, in words, and whether it held."""
+
+    text: str
+    ok: bool
+
+
+@dataclass
+class Result:
+    """A scenario's outcome: the docs' row (item, what, figure) and the test's checks."""
+
+    #: short id, also the JSON file's name (``controller_reboot``)
+    name: str
+    #: the issue's item, in its words
+    item: str
+    #: what was done, in one or two sentences
+    what: str
+    #: the headline figure, in one line
+    figure: str = ""
+    figures: dict[str, Any] = field(default_factory=dict)
+    checks: list[Check] = field(default_factory=list)
+    #: the command that reruns this row at full size
+    rerun: str = ""
+    #: the test that runs the same code path in CI
+    test: str = ""
+    duration_s: float = 0.0
+    started: str = ""
+    machine: dict[str, Any] = field(default_factory=dict)
+    #: anything that was seen and should be known (a figure beyond its target, a bug)
+    notes: list[str] = field(default_factory=list)
+    #: figures the issue sets a target for; reported, not required (``checks`` are)
+    targets: list[Check] = field(default_factory=list)
+
+    def check(self, text: str, ok: bool) -> bool:
+        self.checks.append(Check(text, bool(ok)))
+        return bool(ok)
+
+    def targets_check(self, text: str, met: bool) -> bool:
+        self.targets.append(Check(text, bool(met)))
+        return bool(met)
+
+    @property
+    def passed(self) -> bool:
+        return bool(self.checks) and all(c.ok for c in self.checks)
+
+    @property
+    def verdict(self) -> str:
+        """``pass``, ``fail``, or ``pass; target missed: ...``."""
+        if not self.passed:
+            return "fail"
+        missed = [t.text for t in self.targets if not t.ok]
+        return "pass" if not missed else "pass; target missed: " + "; ".join(missed)
+
+    @property
+    def failed(self) -> list[str]:
+        return [c.text for c in self.checks if not c.ok]
+
+    def assert_passed(self) -> None:
+        if not self.passed:
+            raise AssertionError(
+                f"{self.name}: failed: {self.failed or ['no checks']}\n"
+                f"figure: {self.figure}\nfigures: {json.dumps(self.figures, default=str)}\n"
+                f"notes: {self.notes}"
+            )
+
+    def to_json(self) -> dict[str, Any]:
+        body = asdict(self)
+        body["verdict"] = self.verdict
+        return body
+
+
+def machine_info() -> dict[str, Any]:
+    """The machine a figure was measured on."""
+    model = ""
+    with contextlib.suppress(OSError):
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    return {
+        "cpu": model,
+        "cores": os.cpu_count(),
+        "memory_gb": round(psutil.virtual_memory().total / 2**30, 1),
+        "kernel": platform.release(),
+        "python": platform.python_version(),
+        "zenoh": importlib.metadata.version("eclipse-zenoh"),
+        "sqlite": sqlite3.sqlite_version,
+        "load_1m": round(os.getloadavg()[0], 2),
+    }
+
+
+def save_result(result: Result, directory: Path = RESULTS_DIR) -> Path:
+    directory.mkdir(parents=True, exist_ok=True)
+    path = directory / f"{result.name}.json"
+    path.write_text(json.dumps(result.to_json(), indent=2, default=str) + "\n")
+    return path
+
+
+class Timer:
+    """``with Timer(result):`` stamps the result's start, duration and machine.
+
+    A wait that timed out (or any other error) inside the block ends the scenario: it is
+    recorded as a failed check with its message, so the scenario still returns its Result.
+    """
+
+    def __init__(self, result: Result) -> None:
+        self._result = result
+        self._start = 0.0
+
+    def __enter__(self) -> Result:
+        self._start = time.monotonic()
+        self._result.started = time.strftime("%Y-%m-%dT%H:%M:%S%z")
+        self._result.machine = machine_info()
+        return self._result
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: object
+    ) -> bool:
+        self._result.duration_s = round(time.monotonic() - self._start, 1)
+        if exc is not None and isinstance(exc, Exception):
+            self._result.check(f"stopped: {type(exc).__name__}: {exc}", False)
+            return True
+        return False
+
+
+# --- small numbers ---------------------------------------------------------------------------
+
+
+def percentile(values: Sequence[float], q: float) -> float:
+    """The q-quantile (0..1) by nearest rank; NaN for no values."""
+    if not values:
+        return math.nan
+    ordered = sorted(values)
+    return ordered[min(len(ordered) - 1, max(0, math.ceil(q * len(ordered)) - 1))]
+
+
+def slope_per_hour(points: Sequence[tuple[float, float]]) -> float:
+    """Least-squares slope of (seconds, value) points, per hour; 0 for fewer than 2."""
+    if len(points) < 2:
+        return 0.0
+    n = len(points)
+    mean_t = sum(t for t, _ in points) / n
+    mean_v = sum(v for _, v in points) / n
+    var = sum((t - mean_t) ** 2 for t, _ in points)
+    if var == 0:
+        return 0.0
+    cov = sum((t - mean_t) * (v - mean_v) for t, v in points)
+    return cov / var * 3600.0
+
+
+def rounded(value: float, digits: int = 3) -> float:
+    return round(value, digits) if math.isfinite(value) else value
+
+
+def wait_until(
+    predicate: Callable[[], object], timeout_s: float, what: str, poll_s: float = 0.02
+) -> float:
+    """Poll until ``predicate()``; the seconds it took. AssertionError after ``timeout_s``."""
+    start = time.monotonic()
+    deadline = start + timeout_s
+    while not predicate():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout_s:g}s waiting for {what}")
+        time.sleep(poll_s)
+    return time.monotonic() - start
+
+
+def poll_until(predicate: Callable[[], object], timeout_s: float, poll_s: float = 0.02) -> bool:
+    """Like :func:`wait_until`, but False instead of an error at the deadline."""
+    deadline = time.monotonic() + timeout_s
+    while not predicate():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(poll_s)
+    return True
+
+
+# --- processes ------------------------------------------------------------------------------
+
+
+def wait_for_line(
+    process: ArmadaProcess, text: str, timeout_s: float, *, stdout: bool = False
+) -> str:
+    """The first line with ``text``; fails at once if the process exits first, and the error
+    says how it ended."""
+    reader = process.stdout if stdout else process.stderr
+    deadline = time.monotonic() + timeout_s
+    while True:
+        exited = process.proc.poll() is not None
+        try:
+            return reader.wait_for(text, 0.25 if not exited else 0.5)
+        except AssertionError:
+            if exited or time.monotonic() > deadline:
+                break
+    code = process.proc.poll()
+    tail = "\n".join(process.stderr.lines[-15:])
+    raise AssertionError(
+        f"{' '.join(process.args[2:4])}: no {text!r} within {timeout_s:g}s "
+        f"({'running' if code is None else f'exit {code}'}); stderr:\n{tail}"
+    )
+
+
+class RouterChild(ArmadaProcess):
+    """``armada router`` on ``tcp/127.0.0.1:<port>`` (started; :meth:`wait_ready` waits)."""
+
+    def __init__(self, port: int) -> None:
+        self.port = port
+        self.endpoint = f"tcp/127.0.0.1:{port}"
+        super().__init__(["router", "--listen", self.endpoint])
+
+    def wait_ready(self, timeout_s: float = START_TIMEOUT_S) -> None:
+        wait_for_line(self, "listening on", timeout_s, stdout=True)
+
+
+def start_router(port: int | None = None) -> RouterChild:
+    router = RouterChild(port or free_tcp_port())
+    try:
+        router.wait_ready()
+    except BaseException:
+        router.kill()
+        raise
+    return router
+
+
+# --- the simulator, with its control channel -------------------------------------------------
+
+
+class SimProcess(ArmadaProcess):
+    """``armada sim`` with one ``--arm MODEL`` per arm and its control channel."""
+
+    def __init__(self, models: Sequence[str], *, static: bool = True) -> None:
+        self.control_port = free_tcp_port()
+        args = ["sim", "--base-port", "0", "--control-port", str(self.control_port)]
+        for model in models:
+            args += ["--arm", model]
+        if static:
+            args.append("--static")
+        super().__init__(args)
+        self._lock = threading.Lock()
+        self._conn: socket.socket | None = None
+        self._reader: Any = None
+
+    def wait_ready(self, timeout_s: float = START_TIMEOUT_S) -> None:
+        wait_for_line(self, "control channel on", timeout_s)
+        self._conn = socket.create_connection(("127.0.0.1", self.control_port), timeout=5.0)
+        self._reader = self._conn.makefile("rb")
+
+    def request(self, body: dict[str, Any]) -> dict[str, Any]:
+        """One control-channel request; its reply (``ok`` false raises)."""
+        assert self._conn is not None, "wait_ready first"
+        with self._lock:
+            self._conn.sendall(orjson.dumps(body) + b"\n")
+            line = self._reader.readline()
+        reply: dict[str, Any] = orjson.loads(line)
+        if not reply.get("ok"):
+            raise AssertionError(f"control channel refused {body}: {reply}")
+        return reply
+
+    def inject(self, arm: int | str, fault: str, **params: Any) -> None:
+        self.request({"arm": arm, "fault": fault, **params})
+
+    def arms(self) -> list[dict[str, Any]]:
+        found: list[dict[str, Any]] = self.request({"query": "arms"})["arms"]
+        return found
+
+    def close_control(self) -> None:
+        if self._conn is not None:
+            with contextlib.suppress(OSError):
+                self._reader.close()
+                self._conn.close()
+            self._conn = None
+
+
+# --- the gateway -----------------------------------------------------------------------------
+
+
+def _toml_scalar(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int | float):
+        return repr(value)
+    if isinstance(value, str):
+        return json.dumps(value)
+    if isinstance(value, list):
+        return "[" + ", ".join(_toml_scalar(v) for v in value) + "]"
+    if isinstance(value, dict):
+        return "{ " + ", ".join(f"{k} = {_toml_scalar(v)}" for k, v in value.items()) + " }"
+    raise TypeError(f"no TOML for {value!r}")
+
+
+def gateway_toml(raw: dict[str, Any]) -> str:
+    """TOML of a gateway config: tables of scalars (inline tables for dicts) and [[arms]]."""
+    out: list[str] = []
+    for name, table in raw.items():
+        rows = table if isinstance(table, list) else [table]
+        for row in rows:
+            out.append(f"[[{name}]]" if isinstance(table, list) else f"[{name}]")
+            out.extend(f"{k} = {_toml_scalar(v)}" for k, v in row.items())
+    return "\n".join(out) + "\n"
+
+
+@dataclass(frozen=True)
+class ArmPlan:
+    """One simulated arm of a stack and how the gateway serves it."""
+
+    id: str
+    model: str = "RM65-B"
+    #: push period in 5 ms steps
+    cycle: int = 1
+    #: the gateway reaches it through a TcpRelay (``Stack.relays[id]``) that can cut the link
+    relayed: bool = False
+    custom: dict[str, bool] = field(default_factory=lambda: {"arm_current_status": True})
+
+
+class GatewayProcess(ArmadaProcess):
+    """``armada gateway --config`` (a client of ``router``), /metrics on a free port."""
+
+    def __init__(
+        self,
+        tmp: Path,
+        *,
+        router: str,
+        arms: Sequence[dict[str, Any]],
+        gateway: dict[str, Any] | None = None,
+        name: str = "gateway",
+    ) -> None:
+        self.metrics_port = free_tcp_port()
+        raw = {
+            "gateway": {"id": f"gw-{name}", **(gateway or {})},
+            "zenoh": {"mode": "client", "connect": [router]},
+            "metrics": {"listen": f"127.0.0.1:{self.metrics_port}"},
+            "arms": [{"host": "127.0.0.1", "udp_port": 0, **arm} for arm in arms],
+        }
+        self.config = tmp / f"{name}.toml"
+        self.config.write_text(gateway_toml(raw))
+        super().__init__(["gateway", "--config", str(self.config)])
+
+    def wait_ready(self, timeout_s: float = START_TIMEOUT_S) -> None:
+        line = wait_for_line(self, " serving ", timeout_s)
+        #: arm id -> the UDP port the gateway receives it on
+        self.udp_ports = {
+            part.split("<-udp:")[0]: int(part.split("<-udp:")[1])
+            for part in line.split(": ", 2)[-1].split(", ")
+            if "<-udp:" in part
+        }
+
+    def scrape(self, timeout_s: float = 10.0) -> Metrics:
+        return scrape(self.metrics_port, timeout_s)
+
+
+class FleetProcess(ArmadaProcess):
+    """``armada fleet --config`` (a client of ``router``); journal and /metrics of its own."""
+
+    def __init__(
+        self,
+        tmp: Path,
+        *,
+        router: str,
+        fleet_id: str = "fleet-rel",
+        journal: Path | None = None,
+        sections: dict[str, dict[str, Any]] | None = None,
+    ) -> None:
+        """``sections``: config tables merged over the test defaults (``rules``, ...)."""
+        self.metrics_port = free_tcp_port()
+        self.journal = journal or tmp / "journal.sqlite3"
+        raw = fleet_raw_config(self.journal, connect=[router])
+        tables = {
+            "fleet": {"id": fleet_id},
+            "metrics": {"listen": f"127.0.0.1:{self.metrics_port}"},
+            **(sections or {}),
+        }
+        for name, section in tables.items():
+            raw[name] = {**raw.get(name, {}), **section}
+        self.fleet_id = fleet_id
+        self.config = write_toml(tmp / f"{fleet_id}.toml", raw)
+        super().__init__(["fleet", "--config", str(self.config)])
+
+    def wait_ready(self, timeout_s: float = START_TIMEOUT_S) -> None:
+        wait_for_line(self, "watching", timeout_s)
+
+    def scrape(self, timeout_s: float = 10.0) -> Metrics:
+        return scrape(self.metrics_port, timeout_s)
+
+
+# --- metrics ---------------------------------------------------------------------------------
+
+Metrics = dict[tuple[str, tuple[tuple[str, str], ...]], float]
+
+
+def scrape(port: int, timeout_s: float = 10.0) -> Metrics:
+    """Every sample of ``http://127.0.0.1:port/metrics``, by (name, sorted labels)."""
+    body = httpx.get(f"http://127.0.0.1:{port}/metrics", timeout=timeout_s, trust_env=False).text
+    return {
+        (s.name, tuple(sorted(s.labels.items()))): s.value
+        for family in text_string_to_metric_families(body)
+        for s in family.samples
+    }
+
+
+def metric(found: Metrics, name: str, **labels: str) -> float:
+    """One sample's value (0 when absent)."""
+    return found.get((name, tuple(sorted(labels.items()))), 0.0)
+
+
+def metric_sum(found: Metrics, name: str, **labels: str) -> float:
+    """The sum of every sample of ``name`` whose labels include ``labels``."""
+    wanted = set(labels.items())
+    return sum(v for (n, ls), v in found.items() if n == name and wanted <= set(ls))
+
+
+# --- watching the stream ---------------------------------------------------------------------
+
+
+class StreamWatch:
+    """Counts each arm's ``joints`` samples (with their latency) and keeps its ``link`` bodies.
+
+    Latency is this process's receive time minus the payload's ``ts`` (the gateway's
+    receive time of the datagram): UDP arrival to subscriber, on one machine's clock.
+    """
+
+    def __init__(self, session: zenoh.Session, *, joints: Sequence[str] | None = None) -> None:
+        """``joints``: the arms whose joints are counted (None: every arm)."""
+        self._lock = threading.Lock()
+        self.counts: dict[str, int] = {}
+        #: (receive time, latency s) of recent joints samples, per arm
+        self.latency: dict[str, deque[tuple[float, float]]] = {}
+        #: (receive time, body) of recent link samples, per arm
+        self.links: dict[str, deque[tuple[float, dict[str, Any]]]] = {}
+        self._subs = [session.declare_subscriber(keys.arm_selector("link"), self._on_link)]
+        selectors = (
+            [keys.arm_selector("joints")]
+            if joints is None
+            else [keys.arm_key(arm, "joints") for arm in joints]
+        )
+        for selector in selectors:
+            self._subs.append(session.declare_subscriber(selector, self._on_j))
+
+    def _on_j(self, sample: zenoh.Sample) -> None:
+        now = time.time()
+        parsed = keys.parse_arm_key(str(sample.key_expr))
+        if parsed is None:
+            return
+        ts = orjson.loads(sample.payload.to_bytes())["ts"]
+        arm = parsed[0]
+        with self._lock:
+            self.counts[arm] = self.counts.get(arm, 0) + 1
+            self.latency.setdefault(arm, deque(maxlen=50_000)).append((now, now - ts))
+
+    def _on_link(self, sample: zenoh.Sample) -> None:
+        parsed = keys.parse_arm_key(str(sample.key_expr))
+        if parsed is None:
+            return
+        body = orjson.loads(sample.payload.to_bytes())
+        with self._lock:
+            self.links.setdefault(parsed[0], deque(maxlen=5_000)).append((time.time(), body))
+
+    def count(self, arm: str) -> int:
+        with self._lock:
+            return self.counts.get(arm, 0)
+
+    def link(self, arm: str) -> dict[str, Any] | None:
+        with self._lock:
+            found = self.links.get(arm)
+            return found[-1][1] if found else None
+
+    def links_since(self, arm: str, since: float) -> list[tuple[float, dict[str, Any]]]:
+        with self._lock:
+            return [(t, b) for t, b in self.links.get(arm, ()) if t >= since]
+
+    def latencies_since(self, arm: str, since: float, until: float = math.inf) -> list[float]:
+        with self._lock:
+            return [lat for t, lat in self.latency.get(arm, ()) if since <= t < until]
+
+    def max_gap_s(self, arm: str, since: float, until: float) -> float:
+        """The longest time without a joints sample of ``arm`` within [since, until]."""
+        with self._lock:
+            times = [t for t, _ in self.latency.get(arm, ()) if since <= t <= until]
+        edges = [since, *times, until]
+        return max(b - a for a, b in itertools.pairwise(edges))
+
+    def transition(self, arm: str, state: str, since: float, timeout_s: float) -> float:
+        """The gateway's time (link ``ts``) of the arm's first change to ``state`` after ``since``.
+
+        A change: a link sample in ``state`` published after ``since`` whose predecessor (the
+        sample before it, whenever it was published) was in another state.
+        """
+        found: list[float] = []
+
+        def changed() -> bool:
+            with self._lock:
+                bodies = [b for _, b in self.links.get(arm, ())]
+            for previous, body in itertools.pairwise(bodies):
+                if (
+                    body["ts"] >= since
+                    and body["push_state"] == state
+                    and previous["push_state"] != state
+                ):
+                    found.append(float(body["ts"]))
+                    return True
+            return False
+
+        wait_until(changed, timeout_s, f"{arm} -> {state} on link", poll_s=0.01)
+        return found[0]
+
+    def first_link(
+        self, arm: str, since: float, timeout_s: float, predicate: Callable[[dict[str, Any]], bool]
+    ) -> dict[str, Any]:
+        """The first link body of ``arm`` published after ``since`` that satisfies ``predicate``."""
+        found: list[dict[str, Any]] = []
+
+        def seen() -> bool:
+            found[:] = [
+                b for _, b in self.links_since(arm, since) if b["ts"] >= since and predicate(b)
+            ]
+            return bool(found)
+
+        wait_until(seen, timeout_s, f"a link sample of {arm}", poll_s=0.01)
+        return found[0]
+
+    def window(self, arms: Sequence[str], seconds: float) -> dict[str, ArmWindow]:
+        """Watch ``seconds``; each arm's sample rate and latency over that window."""
+        start, before = time.time(), {a: self.count(a) for a in arms}
+        time.sleep(seconds)
+        end = time.time()
+        return {
+            a: ArmWindow.of(
+                (self.count(a) - before[a]) / (end - start), self.latencies_since(a, start, end)
+            )
+            for a in arms
+        }
+
+    def close(self) -> None:
+        for sub in self._subs:
+            with contextlib.suppress(zenoh.ZError):
+                sub.undeclare()
+
+
+@dataclass(frozen=True)
+class ArmWindow:
+    """One arm's samples over a window at the subscriber."""
+
+    rate_hz: float
+    p50_ms: float
+    p99_ms: float
+    max_ms: float
+
+    @classmethod
+    def of(cls, rate_hz: float, latencies_s: Sequence[float]) -> ArmWindow:
+        ms = [x * 1000 for x in latencies_s]
+        return cls(
+            rounded(rate_hz, 1),
+            rounded(percentile(ms, 0.5), 2),
+            rounded(percentile(ms, 0.99), 2),
+            rounded(max(ms) if ms else math.nan, 2),
+        )
+
+
+# --- the whole stack -------------------------------------------------------------------------
+
+
+@dataclass
+class Stack:
+    """A running router, simulator, gateway (and fleet service), and this process's session."""
+
+    tmp: Path
+    plans: list[ArmPlan]
+    router: RouterChild
+    sim: SimProcess
+    gateway: GatewayProcess
+    session: zenoh.Session
+    watch: StreamWatch
+    fleet: FleetProcess | None = None
+    alarms: AlarmWatcher | None = None
+    relays: dict[str, TcpRelay] = field(default_factory=dict)
+    witness: WitnessProcess | None = None
+
+    def index(self, arm: str) -> int:
+        return next(i for i, p in enumerate(self.plans) if p.id == arm)
+
+    def inject(self, arm: str, fault: str, **params: Any) -> None:
+        self.sim.inject(self.index(arm), fault, **params)
+
+    def plan(self, arm: str) -> ArmPlan:
+        return self.plans[self.index(arm)]
+
+    def wait_streaming(self, arms: Sequence[str], timeout_s: float = 20.0) -> None:
+        def all_streaming() -> bool:
+            links = [self.watch.link(a) for a in arms]
+            return all(link is not None and link["push_state"] == "streaming" for link in links)
+
+        wait_until(all_streaming, timeout_s, f"{', '.join(arms)} streaming on link")
+
+    def wait_fleet_settled(self, arms: Sequence[str], timeout_s: float = 30.0) -> None:
+        """Until the fleet service sees every arm online and has no active alarm (a start
+        passes through arm_offline while the first data is on its way)."""
+
+        def settled() -> bool:
+            try:
+                rows = [
+                    r for b in query(self.session, keys.fleet_arms_key(), timeout_s=2) for r in b
+                ]
+                active = query(self.session, keys.fleet_alarms_key(), timeout_s=2)
+            except AssertionError:
+                return False
+            online = {r["arm"] for r in rows if r["online"]}
+            return set(arms) <= online and not any(active_list for active_list in active)
+
+        wait_until(settled, timeout_s, "the fleet service settled", poll_s=0.2)
+
+    def pids(self) -> dict[str, int]:
+        found = {
+            "gateway": self.gateway.proc.pid,
+            "router": self.router.proc.pid,
+            "sim": self.sim.proc.pid,
+        }
+        if self.fleet is not None:
+            found["fleet"] = self.fleet.proc.pid
+        return found
+
+
+@contextlib.contextmanager
+def running_stack(
+    tmp: Path,
+    plans: Sequence[ArmPlan],
+    *,
+    fleet: dict[str, Any] | None = None,
+    extra_arms: Sequence[dict[str, Any]] = (),
+    gateway: dict[str, Any] | None = None,
+    joints: Sequence[str] | None = None,
+    router_port: int | None = None,
+    witness: Sequence[str] = (),
+) -> Iterator[Stack]:
+    """Start router, simulator, gateway (and, with ``fleet`` options, the fleet service).
+
+    ``extra_arms`` are gateway arms without a simulated controller (hostile servers). The
+    fleet service gets ``fleet`` as its config sections (``rules``, ``alertmanager``...).
+    ``joints``: the arms whose joints this process counts; ``witness``: the arms a
+    :class:`WitnessProcess` counts. Stops everything on the way out, also when starting
+    failed halfway.
+    """
+    with contextlib.ExitStack() as stack:
+        router = RouterChild(router_port or free_tcp_port())
+        stack.callback(router.kill)
+        sim = SimProcess([p.model for p in plans])
+        stack.callback(sim.kill)
+        stack.callback(sim.close_control)
+        router.wait_ready()
+        sim.wait_ready()
+        ports = {p.id: arm["tcp_port"] for p, arm in zip(plans, sim.arms(), strict=True)}
+        relays: dict[str, TcpRelay] = {}
+        for plan in plans:
+            if plan.relayed:
+                relays[plan.id] = stack.enter_context(TcpRelay(ports[plan.id]))
+                ports[plan.id] = relays[plan.id].port
+        arms = [
+            {"id": p.id, "port": ports[p.id], "cycle": p.cycle, "custom": p.custom} for p in plans
+        ]
+        gw = GatewayProcess(tmp, router=router.endpoint, arms=[*arms, *extra_arms], gateway=gateway)
+        stack.callback(gw.kill)
+        service: FleetProcess | None = None
+        if fleet is not None:
+            service = FleetProcess(tmp, router=router.endpoint, sections=fleet)
+            stack.callback(service.kill)
+        gw.wait_ready()
+        if service is not None:
+            service.wait_ready()
+        session = open_client(router.endpoint, timeout_s=START_TIMEOUT_S)
+        stack.callback(session.close)
+        watch = StreamWatch(session, joints=joints)
+        stack.callback(watch.close)
+        alarms: AlarmWatcher | None = None
+        if service is not None:
+            alarms = AlarmWatcher(session)
+            stack.callback(alarms.close)
+        witnesses: WitnessProcess | None = None
+        if witness:
+            witnesses = WitnessProcess(router.endpoint, witness)
+            stack.callback(witnesses.close)
+            witnesses.wait_ready()
+        yield Stack(
+            tmp, list(plans), router, sim, gw, session, watch, service, alarms, relays, witnesses
+        )
+
+
+# --- process figures -------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ProcessFigures:
+    rss_mb: float
+    fds: int
+    threads: int
+    cpu_s: float
+
+
+def process_figures(pid: int) -> ProcessFigures:
+    proc = psutil.Process(pid)
+    with proc.oneshot():
+        times = proc.cpu_times()
+        return ProcessFigures(
+            rss_mb=round(proc.memory_info().rss / 2**20, 2),
+            fds=proc.num_fds(),
+            threads=proc.num_threads(),
+            cpu_s=round(times.user + times.system, 3),
+        )
+
+
+class Sampler:
+    """Samples the figures of some processes every ``every_s`` on a thread of its own."""
+
+    def __init__(
+        self,
+        pids: dict[str, int],
+        *,
+        every_s: float = 1.0,
+        extra: Callable[[], dict[str, float]] | None = None,
+    ) -> None:
+        self._pids = pids
+        self._every_s = every_s
+        self._extra = extra
+        self.samples: list[dict[str, Any]] = []
+        #: why a sample has no ``extra`` figures
+        self.errors: list[str] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="sampler", daemon=True)
+        self._t0 = 0.0
+
+    def __enter__(self) -> Sampler:
+        self._t0 = time.monotonic()
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join(10)
+
+    def _run(self) -> None:
+        while True:
+            self.take()
+            if self._stop.wait(self._every_s):
+                return
+
+    def take(self) -> None:
+        row: dict[str, Any] = {"t": round(time.monotonic() - self._t0, 2)}
+        for name, pid in self._pids.items():
+            with contextlib.suppress(psutil.Error):
+                row[name] = asdict(process_figures(pid))
+        if self._extra is not None:
+            try:
+                row.update(self._extra())
+            except Exception as exc:  # one failed read is a missing sample, said why
+                self.errors.append(f"{type(exc).__name__}: {exc}")
+        self.samples.append(row)
+
+    def series(self, name: str, figure: str) -> list[tuple[float, float]]:
+        return [(s["t"], float(s[name][figure])) for s in self.samples if name in s]
+
+    def values(self, key: str) -> list[tuple[float, float]]:
+        return [(s["t"], float(s[key])) for s in self.samples if key in s]
+
+    def peak(self, name: str, figure: str) -> float:
+        found = [v for _, v in self.series(name, figure)]
+        return max(found) if found else math.nan
+
+
+# --- faults the simulator cannot make --------------------------------------------------------
+
+
+class _LoopThread:
+    """An asyncio loop on a daemon thread, for the servers below."""
+
+    def __init__(self, name: str) -> None:
+        self.loop = asyncio.new_event_loop()
+        self._thread = threading.Thread(target=self.loop.run_forever, name=name, daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def call(self, coro: Any, timeout_s: float = 10.0) -> Any:
+        return asyncio.run_coroutine_threadsafe(coro, self.loop).result(timeout_s)
+
+    def stop(self) -> None:
+        async def cancel_all() -> None:
+            tasks = [t for t in asyncio.all_tasks() if t is not asyncio.current_task()]
+            for task in tasks:
+                task.cancel()
+            await asyncio.gather(*tasks, return_exceptions=True)
+
+        with contextlib.suppress(Exception):
+            self.call(cancel_all(), 5)
+        self.loop.call_soon_threadsafe(self.loop.stop)
+        self._thread.join(5)
+        if not self._thread.is_alive():
+            self.loop.close()
+
+
+class TcpRelay:
+    """A TCP relay 127.0.0.1:port -> 127.0.0.1:target whose links can be cut.
+
+    ``cut()`` resets every relayed connection and stops listening (connects are refused);
+    ``restore()`` listens on the same port again. The UDP push does not pass through it.
+    """
+
+    def __init__(self, target_port: int) -> None:
+        self.target_port = target_port
+        self.port = free_tcp_port()
+        self.accepted = 0
+        self._loop = _LoopThread(f"relay:{target_port}")
+        self._server: asyncio.Server | None = None
+        self._writers: set[asyncio.StreamWriter] = set()
+
+    def __enter__(self) -> TcpRelay:
+        self._loop.start()
+        self.restore()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        with contextlib.suppress(Exception):
+            self.cut()
+        self._loop.stop()
+
+    def restore(self) -> None:
+        async def listen() -> None:
+            self._server = await asyncio.start_server(self._serve, "127.0.0.1", self.port)
+
+        self._loop.call(listen())
+
+    def cut(self) -> None:
+        async def close() -> None:
+            server, self._server = self._server, None
+            if server is not None:
+                server.close()
+            for writer in list(self._writers):
+                writer.transport.abort()  # RST: the link is cut, not closed
+            self._writers.clear()
+
+        self._loop.call(close())
+
+    async def _serve(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        self.accepted += 1
+        try:
+            up_reader, up_writer = await asyncio.open_connection("127.0.0.1", self.target_port)
+        except OSError:
+            writer.transport.abort()
+            return
+        self._writers |= {writer, up_writer}
+        await asyncio.gather(
+            _pump(reader, up_writer), _pump(up_reader, writer), return_exceptions=True
+        )
+        for w in (writer, up_writer):
+            self._writers.discard(w)
+            w.transport.abort()
+
+
+async def _pump(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+    while data := await reader.read(65536):
+        writer.write(data)
+        await writer.drain()
+
+
+HostileMode = Literal["reset", "silent", "garbage", "oversized", "endless"]
+
+
+class HostileController:
+    """A TCP server in place of a controller that misbehaves in one way (``mode``):
+
+    reset      accepts and resets at once (RST)
+    silent     accepts, reads everything, never answers
+    garbage    answers every line with non-JSON bytes and JSON that is no reply
+    oversized  answers every line with one line of ``OVERSIZED_BYTES`` (terminated)
+    endless    sends bytes without a line end for as long as the connection lasts
+    """
+
+    OVERSIZED_BYTES = 200 * 1024
+    ENDLESS_CHUNK = 16 * 1024
+
+    def __init__(self, mode: HostileMode) -> None:
+        self.mode = mode
+        self.port = free_tcp_port()
+        self.accepted = 0
+        self.bytes_sent = 0
+        self._loop = _LoopThread(f"hostile:{mode}")
+        self._server: asyncio.Server | None = None
+        self._rng = random.Random(mode)
+
+    def __enter__(self) -> HostileController:
+        self._loop.start()
+
+        async def listen() -> None:
+            self._server = await asyncio.start_server(self._serve, "127.0.0.1", self.port)
+
+        self._loop.call(listen())
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        async def close() -> None:
+            if self._server is not None:
+                self._server.close()
+
+        with contextlib.suppress(Exception):
+            self._loop.call(close())
+        self._loop.stop()
+
+    async def _serve(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        self.accepted += 1
+        try:
+            if self.mode == "reset":
+                writer.transport.abort()
+                return
+            if self.mode == "endless":
+                while True:
+                    writer.write(b"a" * self.ENDLESS_CHUNK)
+                    self.bytes_sent += self.ENDLESS_CHUNK
+                    await writer.drain()
+            while line := await reader.readline():
+                if self.mode == "silent":
+                    continue
+                reply = self._reply(line)
+                writer.write(reply)
+                self.bytes_sent += len(reply)
+                await writer.drain()
+        except (OSError, asyncio.IncompleteReadError, ValueError):
+            pass
+        finally:
+            writer.transport.abort()
+
+    def _reply(self, line: bytes) -> bytes:
+        """Oversized: one huge line. Garbage: random bytes, then the right command name with
+        values of the wrong type (``state`` a string, ``cycle`` text)."""
+        if self.mode == "oversized":
+            return b'{"command":"' + b"x" * self.OVERSIZED_BYTES + b'"}\r\n'
+        junk = bytes(self._rng.randrange(256) for _ in range(self._rng.randrange(1, 200)))
+        try:
+            command = orjson.loads(line).get("command", "")
+        except (orjson.JSONDecodeError, AttributeError):
+            command = ""
+        wrong = orjson.dumps({"command": command, "state": "yes", "cycle": "fast", "ip": 7})
+        return junk.replace(b"\n", b"").replace(b"\r", b"") + b"\r\n" + wrong + b"\r\n"
+
+
+def udp_sender(source_ip: str = "127.0.0.1") -> socket.socket:
+    """A UDP socket bound to ``source_ip`` (another loopback address spoofs a source)."""
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind((source_ip, 0))
+    return sock
+
+
+def kernel_udp_drops() -> int:
+    """Datagrams the kernel dropped for full receive buffers (all sockets: RcvbufErrors)."""
+    lines = Path("/proc/net/snmp").read_text().splitlines()
+    udp = [line.split() for line in lines if line.startswith("Udp:")]
+    header, values = udp[0], udp[1]
+    return int(values[header.index("RcvbufErrors")])
+
+
+def journal_rows(path: Path) -> list[dict[str, Any]]:
+    """Every transition row of a journal (read-only; the service may still hold it)."""
+    with contextlib.closing(sqlite3.connect(f"file:{path}?mode=ro", uri=True)) as db:
+        rows = db.execute("SELECT seq, event FROM transitions ORDER BY seq").fetchall()
+    return [{**json.loads(event), "seq": seq} for seq, event in rows]
+
+
+def journal_bytes(path: Path) -> int:
+    """The journal's size on disk: the file and its WAL."""
+    return sum(p.stat().st_size for p in (path, Path(f"{path}-wal")) if p.exists())
+
+
+def python_command(script: str) -> list[str]:
+    """How a script of benchmarks/reliability/ is run (for the docs' rerun column)."""
+    return [sys.executable, str(REPO / "benchmarks" / "reliability" / script)]
+
+
+def run_quietly(args: Sequence[str], timeout_s: float = 30.0) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        list(args), cwd=REPO, capture_output=True, text=True, timeout=timeout_s, check=False
+    )
+
+
+def udp_socket_drops(port: int) -> int:
+    """Datagrams the kernel dropped on the UDP socket bound to ``port`` (/proc/net/udp)."""
+    for line in Path("/proc/net/udp").read_text().splitlines()[1:]:
+        fields = line.split()
+        if int(fields[1].rsplit(":", 1)[1], 16) == port:
+            return int(fields[-1])
+    return 0
+
+
+def log_time(line: str) -> float:
+    """The Unix time of a log line of ours (``2025-06-01 08:00:00,123 INFO ...``, local)."""
+    stamp, millis = line[:19], line[20:23]
+    return time.mktime(time.strptime(stamp, "%Y-%m-%d %H:%M:%S")) + int(millis) / 1000
+
+
+def new_line(process: ArmadaProcess, text: str, after: int, timeout_s: float) -> str:
+    """The first stderr line with ``text`` among those after the first ``after`` lines."""
+    found: list[str] = []
+
+    def seen() -> bool:
+        found[:] = [line for line in process.stderr.lines[after:] if text in line]
+        return bool(found)
+
+    wait_until(seen, timeout_s, f"{text!r} in the log", poll_s=0.01)
+    return found[0]
+
+
+@contextlib.contextmanager
+def hostile_gateway(
+    tmp: Path, router: str, modes: Sequence[HostileMode], *, name: str
+) -> Iterator[tuple[GatewayProcess, dict[HostileMode, HostileController], str]]:
+    """A gateway of its own serving one good simulated arm and one hostile server per mode.
+
+    Yields the gateway, the servers by mode (arm ``h-<mode>``) and the good arm's id.
+    """
+    good = f"{name}-ok"
+    with contextlib.ExitStack() as stack:
+        servers = {mode: stack.enter_context(HostileController(mode)) for mode in modes}
+        sim = SimProcess(["RM65-B"])
+        stack.callback(sim.kill)
+        stack.callback(sim.close_control)
+        sim.wait_ready()
+        arms = [{"id": good, "port": sim.arms()[0]["tcp_port"], "cycle": 1}]
+        arms += [{"id": f"h-{mode}", "port": server.port} for mode, server in servers.items()]
+        gateway = GatewayProcess(tmp, router=router, arms=arms, name=name)
+        stack.callback(gateway.kill)
+        gateway.wait_ready()
+        yield gateway, servers, good
+
+
+def alarm_event(
+    watcher: AlarmWatcher,
+    fleet_id: str,
+    arm: str,
+    kind: str,
+    state: str,
+    *,
+    since: float,
+    timeout_s: float,
+    code: int | None = None,
+) -> payloads.AlarmEvent:
+    """The first event of ``fleet_id`` about ``arm``/``kind`` in ``state`` whose transition
+    happened at or after ``since`` (``raised_at``, ``acked_at`` or ``cleared_at``)."""
+    field_of = {"raised": "raised_at", "acknowledged": "acked_at", "cleared": "cleared_at"}
+
+    def matching() -> list[payloads.AlarmEvent]:
+        return [
+            e
+            for e in watcher.of(arm, kind)
+            if e.fleet == fleet_id
+            and e.state == state
+            and (getattr(e, field_of[state]) or 0) >= since
+            and (code is None or e.code == code)
+        ]
+
+    wait_until(matching, timeout_s, f"{fleet_id}: {arm} {kind} {state}")
+    return matching()[0]
+
+
+# --- a subscriber in a process of its own ----------------------------------------------------
+
+_WITNESS = """
+import json, math, sys, threading, time
+import orjson, zenoh
+from armada import keys
+
+conf = zenoh.Config()
+conf.insert_json5("mode", '"client"')
+conf.insert_json5("scouting/multicast/enabled", "false")
+conf.insert_json5("connect/endpoints", json.dumps([sys.argv[1]]))
+conf.insert_json5("listen/endpoints", "[]")
+arms = sys.argv[2].split(",")
+lock = threading.Lock()
+seen = {arm: [] for arm in arms}
+
+def on_sample(sample):
+    now = time.time()
+    arm = keys.parse_arm_key(str(sample.key_expr))[0]
+    ts = orjson.loads(sample.payload.to_bytes())["ts"]
+    with lock:
+        seen[arm].append((now, now - ts))
+
+def pick(ordered, q):
+    if not ordered:
+        return None
+    return ordered[min(len(ordered) - 1, max(0, math.ceil(q * len(ordered)) - 1))]
+
+def window(start, end):
+    report = {}
+    with lock:
+        for arm, found in seen.items():
+            times = [t for t, _ in found if start <= t < end]
+            lat = sorted(1000 * l for t, l in found if start <= t < end)
+            edges = [start, *times, end]
+            report[arm] = {
+                "rate_hz": len(times) / (end - start),
+                "p50_ms": pick(lat, 0.5), "p99_ms": pick(lat, 0.99),
+                "max_ms": lat[-1] if lat else None,
+                "max_gap_s": max(b - a for a, b in zip(edges, edges[1:])),
+            }
+            seen[arm] = [x for x in found if x[0] >= start]
+    return report
+
+with zenoh.open(conf) as session:
+    subs = [session.declare_subscriber(keys.arm_key(arm, "joints"), on_sample) for arm in arms]
+    print("ready", flush=True)
+    for line in sys.stdin:
+        words = line.split()
+        if words[0] == "window":
+            print(json.dumps(window(float(words[1]), float(words[2]))), flush=True)
+        else:
+            break
+    for sub in subs:
+        sub.undeclare()
+"""
+
+
+class WitnessProcess:
+    """A subscriber process counting some arms' joints and their latency, so that what the
+    test process itself does (generating datagrams, storms) does not slow the measurement.
+
+    ``window(start, end)``: per arm ``rate_hz``, ``p50_ms``, ``p99_ms``, ``max_ms`` and
+    ``max_gap_s`` of the samples received in [start, end) (this machine's clock); samples
+    before ``start`` are forgotten.
+    """
+
+    def __init__(self, router: str, arms: Sequence[str]) -> None:
+        self.arms = list(arms)
+        self.proc = subprocess.Popen(
+            [sys.executable, "-c", _WITNESS, router, ",".join(arms)],
+            cwd=REPO,
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            text=True,
+        )
+        self._lock = threading.Lock()
+
+    def wait_ready(self, timeout_s: float = START_TIMEOUT_S) -> None:
+        assert self.proc.stdout is not None
+        readable, _, _ = select.select([self.proc.stdout], [], [], timeout_s)
+        line = self.proc.stdout.readline() if readable else ""
+        if line.strip() != "ready":
+            raise AssertionError(f"the witness process did not start ({line!r})")
+
+    def window(self, start: float, end: float) -> dict[str, dict[str, Any]]:
+        assert self.proc.stdin is not None and self.proc.stdout is not None
+        time.sleep(max(0.0, end + 0.05 - time.time()))  # a window ends in the past
+        with self._lock:
+            self.proc.stdin.write(f"window {start} {end}\n")
+            self.proc.stdin.flush()
+            found: dict[str, dict[str, Any]] = json.loads(self.proc.stdout.readline())
+        return {
+            arm: {k: rounded(v, 3) if isinstance(v, float) else v for k, v in w.items()}
+            for arm, w in found.items()
+        }
+
+    def close(self) -> None:
+        if self.proc.poll() is None:
+            with contextlib.suppress(OSError):
+                assert self.proc.stdin is not None
+                self.proc.stdin.write("quit\n")
+                self.proc.stdin.close()
+            try:
+                self.proc.wait(5)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(5)
