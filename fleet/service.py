@@ -31,6 +31,7 @@ from pydantic import ValidationError
 from zenoh import ext
 
 from armada import keys, payloads
+from armada.bridge import ServiceThread
 from armada.validation import location
 from fleet.alertmanager import AlertmanagerNotifier
 from fleet.config import FleetConfig
@@ -611,31 +612,8 @@ def _json_list(items: list[Any]) -> bytes:
     return b"[" + b",".join(item.encode() for item in items) + b"]"
 
 
-class FleetThread:
-    """Runs a FleetService on its own event loop in a background thread (tests)."""
+class FleetThread(ServiceThread[FleetService]):
+    """A FleetService on its own event loop in a background thread (tests)."""
 
     def __init__(self, config: FleetConfig, *, clock: Callable[[], float] = time.time) -> None:
-        self.service = FleetService(config, clock=clock)
-        self._thread = threading.Thread(target=self._run, name="armada-fleet", daemon=True)
-        self._error: BaseException | None = None
-
-    def _run(self) -> None:
-        try:
-            asyncio.run(self.service.run())
-        except BaseException as exc:  # reported by __enter__/__exit__
-            self._error = exc
-            self.service.ready.set()
-
-    def __enter__(self) -> FleetService:
-        self._thread.start()
-        if not self.service.ready.wait(15):
-            raise TimeoutError("fleet service did not start within 15 s")
-        if self._error is not None:
-            raise self._error
-        return self.service
-
-    def __exit__(self, *exc: object) -> None:
-        self.service.stop()
-        self._thread.join(5)
-        if self._error is not None:
-            raise self._error
+        super().__init__(FleetService(config, clock=clock), name="armada-fleet")
