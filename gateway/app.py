@@ -29,6 +29,7 @@ from typing import TypeVar
 
 import zenoh
 
+from armada.bridge import ServiceThread
 from gateway.config import ArmConfig, GatewayConfig
 from gateway.errors import GatewayError
 from gateway.faults import FaultLatch
@@ -344,31 +345,12 @@ async def _cancel_within(task: asyncio.Task[None], grace_s: float) -> None:
         await asyncio.wait({task}, timeout=min(0.1, remaining))
 
 
-class GatewayThread:
-    """Runs a Gateway on its own event loop in a background thread (tests, demo)."""
+class GatewayThread(ServiceThread[Gateway]):
+    """A Gateway on its own event loop in a background thread (tests, demo)."""
 
     def __init__(self, config: GatewayConfig, *, policy: PushPolicy | None = None) -> None:
-        self.gateway = Gateway(config, policy=policy)
-        self._thread = threading.Thread(target=self._run, name="armada-gateway", daemon=True)
-        self._error: BaseException | None = None
+        super().__init__(Gateway(config, policy=policy), name="armada-gateway")
 
-    def _run(self) -> None:
-        try:
-            asyncio.run(self.gateway.run())
-        except BaseException as exc:  # reported by __enter__/__exit__
-            self._error = exc
-            self.gateway.ready.set()
-
-    def __enter__(self) -> Gateway:
-        self._thread.start()
-        if not self.gateway.ready.wait(15):
-            raise TimeoutError("gateway did not start within 15 s")
-        if self._error is not None:
-            raise self._error
-        return self.gateway
-
-    def __exit__(self, *exc: object) -> None:
-        self.gateway.stop()
-        self._thread.join(5)
-        if self._error is not None:
-            raise self._error
+    @property
+    def gateway(self) -> Gateway:
+        return self.service
