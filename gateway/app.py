@@ -30,6 +30,7 @@ from typing import TypeVar
 import zenoh
 
 from armada.bridge import ServiceThread
+from armada.rawlog import RawRecorder
 from gateway.config import ArmConfig, GatewayConfig
 from gateway.errors import GatewayError
 from gateway.faults import FaultLatch
@@ -155,6 +156,7 @@ class Gateway:
         self._metrics: MetricsServer | None = None
         #: The bound Prometheus port (``[metrics] listen`` may ask for 0), once ready.
         self.metrics_port: int | None = None
+        self._raw: RawRecorder | None = None
         #: set when a stop was asked for before ``run`` had its loop
         self._stop_early = threading.Event()
 
@@ -203,11 +205,27 @@ class Gateway:
         finally:
             self._close(session)
 
+    def _open_recording(self) -> RawRecorder | None:
+        """``[recording]``: the raw datagram recorder, or None when it is off."""
+        rec = self.config.recording
+        if rec.dir is None:
+            return None
+        try:
+            recorder = RawRecorder.open(
+                rec.dir, rec.max_bytes, rec.max_age_s, max_files=rec.max_files
+            )
+        except (OSError, ValueError) as exc:
+            raise GatewayError(f"cannot record raw datagrams in {rec.dir}: {exc}") from exc
+        _logger.info("recording raw datagrams in %s", rec.dir)
+        return recorder
+
     def _close(self, session: zenoh.Session) -> None:
         if self._metrics is not None:
             self._metrics.close()
         for arm in self.arms.values():
             arm.receiver.close()
+        if self._raw is not None:
+            self._raw.close(timeout_s=1.0)  # finishes the file (within the stop bound)
             with contextlib.suppress(zenoh.ZError):
                 arm.publisher.request_close()
         deadline = time.monotonic() + CLOSE_FLUSH_S
@@ -219,6 +237,7 @@ class Gateway:
 
     async def _serve(self, session: zenoh.Session) -> None:
         assert self._loop is not None
+        self._raw = self._open_recording()
         for arm_config in self.config.arms:
             self.arms[arm_config.id] = await self._start_arm(arm_config, session)
         metrics = self.config.metrics
@@ -262,6 +281,7 @@ class Gateway:
             monitor=monitor,
             sink=publisher,
             relays=list(cfg.relay),
+            raw=self._raw,
         )
         publisher.open()
         try:

@@ -6,6 +6,7 @@ Shape of the file (every section but ``[[arms]]`` is optional; all keys are docu
     [gateway]   id, check_interval, connect_timeout, reply_timeout
     [zenoh]     mode, connect, listen, key_prefix, express, config_file
     [metrics]   listen = "127.0.0.1:9108", web_config (TLS and basic auth)
+    [recording] dir, max_bytes, max_age, max_files (raw datagrams, rotated MCAP files)
     [[arms]]    id, host, port, udp_port, cycle, report_ip, stale_after,
                 force_coordinate, custom = {...}, relay = ["ip:port", ...]
 
@@ -426,12 +427,51 @@ class ArmConfig(_Section):
         return self
 
 
+#: ``[recording]`` ranges: a file of at least 1 MiB and 1 s (rawlog's floor), at most
+#: 100 GB and a week; at most 100000 files kept.
+RECORDING_MAX_BYTES_RANGE = (1024 * 1024, 100_000_000_000)
+RECORDING_MAX_AGE_RANGE_S = (1.0, 7 * 86400.0)
+RECORDING_MAX_FILES = 100_000
+
+
+class RecordingConfig(_Section):
+    """``[recording]``: every arm's raw datagrams into rotated MCAP files (off without ``dir``)."""
+
+    #: An existing directory, relative to the config file; unset: no recording.
+    dir: Path | None = None
+    max_bytes: int = Field(
+        default=256_000_000, ge=RECORDING_MAX_BYTES_RANGE[0], le=RECORDING_MAX_BYTES_RANGE[1]
+    )
+    max_age_s: float = Field(
+        default=3600.0,
+        ge=RECORDING_MAX_AGE_RANGE_S[0],
+        le=RECORDING_MAX_AGE_RANGE_S[1],
+        alias="max_age",
+    )
+    #: The oldest files beyond this many are deleted; unset: none are.
+    max_files: int | None = Field(default=None, ge=1, le=RECORDING_MAX_FILES)
+
+    @field_validator("dir", mode="before")
+    @classmethod
+    def _resolve_dir(cls, value: object, info: ValidationInfo) -> Path | None:
+        if not isinstance(value, str | Path):
+            raise _invalid(f"expected a directory path string, got {_show(value)}")
+        if value == "":
+            return None
+        base_dir = (info.context or {}).get("base_dir") or Path.cwd()
+        path = (Path(base_dir) / value).absolute()
+        if not path.is_dir():
+            raise _invalid(f"recording directory not found: {str(path)!r}")
+        return path
+
+
 class GatewayConfig(_Section):
     """The whole gateway configuration file."""
 
     gateway: GatewaySection = Field(default_factory=GatewaySection)
     zenoh: ZenohConfig = Field(default_factory=ZenohConfig)
     metrics: MetricsConfig = Field(default_factory=MetricsConfig)
+    recording: RecordingConfig = Field(default_factory=RecordingConfig)
     arms: list[ArmConfig]
 
     @field_validator("arms")

@@ -50,6 +50,12 @@ class TelemetrySink(Protocol):
     def publish_datagram(self, state: ArmState, ts: float, seq: int) -> None: ...
 
 
+class RawSink(Protocol):
+    """Where accepted raw datagrams are recorded (``armada.rawlog.RawRecorder``); never blocks."""
+
+    def write(self, arm_id: str, ts: float, data: bytes) -> None: ...
+
+
 class ArmReceiver:
     def __init__(
         self,
@@ -57,10 +63,12 @@ class ArmReceiver:
         monitor: ArmMonitor,
         sink: TelemetrySink,
         relays: list[tuple[str, int]],
+        raw: RawSink | None = None,
     ) -> None:
         self._monitor = monitor
         self._sink = sink
         self._relays = relays
+        self._raw = raw
         self._sock: socket.socket | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._refresh_pending = False
@@ -118,6 +126,8 @@ class ArmReceiver:
             return
         if self._relays:
             self._relay(data)
+        if self._raw is not None:  # before decoding: undecodable datagrams are kept too
+            self._raw.write(monitor.arm_id, ts, data)
         try:
             state = decode_datagram(data)
         except DecodeError as exc:

@@ -64,6 +64,9 @@ def gateway_config(
         "arms": [{"host": "127.0.0.1", "udp_port": 0, **arm} for arm in arms],
     }
     raw["zenoh"].update(sections.get("zenoh", {}))
+    for name, section in sections.items():  # any other section as given
+        if name not in raw:
+            raw[name] = section
     return parse_config(raw, source="<test>")
 
 

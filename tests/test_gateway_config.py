@@ -16,6 +16,7 @@ from gateway.config import (
     GatewayConfig,
     GatewaySection,
     MetricsConfig,
+    RecordingConfig,
     ZenohConfig,
     load_config,
     parse_config,
@@ -74,6 +75,7 @@ def test_example_config_shows_every_key() -> None:
     assert set(data["gateway"]) == _toml_keys(GatewaySection)
     assert set(data["zenoh"]) == _toml_keys(ZenohConfig)
     assert set(data["metrics"]) == _toml_keys(MetricsConfig)
+    assert set(data["recording"]) == _toml_keys(RecordingConfig)
     assert set(data["arms"][0]) == _toml_keys(ArmConfig)
 
 
