@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import gzip
 import http.client
-import json
 import shutil
 import socket
 import subprocess
@@ -29,6 +28,7 @@ from prometheus_client.core import GaugeMetricFamily, Metric
 from prometheus_client.openmetrics.exposition import generate_latest as generate_openmetrics
 from prometheus_client.openmetrics.parser import text_string_to_metric_families
 from prometheus_client.registry import Collector
+from prometheus_support import PrometheusServer
 from test_metrics import fed, fixture_bytes, fixture_variant, make_monitor
 
 from armada.protocol import decode_datagram
@@ -156,57 +156,15 @@ scrape_configs:
 """
 
 
-class Prometheus:
-    """A Prometheus server in tmp_path, queried through its HTTP API."""
+class Prometheus(PrometheusServer):
+    """Prometheus scraping one gateway's metrics port."""
 
     def __init__(self, binary: str, tmp_path: Path, metrics_port: int) -> None:
-        config = tmp_path / "prometheus.yml"
-        config.write_text(SCRAPE_CONFIG.format(port=metrics_port))
-        self.port = free_tcp_port()
-        self.log = tmp_path / "prometheus.log"
-        self._log_file = self.log.open("wb")
-        self._process = subprocess.Popen(
-            [
-                binary,
-                f"--config.file={config}",
-                f"--storage.tsdb.path={tmp_path / 'tsdb'}",
-                f"--web.listen-address=127.0.0.1:{self.port}",
-                "--log.level=warn",
-            ],
-            stdout=self._log_file,
-            stderr=subprocess.STDOUT,
-        )
-
-    def stop(self) -> None:
-        self._process.terminate()
-        try:
-            self._process.wait(10)
-        except subprocess.TimeoutExpired:
-            self._process.kill()
-            self._process.wait(5)
-        self._log_file.close()
-
-    def _get(self, path: str) -> bytes:
-        url = f"http://127.0.0.1:{self.port}{path}"
-        with urllib.request.urlopen(url, timeout=5) as reply:
-            body: bytes = reply.read()
-            return body
-
-    def ready(self) -> bool:
-        if self._process.poll() is not None:
-            raise AssertionError(f"prometheus exited: {self.log.read_text()[-2000:]}")
-        try:
-            self._get("/-/ready")  # 503 (an HTTPError, an OSError) until it is
-        except OSError:
-            return False
-        return True
+        super().__init__(binary, tmp_path, SCRAPE_CONFIG.format(port=metrics_port))
 
     def query(self, promql: str) -> dict[str, float]:
         """Instant query; the values keyed by the ``joint`` label (or "" without one)."""
-        path = "/api/v1/query?" + urllib.parse.urlencode({"query": promql})
-        reply = json.loads(self._get(path))
-        assert reply["status"] == "success", reply
-        return {r["metric"].get("joint", ""): float(r["value"][1]) for r in reply["data"]["result"]}
+        return {r["metric"].get("joint", ""): float(r["value"][1]) for r in self.results(promql)}
 
 
 def test_prometheus_scrapes_joint_temperatures_and_sees_the_arm_go_stale(

@@ -9,14 +9,10 @@ wrong passwords, missing client certificates and plain HTTP are refused.
 
 from __future__ import annotations
 
-import json
 import logging
 import socket
 import ssl
-import subprocess
 import time
-import urllib.parse
-import urllib.request
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -24,9 +20,9 @@ from pathlib import Path
 
 import httpx
 import pytest
-from gateway_support import free_tcp_port, wait_for
+from gateway_support import require_tool, wait_for
+from prometheus_support import PrometheusServer
 from test_metrics import fed, fixture_bytes
-from test_metrics_exporter import require_tool
 
 from armada.certs import hash_password, init_site
 from fleet.config import parse_fleet_config
@@ -169,63 +165,15 @@ def _job(name: str, port: int, certs: Certs, *, password: str, client_cert: bool
     )
 
 
-class Prometheus:
-    """A Prometheus server in a directory with the given scrape jobs, queried by its API."""
+class Prometheus(PrometheusServer):
+    """Prometheus with the given scrape jobs, scraping every second."""
 
     def __init__(self, binary: str, directory: Path, jobs: list[str]) -> None:
-        config = directory / "prometheus.yml"
         header = "global:\n  scrape_interval: 1s\n  scrape_timeout: 1s\nscrape_configs:\n"
-        config.write_text(header + "\n".join(jobs) + "\n")
-        self.port = free_tcp_port()
-        self.log = directory / "prometheus.log"
-        self._log_file = self.log.open("wb")
-        self._process = subprocess.Popen(
-            [
-                binary,
-                f"--config.file={config}",
-                f"--storage.tsdb.path={directory / 'tsdb'}",
-                f"--web.listen-address=127.0.0.1:{self.port}",
-                "--log.level=warn",
-            ],
-            stdout=self._log_file,
-            stderr=subprocess.STDOUT,
-        )
-
-    def stop(self) -> None:
-        self._process.terminate()
-        try:
-            self._process.wait(10)
-        except subprocess.TimeoutExpired:
-            self._process.kill()
-            self._process.wait(5)
-        self._log_file.close()
-
-    def _get(self, path: str) -> bytes:
-        with urllib.request.urlopen(f"http://127.0.0.1:{self.port}{path}", timeout=5) as reply:
-            body: bytes = reply.read()
-            return body
-
-    def ready(self) -> bool:
-        if self._process.poll() is not None:
-            raise AssertionError(f"prometheus exited: {self.log.read_text()[-2000:]}")
-        try:
-            self._get("/-/ready")
-        except OSError:
-            return False
-        return True
-
-    def targets(self) -> dict[str, tuple[str, str]]:
-        """job -> (health, last error) of every active target."""
-        reply = json.loads(self._get("/api/v1/targets?state=active"))
-        return {
-            t["labels"]["job"]: (t["health"], t["lastError"])
-            for t in reply["data"]["activeTargets"]
-        }
+        super().__init__(binary, directory, header + "\n".join(jobs) + "\n")
 
     def query(self, promql: str) -> list[float]:
-        path = "/api/v1/query?" + urllib.parse.urlencode({"query": promql})
-        reply = json.loads(self._get(path))
-        return [float(r["value"][1]) for r in reply["data"]["result"]]
+        return [float(r["value"][1]) for r in self.results(promql)]
 
 
 def test_prometheus_scrapes_gateway_and_fleet_over_tls_with_client_cert_and_basic_auth(
