@@ -9,10 +9,10 @@ from __future__ import annotations
 import copy
 import json
 from collections.abc import Callable
-from pathlib import Path
 from typing import Any
 
 import pytest
+from datagram_support import Doc, fixture_bytes, fixture_doc
 
 from armada.protocol import units
 from armada.protocol.codes import UNKNOWN_SYSTEM_TEXT, ActiveError
@@ -27,18 +27,6 @@ from armada.protocol.wire import (
     MAX_FREE_FORM_VALUES,
     MAX_STATUS_LENGTH,
 )
-
-DATA_DIR = Path(__file__).parent / "data"
-Doc = dict[str, Any]
-
-
-def fixture_bytes(name: str) -> bytes:
-    return (DATA_DIR / name).read_bytes()
-
-
-def fixture_doc(name: str) -> Doc:
-    doc: Doc = json.loads(fixture_bytes(name))
-    return doc
 
 
 def encode(doc: Any) -> bytes:

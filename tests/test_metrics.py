@@ -9,61 +9,24 @@ from __future__ import annotations
 
 import json
 import threading
-from pathlib import Path
-from typing import Any
 
 import pytest
+from datagram_support import (
+    DATA,
+    RECEIVED_AT,
+    STALE_AFTER_S,
+    ManualClock,
+    fed,
+    fixture_bytes,
+    fixture_variant,
+    make_monitor,
+)
 from prometheus_client import CollectorRegistry, generate_latest
 
 from armada.protocol import ArmState, DecodeError, decode_datagram
 from armada.protocol.codes import ARM_STATUSES
 from gateway.metrics import MAX_ERROR_SERIES_PER_ARM, MAX_MODEL_LABEL_LENGTH, build_registry
 from gateway.monitor import PUSH_STATES, ArmMonitor
-
-DATA = Path(__file__).parent / "data"
-STALE_AFTER_S = 0.5
-
-
-class ManualClock:
-    """A monotonic clock the test moves by hand."""
-
-    def __init__(self) -> None:
-        self.now_s = 1000.0
-
-    def __call__(self) -> float:
-        return self.now_s
-
-
-def fixture_bytes(name: str) -> bytes:
-    return (DATA / name).read_bytes()
-
-
-def fixture_variant(name: str, **changes: Any) -> bytes:
-    doc = json.loads(fixture_bytes(name))
-    doc.update(changes)
-    return json.dumps(doc).encode()
-
-
-RECEIVED_AT = 1_700_000_000.25
-
-
-def make_monitor(
-    arm_id: str = "a1", clock: ManualClock | None = None, *, host: str = "127.0.0.1"
-) -> ArmMonitor:
-    return ArmMonitor(
-        arm_id=arm_id,
-        host=host,
-        stale_after_s=STALE_AFTER_S,
-        push_period_s=0.005,
-        clock=clock or ManualClock(),
-        wall_clock=lambda: RECEIVED_AT,
-    )
-
-
-def fed(data: bytes, arm_id: str = "a1", clock: ManualClock | None = None) -> ArmMonitor:
-    monitor = make_monitor(arm_id, clock)
-    monitor.accept(decode_datagram(data), RECEIVED_AT)
-    return monitor
 
 
 def registry_of(*monitors: ArmMonitor) -> CollectorRegistry:

@@ -22,6 +22,7 @@ from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
+from datagram_support import fed, fixture_bytes, fixture_variant, make_monitor
 from gateway_support import FAST, free_tcp_port, gateway_config, require_tool, wait_for
 from prometheus_client import CollectorRegistry, generate_latest
 from prometheus_client.core import GaugeMetricFamily, Metric
@@ -29,7 +30,6 @@ from prometheus_client.openmetrics.exposition import generate_latest as generate
 from prometheus_client.openmetrics.parser import text_string_to_metric_families
 from prometheus_client.registry import Collector
 from prometheus_support import PrometheusServer
-from test_metrics import fed, fixture_bytes, fixture_variant, make_monitor
 
 from armada.protocol import decode_datagram
 from gateway.app import Gateway, GatewayThread

@@ -12,12 +12,12 @@ import threading
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
-from pathlib import Path
 from typing import Any
 
 import orjson
 import pytest
 import zenoh
+from datagram_support import DATA
 from gateway_support import free_tcp_port, gateway_config, wait_for, zenoh_client
 
 from armada import keys, payloads
@@ -28,7 +28,6 @@ from gateway.payloads import DatagramPayloads, encode_summary
 from gateway.push import PushPolicy
 from simulator import ArmSpec, SimulatorThread
 
-DATA = Path(__file__).parent / "data"
 FAST = PushPolicy(check_interval_s=0.5, backoff_initial_s=0.05, backoff_max_s=0.2)
 EVERY_SECTION = {
     "joint_speed": True,

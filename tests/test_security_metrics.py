@@ -20,9 +20,9 @@ from pathlib import Path
 
 import httpx
 import pytest
+from datagram_support import fed, fixture_bytes
 from gateway_support import require_tool, wait_for
 from prometheus_support import PrometheusServer
-from test_metrics import fed, fixture_bytes
 
 from armada.certs import hash_password, init_site
 from fleet.config import parse_fleet_config

@@ -32,7 +32,7 @@ import pytest
 import yaml
 from alertmanager_support import WebhookReceiver, http_json
 from fleet_support import ArmadaProcess, RouterProcess
-from gateway_support import free_tcp_port
+from gateway_support import free_tcp_port, require_tool
 from prometheus_client.parser import text_string_to_metric_families
 from test_deploy_files import (
     ALERTMANAGER_CONFIG,
@@ -41,7 +41,6 @@ from test_deploy_files import (
     RULES,
     command,
     dashboard_expressions,
-    require_tool,
     rule_expressions,
     toml,
 )
