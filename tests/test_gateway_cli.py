@@ -7,13 +7,12 @@ import json
 import signal
 import socket
 import subprocess
-import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Self
 
 import pytest
+from controller_support import FakeController
 from gateway_support import ARMADA, Collector, free_tcp_port, gateway_config, wait_for, zenoh_client
 
 from armada.protocol.framing import MAX_LINE_BYTES
@@ -124,38 +123,6 @@ def test_signal_stops_the_gateway_cleanly_within_2s(tmp_path: Path, sig: signal.
     assert "push connecting -> configuring" in stderr
     assert "-> streaming" in stderr
     assert "gateway gw-cli stopped" in stderr
-
-
-class FakeController:
-    """A scripted controller for misbehaviour the simulator never shows."""
-
-    def __init__(self) -> None:
-        self.connections = 0
-        self.port = 0
-        self._ready = threading.Event()
-        self._loop = asyncio.new_event_loop()
-        self._thread = threading.Thread(target=self._run, daemon=True)
-
-    def _run(self) -> None:
-        asyncio.set_event_loop(self._loop)
-        server = self._loop.run_until_complete(asyncio.start_server(self._serve, "127.0.0.1", 0))
-        self.port = server.sockets[0].getsockname()[1]
-        self._ready.set()
-        self._loop.run_forever()
-        server.close()
-        self._loop.run_until_complete(server.wait_closed())
-
-    async def _serve(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
-        raise NotImplementedError
-
-    def __enter__(self) -> Self:
-        self._thread.start()
-        self._ready.wait(5)
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self._loop.call_soon_threadsafe(self._loop.stop)
-        self._thread.join(5)
 
 
 class LongLineController(FakeController):

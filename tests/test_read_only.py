@@ -27,10 +27,10 @@ from typing import Any
 
 import pytest
 import zenoh
+from controller_support import FakeController
 from gateway_support import free_tcp_port, gateway_config, wait_for, zenoh_client
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from test_gateway_cli import FakeController
 
 from armada import keys
 from armada.protocol.framing import MAX_LINE_BYTES

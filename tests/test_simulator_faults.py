@@ -8,25 +8,18 @@ import socket
 import subprocess
 import sys
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import pytest
-from test_simulator import ALL_CUSTOM, DEFAULT_PUSH, Client, Receiver, push_request
+from simulator_support import ALL_CUSTOM, DEFAULT_PUSH, Client, Receiver, push_request
 
 from armada.protocol import DecodeError, decode_datagram
 from simulator import ArmSpec, FaultError, ScenarioError, Simulator, SimulatorThread
 from simulator.cli import add_arguments
 from simulator.faults import ScenarioEvent, load_scenario, parse_fault
 from simulator.spec import DOFS, FAMILY_DOF, FIRMWARES, FORCE_TYPES, SECTIONS, SUFFIX_FORCE
-
-
-@pytest.fixture
-def receiver() -> Iterator[Receiver]:
-    rx = Receiver()
-    yield rx
-    rx.close()
 
 
 def pushing(spec: ArmSpec, receiver: Receiver, arms: int = 1, **options: Any) -> SimulatorThread:
