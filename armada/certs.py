@@ -42,6 +42,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Final, Literal, get_args
 
+from armada import keys
 from armada.errors import ArmadaError
 
 if TYPE_CHECKING:
@@ -74,10 +75,6 @@ class CertsError(ArmadaError):
 # --- key expressions each role may use -------------------------------------------------------
 
 
-def _under(prefix: str, key: str) -> str:
-    return f"{prefix}/{key}" if prefix else key
-
-
 def access_control(prefix: str = "") -> dict[str, Any]:
     """The router's ``access_control``: what each role's identity may send into the bus.
 
@@ -92,15 +89,12 @@ def access_control(prefix: str = "") -> dict[str, Any]:
     ``@adv`` chunks are the zenoh-ext advanced publishers' caches and detection tokens
     (the fleet's alarm events); wildcards do not match ``@`` chunks, so they are named.
     """
-    arm = [_under(prefix, "arm/**")]
-    fleet_out = [_under(prefix, "fleet/**"), _under(prefix, "fleet/**/@adv/**")]
-    readable = [
-        *arm,
-        _under(prefix, "fleet/alarms"),
-        _under(prefix, "fleet/alarms/**"),
-        _under(prefix, "fleet/alarms/**/@adv/**"),
-        _under(prefix, "fleet/arms"),
-    ]
+    alarms = keys.fleet_alarms_key(prefix)
+    arm = [keys.all_arms_selector(prefix)]
+    fleet = keys.fleet_selector(prefix)
+    fleet_out = [fleet, f"{fleet}/@adv/**"]
+    readable = [*arm, alarms, f"{alarms}/**", f"{alarms}/**/@adv/**", keys.fleet_arms_key(prefix)]
+    ack = keys.fleet_ack_key(prefix)
     publish: list[str] = ["put", "delete", "liveliness_token", "declare_queryable", "reply"]
     read: list[str] = [
         "declare_subscriber",
@@ -113,9 +107,9 @@ def access_control(prefix: str = "") -> dict[str, Any]:
         _rule("gateway-publishes-arms", "ingress", publish, arm),
         _rule("fleet-publishes-alarms", "ingress", publish, fleet_out),
         _rule("read-arms-and-alarms", "ingress", read, readable),
-        _rule("acknowledge-alarms", "ingress", ["query"], [_under(prefix, "fleet/ack")]),
+        _rule("acknowledge-alarms", "ingress", ["query"], [ack]),
         _rule("deliver-readable", "egress", everything, readable),
-        _rule("deliver-acknowledgements", "egress", everything, [_under(prefix, "fleet/ack")]),
+        _rule("deliver-acknowledgements", "egress", everything, [ack]),
     ]
     subjects = [{"id": role, "cert_common_names": [role]} for role in ROLES if role != "router"]
     policies = [
