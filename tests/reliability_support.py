@@ -296,6 +296,24 @@ def start_router(port: int | None = None) -> RouterChild:
     return router
 
 
+def log_time(line: str) -> float:
+    """The Unix time of a log line of ours (``2025-06-01 08:00:00,123 INFO ...``, local)."""
+    stamp, millis = line[:19], line[20:23]
+    return time.mktime(time.strptime(stamp, "%Y-%m-%d %H:%M:%S")) + int(millis) / 1000
+
+
+def new_line(process: ArmadaProcess, text: str, after: int, timeout_s: float) -> str:
+    """The first stderr line with ``text`` among those after the first ``after`` lines."""
+    found: list[str] = []
+
+    def seen() -> bool:
+        found[:] = [line for line in process.stderr.lines[after:] if text in line]
+        return bool(found)
+
+    wait_until(seen, timeout_s, f"{text!r} in the log", poll_s=0.01)
+    return found[0]
+
+
 # --- the simulator, with its control channel -------------------------------------------------
 
 
@@ -629,6 +647,143 @@ class ArmWindow:
         )
 
 
+def alarm_event(
+    watcher: AlarmWatcher,
+    fleet_id: str,
+    arm: str,
+    kind: str,
+    state: str,
+    *,
+    since: float,
+    timeout_s: float,
+    code: int | None = None,
+) -> payloads.AlarmEvent:
+    """The first event of ``fleet_id`` about ``arm``/``kind`` in ``state`` whose transition
+    happened at or after ``since`` (``raised_at``, ``acked_at`` or ``cleared_at``)."""
+    field_of = {"raised": "raised_at", "acknowledged": "acked_at", "cleared": "cleared_at"}
+
+    def matching() -> list[payloads.AlarmEvent]:
+        return [
+            e
+            for e in watcher.of(arm, kind)
+            if e.fleet == fleet_id
+            and e.state == state
+            and (getattr(e, field_of[state]) or 0) >= since
+            and (code is None or e.code == code)
+        ]
+
+    wait_until(matching, timeout_s, f"{fleet_id}: {arm} {kind} {state}")
+    return matching()[0]
+
+
+_WITNESS = """
+import json, math, sys, threading, time
+import orjson, zenoh
+from armada import keys
+
+conf = zenoh.Config()
+conf.insert_json5("mode", '"client"')
+conf.insert_json5("scouting/multicast/enabled", "false")
+conf.insert_json5("connect/endpoints", json.dumps([sys.argv[1]]))
+conf.insert_json5("listen/endpoints", "[]")
+arms = sys.argv[2].split(",")
+lock = threading.Lock()
+seen = {arm: [] for arm in arms}
+
+def on_sample(sample):
+    now = time.time()
+    arm = keys.parse_arm_key(str(sample.key_expr))[0]
+    ts = orjson.loads(sample.payload.to_bytes())["ts"]
+    with lock:
+        seen[arm].append((now, now - ts))
+
+def pick(ordered, q):
+    if not ordered:
+        return None
+    return ordered[min(len(ordered) - 1, max(0, math.ceil(q * len(ordered)) - 1))]
+
+def window(start, end):
+    report = {}
+    with lock:
+        for arm, found in seen.items():
+            times = [t for t, _ in found if start <= t < end]
+            lat = sorted(1000 * l for t, l in found if start <= t < end)
+            edges = [start, *times, end]
+            report[arm] = {
+                "rate_hz": len(times) / (end - start),
+                "p50_ms": pick(lat, 0.5), "p99_ms": pick(lat, 0.99),
+                "max_ms": lat[-1] if lat else None,
+                "max_gap_s": max(b - a for a, b in zip(edges, edges[1:])),
+            }
+            seen[arm] = [x for x in found if x[0] >= start]
+    return report
+
+with zenoh.open(conf) as session:
+    subs = [session.declare_subscriber(keys.arm_key(arm, "joints"), on_sample) for arm in arms]
+    print("ready", flush=True)
+    for line in sys.stdin:
+        words = line.split()
+        if words[0] == "window":
+            print(json.dumps(window(float(words[1]), float(words[2]))), flush=True)
+        else:
+            break
+    for sub in subs:
+        sub.undeclare()
+"""
+
+
+class WitnessProcess:
+    """A subscriber process counting some arms' joints and their latency, so that what the
+    test process itself does (generating datagrams, storms) does not slow the measurement.
+
+    ``window(start, end)``: per arm ``rate_hz``, ``p50_ms``, ``p99_ms``, ``max_ms`` and
+    ``max_gap_s`` of the samples received in [start, end) (this machine's clock); samples
+    before ``start`` are forgotten.
+    """
+
+    def __init__(self, router: str, arms: Sequence[str]) -> None:
+        self.arms = list(arms)
+        self.proc = subprocess.Popen(
+            [sys.executable, "-c", _WITNESS, router, ",".join(arms)],
+            cwd=REPO,
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            text=True,
+        )
+        self._lock = threading.Lock()
+
+    def wait_ready(self, timeout_s: float = START_TIMEOUT_S) -> None:
+        assert self.proc.stdout is not None
+        readable, _, _ = select.select([self.proc.stdout], [], [], timeout_s)
+        line = self.proc.stdout.readline() if readable else ""
+        if line.strip() != "ready":
+            raise AssertionError(f"the witness process did not start ({line!r})")
+
+    def window(self, start: float, end: float) -> dict[str, dict[str, Any]]:
+        assert self.proc.stdin is not None and self.proc.stdout is not None
+        time.sleep(max(0.0, end + 0.05 - time.time()))  # a window ends in the past
+        with self._lock:
+            self.proc.stdin.write(f"window {start} {end}\n")
+            self.proc.stdin.flush()
+            found: dict[str, dict[str, Any]] = json.loads(self.proc.stdout.readline())
+        return {
+            arm: {k: rounded(v, 3) if isinstance(v, float) else v for k, v in w.items()}
+            for arm, w in found.items()
+        }
+
+    def close(self) -> None:
+        if self.proc.poll() is None:
+            with contextlib.suppress(OSError):
+                assert self.proc.stdin is not None
+                self.proc.stdin.write("quit\n")
+                self.proc.stdin.close()
+            try:
+                self.proc.wait(5)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(5)
+
+
 # --- the whole stack -------------------------------------------------------------------------
 
 
@@ -829,13 +984,6 @@ class Sampler:
     def series(self, name: str, figure: str) -> list[tuple[float, float]]:
         return [(s["t"], float(s[name][figure])) for s in self.samples if name in s]
 
-    def values(self, key: str) -> list[tuple[float, float]]:
-        return [(s["t"], float(s[key])) for s in self.samples if key in s]
-
-    def peak(self, name: str, figure: str) -> float:
-        found = [v for _, v in self.series(name, figure)]
-        return max(found) if found else math.nan
-
 
 # --- faults the simulator cannot make --------------------------------------------------------
 
@@ -918,12 +1066,16 @@ class TcpRelay:
             writer.transport.abort()
             return
         self._writers |= {writer, up_writer}
-        await asyncio.gather(
-            _pump(reader, up_writer), _pump(up_reader, writer), return_exceptions=True
-        )
-        for w in (writer, up_writer):
-            self._writers.discard(w)
-            w.transport.abort()
+        try:
+            await asyncio.gather(
+                _pump(reader, up_writer), _pump(up_reader, writer), return_exceptions=True
+            )
+        except asyncio.CancelledError:
+            pass  # the relay stops; Python 3.11 logs a handler task that ends cancelled
+        finally:
+            for w in (writer, up_writer):
+                self._writers.discard(w)
+                w.transport.abort()
 
 
 async def _pump(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
@@ -993,8 +1145,8 @@ class HostileController:
                 writer.write(reply)
                 self.bytes_sent += len(reply)
                 await writer.drain()
-        except (OSError, asyncio.IncompleteReadError, ValueError):
-            pass
+        except (OSError, asyncio.IncompleteReadError, ValueError, asyncio.CancelledError):
+            pass  # cancelled: the server stops (Python 3.11 logs a handler ending cancelled)
         finally:
             writer.transport.abort()
 
@@ -1019,37 +1171,6 @@ def udp_sender(source_ip: str = "127.0.0.1") -> socket.socket:
     return sock
 
 
-def kernel_udp_drops() -> int:
-    """Datagrams the kernel dropped for full receive buffers (all sockets: RcvbufErrors)."""
-    lines = Path("/proc/net/snmp").read_text().splitlines()
-    udp = [line.split() for line in lines if line.startswith("Udp:")]
-    header, values = udp[0], udp[1]
-    return int(values[header.index("RcvbufErrors")])
-
-
-def journal_rows(path: Path) -> list[dict[str, Any]]:
-    """Every transition row of a journal (read-only; the service may still hold it)."""
-    with contextlib.closing(sqlite3.connect(f"file:{path}?mode=ro", uri=True)) as db:
-        rows = db.execute("SELECT seq, event FROM transitions ORDER BY seq").fetchall()
-    return [{**json.loads(event), "seq": seq} for seq, event in rows]
-
-
-def journal_bytes(path: Path) -> int:
-    """The journal's size on disk: the file and its WAL."""
-    return sum(p.stat().st_size for p in (path, Path(f"{path}-wal")) if p.exists())
-
-
-def python_command(script: str) -> list[str]:
-    """How a script of benchmarks/reliability/ is run (for the docs' rerun column)."""
-    return [sys.executable, str(REPO / "benchmarks" / "reliability" / script)]
-
-
-def run_quietly(args: Sequence[str], timeout_s: float = 30.0) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        list(args), cwd=REPO, capture_output=True, text=True, timeout=timeout_s, check=False
-    )
-
-
 def udp_socket_drops(port: int) -> int:
     """Datagrams the kernel dropped on the UDP socket bound to ``port`` (/proc/net/udp)."""
     for line in Path("/proc/net/udp").read_text().splitlines()[1:]:
@@ -1057,24 +1178,6 @@ def udp_socket_drops(port: int) -> int:
         if int(fields[1].rsplit(":", 1)[1], 16) == port:
             return int(fields[-1])
     return 0
-
-
-def log_time(line: str) -> float:
-    """The Unix time of a log line of ours (``2025-06-01 08:00:00,123 INFO ...``, local)."""
-    stamp, millis = line[:19], line[20:23]
-    return time.mktime(time.strptime(stamp, "%Y-%m-%d %H:%M:%S")) + int(millis) / 1000
-
-
-def new_line(process: ArmadaProcess, text: str, after: int, timeout_s: float) -> str:
-    """The first stderr line with ``text`` among those after the first ``after`` lines."""
-    found: list[str] = []
-
-    def seen() -> bool:
-        found[:] = [line for line in process.stderr.lines[after:] if text in line]
-        return bool(found)
-
-    wait_until(seen, timeout_s, f"{text!r} in the log", poll_s=0.01)
-    return found[0]
 
 
 @contextlib.contextmanager
@@ -1100,140 +1203,22 @@ def hostile_gateway(
         yield gateway, servers, good
 
 
-def alarm_event(
-    watcher: AlarmWatcher,
-    fleet_id: str,
-    arm: str,
-    kind: str,
-    state: str,
-    *,
-    since: float,
-    timeout_s: float,
-    code: int | None = None,
-) -> payloads.AlarmEvent:
-    """The first event of ``fleet_id`` about ``arm``/``kind`` in ``state`` whose transition
-    happened at or after ``since`` (``raised_at``, ``acked_at`` or ``cleared_at``)."""
-    field_of = {"raised": "raised_at", "acknowledged": "acked_at", "cleared": "cleared_at"}
-
-    def matching() -> list[payloads.AlarmEvent]:
-        return [
-            e
-            for e in watcher.of(arm, kind)
-            if e.fleet == fleet_id
-            and e.state == state
-            and (getattr(e, field_of[state]) or 0) >= since
-            and (code is None or e.code == code)
-        ]
-
-    wait_until(matching, timeout_s, f"{fleet_id}: {arm} {kind} {state}")
-    return matching()[0]
+# --- the journal -----------------------------------------------------------------------------
 
 
-# --- a subscriber in a process of its own ----------------------------------------------------
-
-_WITNESS = """
-import json, math, sys, threading, time
-import orjson, zenoh
-from armada import keys
-
-conf = zenoh.Config()
-conf.insert_json5("mode", '"client"')
-conf.insert_json5("scouting/multicast/enabled", "false")
-conf.insert_json5("connect/endpoints", json.dumps([sys.argv[1]]))
-conf.insert_json5("listen/endpoints", "[]")
-arms = sys.argv[2].split(",")
-lock = threading.Lock()
-seen = {arm: [] for arm in arms}
-
-def on_sample(sample):
-    now = time.time()
-    arm = keys.parse_arm_key(str(sample.key_expr))[0]
-    ts = orjson.loads(sample.payload.to_bytes())["ts"]
-    with lock:
-        seen[arm].append((now, now - ts))
-
-def pick(ordered, q):
-    if not ordered:
-        return None
-    return ordered[min(len(ordered) - 1, max(0, math.ceil(q * len(ordered)) - 1))]
-
-def window(start, end):
-    report = {}
-    with lock:
-        for arm, found in seen.items():
-            times = [t for t, _ in found if start <= t < end]
-            lat = sorted(1000 * l for t, l in found if start <= t < end)
-            edges = [start, *times, end]
-            report[arm] = {
-                "rate_hz": len(times) / (end - start),
-                "p50_ms": pick(lat, 0.5), "p99_ms": pick(lat, 0.99),
-                "max_ms": lat[-1] if lat else None,
-                "max_gap_s": max(b - a for a, b in zip(edges, edges[1:])),
-            }
-            seen[arm] = [x for x in found if x[0] >= start]
-    return report
-
-with zenoh.open(conf) as session:
-    subs = [session.declare_subscriber(keys.arm_key(arm, "joints"), on_sample) for arm in arms]
-    print("ready", flush=True)
-    for line in sys.stdin:
-        words = line.split()
-        if words[0] == "window":
-            print(json.dumps(window(float(words[1]), float(words[2]))), flush=True)
-        else:
-            break
-    for sub in subs:
-        sub.undeclare()
-"""
+def journal_rows(path: Path) -> list[dict[str, Any]]:
+    """Every transition row of a journal (read-only; the service may still hold it)."""
+    with contextlib.closing(sqlite3.connect(f"file:{path}?mode=ro", uri=True)) as db:
+        rows = db.execute("SELECT seq, event FROM transitions ORDER BY seq").fetchall()
+    return [{**json.loads(event), "seq": seq} for seq, event in rows]
 
 
-class WitnessProcess:
-    """A subscriber process counting some arms' joints and their latency, so that what the
-    test process itself does (generating datagrams, storms) does not slow the measurement.
+def journal_bytes(path: Path) -> int:
+    """The journal's size on disk: the file and its WAL."""
+    return sum(p.stat().st_size for p in (path, Path(f"{path}-wal")) if p.exists())
 
-    ``window(start, end)``: per arm ``rate_hz``, ``p50_ms``, ``p99_ms``, ``max_ms`` and
-    ``max_gap_s`` of the samples received in [start, end) (this machine's clock); samples
-    before ``start`` are forgotten.
-    """
 
-    def __init__(self, router: str, arms: Sequence[str]) -> None:
-        self.arms = list(arms)
-        self.proc = subprocess.Popen(
-            [sys.executable, "-c", _WITNESS, router, ",".join(arms)],
-            cwd=REPO,
-            stdin=subprocess.PIPE,
-            stdout=subprocess.PIPE,
-            text=True,
-        )
-        self._lock = threading.Lock()
-
-    def wait_ready(self, timeout_s: float = START_TIMEOUT_S) -> None:
-        assert self.proc.stdout is not None
-        readable, _, _ = select.select([self.proc.stdout], [], [], timeout_s)
-        line = self.proc.stdout.readline() if readable else ""
-        if line.strip() != "ready":
-            raise AssertionError(f"the witness process did not start ({line!r})")
-
-    def window(self, start: float, end: float) -> dict[str, dict[str, Any]]:
-        assert self.proc.stdin is not None and self.proc.stdout is not None
-        time.sleep(max(0.0, end + 0.05 - time.time()))  # a window ends in the past
-        with self._lock:
-            self.proc.stdin.write(f"window {start} {end}\n")
-            self.proc.stdin.flush()
-            found: dict[str, dict[str, Any]] = json.loads(self.proc.stdout.readline())
-        return {
-            arm: {k: rounded(v, 3) if isinstance(v, float) else v for k, v in w.items()}
-            for arm, w in found.items()
-        }
-
-    def close(self) -> None:
-        if self.proc.poll() is None:
-            with contextlib.suppress(OSError):
-                assert self.proc.stdin is not None
-                self.proc.stdin.write("quit\n")
-                self.proc.stdin.close()
-            try:
-                self.proc.wait(5)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(5)
+def run_quietly(args: Sequence[str], timeout_s: float = 30.0) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        list(args), cwd=REPO, capture_output=True, text=True, timeout=timeout_s, check=False
+    )

@@ -58,7 +58,7 @@ from reliability_support import (
 
 from armada import keys, payloads
 
-SCRIPT = "python benchmarks/reliability/faults.py"
+SCRIPT = ".venv/bin/python benchmarks/reliability/faults.py"
 TESTS = "tests/test_reliability_faults.py"
 #: Datagrams per second of an arm pushing every 5 ms.
 FULL_RATE_HZ = 200.0
@@ -79,7 +79,7 @@ PLANS = [
 GATEWAY = {"check_interval": 1.0}
 CHECK_INTERVAL_S = 1.0
 #: Rate-sensitive arms whose joints this process counts (the others: link only).
-JOINTS = ("w1", "w2", "c1", "l1", "b1")
+JOINTS = ("w1", "w2", "t1", "c1", "l1", "b1")
 #: The gateway's reconnect back-off cap (gateway.push.PushPolicy.backoff_max_s).
 BACKOFF_MAX_S = 10.0
 STALE_AFTER_S = 0.5
@@ -209,17 +209,18 @@ def takeover(stack: Stack) -> Result:
         tool_port = tool.getsockname()[1]
         first = stack.watch.link(arm)
         assert first is not None
+        nominal_gap_s = 1 / rate_of(stack.plan(arm))
         injected = time.time()
         stack.inject(arm, "takeover", ip="127.0.0.1", port=tool_port)
-        back_at = stack.watch.transition(arm, "streaming", injected, 10)
+        link = _taken_back(stack, arm, first["takeovers"] + 1, injected)
+        away_s = stack.watch.max_gap_s(arm, injected, time.time())
         got = _drain(tool)
-        link = stack.watch.first_link(arm, back_at, 5, lambda b: b["push_state"] == "streaming")
         takeovers = link["takeovers"] - first["takeovers"]
         reasserted = link["reassertions_by_reason"].get("takeover", 0) - first[
             "reassertions_by_reason"
         ].get("takeover", 0)
         result.figures.update(
-            back_s=rounded(back_at - injected),
+            push_away_s=rounded(away_s),
             tool_datagrams=got,
             takeovers_counted=takeovers,
             takeover_reassertions=reasserted,
@@ -228,37 +229,45 @@ def takeover(stack: Stack) -> Result:
         result.check("the takeover is counted once", takeovers == 1)
         result.check("re-asserted for the reason 'takeover'", reasserted == 1)
         result.check(
-            f"streaming again {back_at - injected:.2f} s after the takeover (< 3 s)",
-            back_at - injected < 3.0,
+            f"the push back at the gateway {away_s:.2f} s after the takeover (< 3 s)",
+            nominal_gap_s < away_s < 3.0,
         )
-        for _ in range(2):  # the tool keeps taking it: the gateway stops fighting
+        for n in (2, 3):  # the tool keeps taking it: the gateway stops fighting
             since = time.time()
             stack.inject(arm, "takeover", ip="127.0.0.1", port=tool_port)
-            with contextlib.suppress(AssertionError):
-                stack.watch.transition(arm, "streaming", since, 5)
-        conflict_at = stack.watch.first_link(
+            if n == 2:
+                _taken_back(stack, arm, first["takeovers"] + n, since)
+        conflict = stack.watch.first_link(
             arm, injected, 10, lambda b: b["push_state"] == "conflict"
-        )["ts"]
+        )
+        assert stack.alarms is not None and stack.fleet is not None
         alarm = alarm_event(
-            stack.alarms,  # type: ignore[arg-type]
-            stack.fleet.fleet_id,  # type: ignore[union-attr]
-            arm,
-            "push_conflict",
-            "raised",
-            since=injected,
-            timeout_s=10,
-        )
+            stack.alarms, stack.fleet.fleet_id, arm, "push_conflict", "raised",
+            since=injected, timeout_s=10,
+        )  # fmt: skip
         result.figures.update(
-            conflict_after_s=rounded(conflict_at - injected),
-            push_conflict_alarm_after_s=rounded(alarm.raised_at - conflict_at),
+            conflict_after_s=rounded(conflict["ts"] - injected),
+            takeovers_at_conflict=conflict["takeovers"] - first["takeovers"],
+            push_conflict_alarm_after_s=rounded(alarm.raised_at - conflict["ts"]),
         )
-        result.check("three takeovers in a minute: push state 'conflict'", True)
+        result.check(
+            "three takeovers within a minute: push state 'conflict'",
+            conflict["takeovers"] - first["takeovers"] == 3,
+        )
         result.check("the fleet service raised push_conflict", alarm.severity == "warning")
         result.figure = (
-            f"back to streaming {back_at - injected:.2f} s after a takeover; 3 in a minute: "
-            f"conflict, push_conflict alarm"
+            f"the push back {away_s:.2f} s after a takeover (counted, re-asserted); three in a "
+            "minute: conflict, push_conflict alarm"
         )
     return result
+
+
+def _taken_back(stack: Stack, arm: str, takeovers: int, since: float) -> dict[str, Any]:
+    """The arm's link once it counts ``takeovers`` and its data reached this process again."""
+    link = stack.watch.first_link(arm, since, 10, lambda b: b["takeovers"] >= takeovers)
+    counted = stack.watch.count(arm)
+    wait_until(lambda: stack.watch.count(arm) > counted + 5, 10, f"{arm}'s data back")
+    return link
 
 
 def _drain(sock: socket.socket) -> int:

@@ -16,6 +16,7 @@ import asyncio
 import concurrent.futures
 import contextlib
 import json
+import math
 import random
 import socket
 import sys
@@ -69,7 +70,7 @@ from armada import keys
 from armada.protocol import DecodeError, decode_datagram
 from armada.protocol.errors import DECODE_REASONS
 
-SCRIPT = "python benchmarks/reliability/input.py"
+SCRIPT = ".venv/bin/python benchmarks/reliability/input.py"
 TESTS = "tests/test_reliability_input.py"
 ARMADA = ["python", "-m", "armada.cli"]
 WITNESSES = ("w1", "w2")
@@ -749,12 +750,13 @@ async def _scrape_once(port: int, timeout_s: float) -> tuple[int, float]:
 
 async def _storm(port: int, *, scrapes: int, half_open: int, seconds: float) -> dict[str, Any]:
     """``half_open`` connections that never finish their request, then waves of ``scrapes``
-    concurrent scrapes for ``seconds``; then: are the half-open ones closed, does it serve."""
-    idle = []
+    concurrent scrapes for ``seconds``; then: when did the server close the half-open ones
+    (seconds after each was opened), does it serve at once."""
+    closers = []
     for _ in range(half_open):
         reader, writer = await asyncio.open_connection("127.0.0.1", port)
         writer.write(b"GET /metrics HTTP/1.1\r\nHost: x\r\n")  # the head never ends
-        idle.append((reader, writer))
+        closers.append((asyncio.create_task(_closed(reader, time.monotonic())), writer))
     await asyncio.sleep(0.2)
     statuses: Counter[int] = Counter()
     times: list[float] = []
@@ -765,38 +767,41 @@ async def _storm(port: int, *, scrapes: int, half_open: int, seconds: float) -> 
         statuses.update(s for s, _ in done)
         times.extend(t for _, t in done)
         waves += 1
-    closed_s = await _closed_by_server(idle, 10)
+    closed_after = await _all_closed(closers, timeout_s=10.0)
     after = await _scrape_once(port, 5)
     return {
         "waves": waves,
         "statuses": dict(statuses),
         "p50_s": rounded(percentile(times, 0.5), 3),
         "p99_s": rounded(percentile(times, 0.99), 3),
-        "half_open_closed_by_server_after_s": rounded(closed_s, 2),
+        "half_open_closed": sum(math.isfinite(t) for t in closed_after),
+        "half_open_closed_after_s": {
+            "p50": rounded(percentile(closed_after, 0.5), 2),
+            "max": rounded(max(closed_after, default=math.nan), 2),
+        },
         "scrape_after": {"status": after[0], "seconds": rounded(after[1], 3)},
     }
 
 
-async def _closed_by_server(
-    connections: list[tuple[asyncio.StreamReader, asyncio.StreamWriter]], timeout_s: float
-) -> float:
-    """Seconds until the server closed every one of these connections (inf if not)."""
-    started = time.monotonic()
+async def _closed(reader: asyncio.StreamReader, opened: float) -> float:
+    """Seconds from ``opened`` until the server closed the connection."""
+    with contextlib.suppress(OSError):
+        while await reader.read(65536):
+            pass
+    return time.monotonic() - opened
 
-    async def closed(reader: asyncio.StreamReader) -> None:
-        with contextlib.suppress(OSError):
-            while await reader.read(65536):
-                pass
 
-    try:
-        async with asyncio.timeout(timeout_s):
-            await asyncio.gather(*(closed(r) for r, _ in connections))
-    except TimeoutError:
-        return float("inf")
-    finally:
-        for _, writer in connections:
-            writer.transport.abort()
-    return time.monotonic() - started
+async def _all_closed(
+    closers: list[tuple[asyncio.Task[float], asyncio.StreamWriter]], *, timeout_s: float
+) -> list[float]:
+    """Each connection's time to be closed by the server (inf: still open after the wait)."""
+    await asyncio.wait([task for task, _ in closers], timeout=timeout_s)
+    found = []
+    for task, writer in closers:
+        found.append(task.result() if task.done() else math.inf)
+        task.cancel()
+        writer.transport.abort()
+    return found
 
 
 def scrape_storm(
@@ -843,9 +848,11 @@ def scrape_storm(
             total = sum(storm["statuses"].values())
             result.check(f"{name}: every scrape answered 200 ({ok}/{total})", ok == total)
             result.check(
-                f"{name}: the half-open connections closed by the server "
-                f"({storm['half_open_closed_by_server_after_s']} s)",
-                storm["half_open_closed_by_server_after_s"] < 10,
+                f"{name}: the server closed every half-open connection "
+                f"({storm['half_open_closed']}/{half_open}, after "
+                f"{storm['half_open_closed_after_s']} s: the 5 s request timeout, or evicted "
+                "at 256 connections)",
+                storm["half_open_closed"] == half_open,
             )
             result.check(
                 f"{name}: serves again at once after ({storm['scrape_after']})",

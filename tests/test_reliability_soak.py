@@ -40,7 +40,7 @@ from reliability_support import (
     udp_socket_drops,
 )
 
-SCRIPT = "python benchmarks/reliability/soak.py"
+SCRIPT = ".venv/bin/python benchmarks/reliability/soak.py"
 TESTS = "tests/test_reliability_soak.py"
 PROCESSES = ("gateway", "fleet", "router", "sim")
 #: The fleet service's journal bound in the soak ([journal] max_rows, its minimum).

@@ -182,7 +182,7 @@ def render(results: dict[str, dict[str, Any]]) -> str:
     for name, title, rerun in _order(results):
         body = results.get(name)
         if body is None:
-            command = f"`python benchmarks/reliability/{rerun}`"
+            command = f"`.venv/bin/python benchmarks/reliability/{rerun}`"
             out.append(f"| **{title}**<br>rerun: {command} | not run | | not run |")
             continue
         test = body.get("test", "").split("::")[-1]
