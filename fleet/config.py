@@ -25,7 +25,6 @@ from __future__ import annotations
 import logging
 import re
 import socket
-import tomllib
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Annotated, Any, Final
@@ -55,6 +54,7 @@ from gateway.config import (
     _parse_metrics_listen,
     _problems_from,
     _show,
+    read_toml,
 )
 
 _logger = logging.getLogger(__name__)
@@ -296,16 +296,7 @@ class FleetConfig(_Section):
 def load_fleet_config(path: Path) -> FleetConfig:
     """Read and validate a fleet TOML file; relative paths in it are relative to its dir."""
     source = str(path)
-    try:
-        with path.open("rb") as file:
-            data = tomllib.load(file)
-    except OSError as exc:
-        problem = f"cannot read the file: {exc.strerror or exc}"
-        raise ConfigError.single(source, "", problem) from exc
-    except UnicodeDecodeError as exc:
-        raise ConfigError.single(source, "", f"not UTF-8 text (byte {exc.start})") from exc
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError.single(source, "", f"invalid TOML: {exc}") from exc
+    data = read_toml(path, ConfigError)
     config = parse_fleet_config(data, source, base_dir=path.parent)
     _logger.debug("loaded %s: fleet %s", source, config.fleet.id)
     return config

@@ -591,19 +591,25 @@ def _cross_check_ports(config: GatewayConfig) -> list[tuple[Loc, str]]:
 # --- entry points ----------------------------------------------------------------------
 
 
-def load_config(path: Path) -> GatewayConfig:
-    """Read and validate a gateway TOML file; relative paths in it are relative to its dir."""
+def read_toml(path: Path, error: type[ConfigError] = ConfigError) -> dict[str, Any]:
+    """A TOML file's tables; ``error`` (a ConfigError) says why it cannot be read."""
     source = str(path)
     try:
         with path.open("rb") as file:
-            data = tomllib.load(file)
+            return tomllib.load(file)
     except OSError as exc:
         problem = f"cannot read the file: {exc.strerror or exc}"
-        raise ConfigError.single(source, "", problem) from exc
+        raise error.single(source, "", problem) from exc
     except UnicodeDecodeError as exc:
-        raise ConfigError.single(source, "", f"not UTF-8 text (byte {exc.start})") from exc
+        raise error.single(source, "", f"not UTF-8 text (byte {exc.start})") from exc
     except tomllib.TOMLDecodeError as exc:
-        raise ConfigError.single(source, "", f"invalid TOML: {exc}") from exc
+        raise error.single(source, "", f"invalid TOML: {exc}") from exc
+
+
+def load_config(path: Path) -> GatewayConfig:
+    """Read and validate a gateway TOML file; relative paths in it are relative to its dir."""
+    source = str(path)
+    data = read_toml(path)
     config = parse_config(data, source=source, base_dir=path.parent)
     _logger.debug("loaded %s: gateway %s, %d arm(s)", source, config.gateway.id, len(config.arms))
     return config
