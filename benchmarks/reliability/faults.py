@@ -30,8 +30,19 @@ def _sigkill(c: Context) -> Result:
     return faults.fleet_sigkill(c.stack, rounds=runner.option(c.args, "rounds", 20))
 
 
+def _long_reboot(c: Context) -> Result:
+    return faults.controller_reboot(
+        c.stack, rounds=runner.option(c.args, "rounds", 10), down_s=c.duration(10.0)
+    )
+
+
 SCENARIOS = [
     Scenario("controller_reboot", _reboot, "--rounds reboots (10), each --duration s down (1)"),
+    Scenario(
+        "controller_reboot_10s",
+        _long_reboot,
+        "the same with 10 s reboots (the back-off has grown to 8 s by then)",
+    ),
     Scenario("push_takeover", lambda c: faults.takeover(c.stack), "one takeover, then three"),
     Scenario(
         "tcp_cut_udp_continues",
@@ -55,8 +66,8 @@ SCENARIOS = [
     ),
     Scenario(
         "blocked_subscriber",
-        lambda c: faults.blocked_subscriber(c.stack, block_s=c.duration(10.0)),
-        "a subscriber blocked for --duration s (10)",
+        lambda c: faults.blocked_subscriber(c.stack, block_s=c.duration(60.0)),
+        "a subscriber blocked for --duration s (60)",
     ),
     Scenario("fleet_sigkill", _sigkill, "--rounds rounds of two SIGKILLs (20)"),
     Scenario(

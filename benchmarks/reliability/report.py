@@ -152,7 +152,10 @@ def _order(results: dict[str, dict[str, Any]]) -> list[tuple[str, str, str]]:
     for name, title, rerun in ROWS:
         rows.append((name, title, rerun))
         extra = sorted(n for n in results if n.startswith(name + "_") and n not in known)
-        rows.extend((n, title, results[n].get("rerun", "")) for n in extra)
+        rows.extend(
+            (n, f"{title} ({n.removeprefix(name + '_')})", results[n].get("rerun", ""))
+            for n in extra
+        )
     return rows
 
 
