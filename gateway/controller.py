@@ -44,10 +44,13 @@ _Reply = TypeVar("_Reply", bound=BaseModel)
 class ControllerError(GatewayError):
     """The controller link failed: refused, timed out, closed, or answered nonsense."""
 
-    def __init__(self, arm_id: str, reason: str) -> None:
+    def __init__(self, arm_id: str, reason: str, *, refused: bool = False) -> None:
         super().__init__(f"arm {arm_id}: {reason}")
         self.arm_id = arm_id
         self.reason = reason
+        #: the controller's host answered the connect with a reset: it is up, its service
+        #: is not listening (yet): a reboot in progress, retried sooner than a silent host
+        self.refused = refused
 
 
 class CommandNotAllowedError(GatewayError):
@@ -90,7 +93,11 @@ class ControllerLink:
             async with asyncio.timeout(connect_timeout_s):
                 reader, writer = await asyncio.open_connection(host, port, limit=_READ_SIZE)
         except (OSError, TimeoutError) as exc:
-            raise ControllerError(arm_id, f"cannot connect to {host}:{port}: {exc!r}") from exc
+            raise ControllerError(
+                arm_id,
+                f"cannot connect to {host}:{port}: {exc!r}",
+                refused=isinstance(exc, ConnectionRefusedError),
+            ) from exc
         try:
             return cls(arm_id, reader, writer, reply_timeout_s=reply_timeout_s)
         except ControllerError:

@@ -3,10 +3,14 @@
     connect --> get_arm_software_info --> set_realtime_push --> get_realtime_push (verify)
        ^                                                              |
        |  link lost / refused / reply over 64 KiB                     v
-       +---- back-off (capped exponential, jitter) <---- watch: get_realtime_push every
+       +---- back-off <---------------------------------- watch: get_realtime_push every
                                                          check_interval, at once when the
                                                          data goes stale; re-assert when
                                                          the target moved or data stopped
+
+The back-off is capped exponential with jitter, except after a refused connect (the host
+answers, nothing listens: a controller rebooting), which is retried within
+``refused_retry_max_s`` so that the push is back soon after the controller listens again.
 
 Another tool taking the push back ``takeover_limit`` times within ``takeover_window_s``
 puts the arm in ``conflict``: the owner then re-asserts at most once per
@@ -59,6 +63,10 @@ class PushPolicy:
     reply_timeout_s: float = 1.0
     backoff_initial_s: float = 0.5
     backoff_max_s: float = 10.0
+    #: a connect the controller's host refuses (it answers, nothing listens: a reboot in
+    #: progress) is retried within this, not on the doubling back-off, so the push is back
+    #: within about this long of the controller listening again; one SYN per attempt
+    refused_retry_max_s: float = 0.5
     takeover_limit: int = 3
     takeover_window_s: float = 60.0
     conflict_reassert_interval_s: float = 30.0
@@ -104,6 +112,10 @@ class PushOwner:
         self._request = request
         self._policy = policy
         self._backoff = Backoff(policy.backoff_initial_s, policy.backoff_max_s)
+        self._refused_backoff = Backoff(
+            min(policy.backoff_initial_s, policy.refused_retry_max_s), policy.refused_retry_max_s
+        )
+        self._refused = False  # the last connect was refused (see PushPolicy)
         self._takeovers: collections.deque[float] = collections.deque()
         self._last_assert = -1e18
         self._went_stale = asyncio.Event()
@@ -131,7 +143,8 @@ class PushOwner:
                 self._faults.failed(exc)
                 reason = f"internal error: {type(exc).__name__}: {exc}"
             self._monitor.set_phase("down", reason)
-            delay = self._backoff.next_delay()
+            backoff = self._refused_backoff if self._refused else self._backoff
+            delay = backoff.next_delay()
             _logger.debug("arm %s: reconnecting in %.2fs", self._monitor.arm_id, delay)
             await asyncio.sleep(delay)
 
@@ -151,7 +164,9 @@ class PushOwner:
                 reply_timeout_s=policy.reply_timeout_s,
             )
         except ControllerError as exc:
+            self._refused = exc.refused
             return exc.reason
+        self._refused = False
         try:
             await self._own(link, reassert_reason)
         except FrameTooLongError as exc:
@@ -173,6 +188,7 @@ class PushOwner:
             self._target = link.local_ip
         await self._assert(link, reassert_reason)
         self._backoff.reset()
+        self._refused_backoff.reset()
         self._faults.ok()
         while True:
             await self._wait_for_check()

@@ -11,6 +11,7 @@ import asyncio
 import contextlib
 import json
 import logging
+import socket
 from collections.abc import Callable
 from typing import Any
 
@@ -42,13 +43,13 @@ Transitions = list[tuple[PushState, str]]
 class ScriptedController:
     """Answers each command line with the script's reply for it, on 127.0.0.1."""
 
-    def __init__(self, script: dict[str, dict[str, Any]]) -> None:
+    def __init__(self, script: dict[str, dict[str, Any]], port: int = 0) -> None:
         self._script = script
         self._writers: set[asyncio.StreamWriter] = set()
-        self.port = 0
+        self.port = port
 
     async def __aenter__(self) -> ScriptedController:
-        self._server = await asyncio.start_server(self._serve, "127.0.0.1", 0)
+        self._server = await asyncio.start_server(self._serve, "127.0.0.1", self.port)
         self.port = self._server.sockets[0].getsockname()[1]
         return self
 
@@ -194,3 +195,44 @@ def test_good_replies_are_read_into_the_monitor() -> None:
     assert monitor.info.push_target == f"127.0.0.1:{UDP_PORT}"
     assert monitor.counters.internal_errors == 0
     assert not any(state == "down" for state, _ in transitions)
+
+
+def test_a_refused_connect_is_retried_soon_so_a_rebooted_controller_gets_its_push_back() -> None:
+    """With the product's back-off (0.5 s doubling to 10 s), 3 s of refused connects (a
+    controller rebooting: its host answers, nothing listens) would leave the next attempt
+    up to 4 s away; refused connects are retried within 0.5 s instead."""
+    policy = PushPolicy(reply_timeout_s=0.5)
+    assert policy.backoff_initial_s == 0.5 and policy.backoff_max_s == 10.0
+
+    async def main() -> float:
+        holder = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        holder.bind(("127.0.0.1", 0))  # bound, not listening: connects are refused
+        port = holder.getsockname()[1]
+        monitor = ArmMonitor(arm_id="a1", host="127.0.0.1", stale_after_s=5.0, push_period_s=0.005)
+        request = PushRequest(
+            host="127.0.0.1",
+            port=port,
+            udp_port=UDP_PORT,
+            cycle=1,
+            report_ip="127.0.0.1",
+            force_coordinate=None,
+            custom={},
+        )
+        task = asyncio.create_task(PushOwner(monitor=monitor, request=request, policy=policy).run())
+        try:
+            await asyncio.sleep(3.0)
+            assert monitor.phase == "down"
+            holder.close()
+            async with ScriptedController(GOOD, port=port):
+                listening = asyncio.get_running_loop().time()
+                async with asyncio.timeout(5.0):
+                    while monitor.phase != "asserted":
+                        await asyncio.sleep(0.01)
+                return asyncio.get_running_loop().time() - listening
+        finally:
+            holder.close()
+            task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await task
+
+    assert asyncio.run(main()) < 0.8

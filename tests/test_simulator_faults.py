@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import socket
 import subprocess
 import sys
@@ -155,17 +156,26 @@ def test_drop_percentage(receiver: Receiver) -> None:
 @pytest.mark.parametrize("mode", ["truncate", "garbage", "mixed"])
 def test_corrupt_percentage(receiver: Receiver, mode: str) -> None:
     with pushing(ArmSpec(), receiver) as sim:
+        arm = sim.arms[0]
         sim.inject(0, "corrupt", percent=30, mode=mode)
-        time.sleep(0.02)
+        wait_for(lambda: arm.datagrams_corrupted > 0)
         receiver.drain()
+        corrupted = arm.datagrams_corrupted
         datagrams = receiver.collect(1.0)
+        corrupted = arm.datagrams_corrupted - corrupted
     bad = 0
     for data in datagrams:
         try:
             decode_datagram(data)
         except DecodeError:
             bad += 1
-    assert 0.2 <= bad / len(datagrams) <= 0.4
+    # Every corrupted datagram fails to decode (a few may be in flight at either edge of the
+    # window), and the share is 30% within 4.5 standard deviations of a binomial draw (the
+    # simulator draws each datagram's fate at random, unseeded).
+    assert bad == pytest.approx(corrupted, abs=3)
+    n = len(datagrams)
+    tolerance = 4.5 * math.sqrt(0.3 * 0.7 / n)
+    assert abs(bad / n - 0.3) <= tolerance, (bad, n)
 
 
 def test_takeover_moves_the_push(receiver: Receiver) -> None:
