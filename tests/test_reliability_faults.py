@@ -127,7 +127,8 @@ def controller_reboot(stack: Stack, *, rounds: int = 10, down_s: float = 1.0) ->
             "(connections dropped, connects refused, push configuration forgotten); the next "
             "one as soon as the arm streams again. Time from the simulator's log line "
             "'back after reboot' (listening again) to the gateway's `link` sample `streaming`; "
-            "the gateway with its product back-off (0.5 s doubling to 10 s, jitter)."
+            "the gateway with its product back-off (0.5 s doubling to 10 s, jitter; a refused "
+            "connect retried within 0.5 s)."
         ),
         test=f"{TESTS}::test_controller_reboot_ten_times_in_a_row",
         rerun=f"{SCRIPT} --only controller_reboot --rounds {rounds} --duration {down_s:g}",
@@ -225,7 +226,14 @@ def takeover(stack: Stack) -> Result:
             takeovers_counted=takeovers,
             takeover_reassertions=reasserted,
         )
-        result.check(f"the tool got the push for a while ({got} datagrams)", got > 0)
+        # The tool may get nothing at all: when the gateway's periodic check falls just after
+        # the takeover, the push is back before the controller's next cycle. The takeover
+        # itself is witnessed by the gateway's count and the gap in the data below.
+        result.check(
+            f"the push moved to the tool ({got} datagrams there, {away_s * 1000:.0f} ms gap "
+            "at the gateway)",
+            got > 0 or away_s > nominal_gap_s,
+        )
         result.check("the takeover is counted once", takeovers == 1)
         result.check("re-asserted for the reason 'takeover'", reasserted == 1)
         result.check(
@@ -350,7 +358,11 @@ def tcp_cut(stack: Stack, *, cut_s: float = 5.0) -> Result:
             up["ts"] - restored_at < BACKOFF_MAX_S + 1,
         )
         result.check(f"re-asserted after the reconnect ({reconnects})", reconnects == 1)
-        result.check("controller_link_down cleared after the link came back", True)
+        cleared_s = (cleared.cleared_at or math.inf) - up["ts"]
+        result.check(
+            f"controller_link_down cleared {cleared_s:.2f} s after the link came back (< 5 s)",
+            0 <= cleared_s < 5.0,
+        )
         result.figure = (
             f"data on at {rate:.0f}/s (max gap {gap * 1000:.0f} ms) through a {cut_s:g} s cut; "
             f"link back {up['ts'] - restored_at:.2f} s after the controller listens again"
@@ -994,8 +1006,9 @@ def alertmanager_outage(stack: Stack, *, outage_s: float = 30.0) -> Result:
         )
         result.check(
             f"the two alarms raised during the outage fire in Alertmanager {delivered_s:.1f} s "
-            "after it is back, the one cleared during it does not",
-            True,
+            "after it is back, the one cleared during it does not (< 15 s: the notifier's "
+            "status probe every 5 s, its back-off at most 10 s)",
+            delivered_s < 15,
         )
         result.check(
             "with their labels (arm, alertname, fleet)",
@@ -1259,9 +1272,21 @@ def router_outage(tmp: Path, *, outage_s: float = 10.0) -> Result:
             missing_at_subscriber=len(mine - received),
             subscriber_misses=stack.alarms.misses,
         )
-        result.check("the gateway's data flows again by itself", True)
-        result.check("every arm's liveliness token is back", True)
-        result.check("the fleet service answers again and sees both arms online", True)
+        figures = result.figures
+        result.check(
+            f"the gateway's data flows again by itself ({figures['gateway_data_after_s']} s "
+            "after the restart; < 15 s)",
+            figures["gateway_data_after_s"] < 15,
+        )
+        result.check(
+            f"every arm's liveliness token is back ({figures['liveliness_after_s']} s; < 15 s)",
+            figures["liveliness_after_s"] < 15,
+        )
+        result.check(
+            "the fleet service answers again and sees both arms online "
+            f"({figures['fleet_answering_after_s']} s; < 15 s)",
+            figures["fleet_answering_after_s"] < 15,
+        )
         result.check("arm_offline raised during the outage for both arms", raised_during)
         result.check("those alarms reached the subscriber after the outage", len(offline) == 2)
         result.check("and their clears", len(cleared) == 2)
