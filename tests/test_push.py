@@ -221,12 +221,12 @@ def test_a_refused_connect_is_retried_soon_so_a_rebooted_controller_gets_its_pus
         task = asyncio.create_task(PushOwner(monitor=monitor, request=request, policy=policy).run())
         try:
             await asyncio.sleep(3.0)
-            assert monitor.phase == "down"
+            assert monitor.phase == "down", "connects to a bound, unlistened port are refused"
             holder.close()
             async with ScriptedController(GOOD, port=port):
                 listening = asyncio.get_running_loop().time()
                 async with asyncio.timeout(5.0):
-                    while monitor.phase != "asserted":
+                    while not asserted(monitor, []):  # (a call: mypy narrowed phase above)
                         await asyncio.sleep(0.01)
                 return asyncio.get_running_loop().time() - listening
         finally:
