@@ -3,7 +3,7 @@
 Shape of the file (every section but ``[[arms]]`` is optional; all keys are documented in
 ``config/gateway.example.toml``)::
 
-    [gateway]   id, check_interval, connect_timeout, reply_timeout
+    [gateway]   id, check_interval, connect_timeout, reply_timeout, workers
     [zenoh]     mode, connect, listen, key_prefix, express, config_file
     [metrics]   listen = "127.0.0.1:9108", web_config (TLS and basic auth)
     [recording] dir, max_bytes, max_age, max_files (raw datagrams, rotated MCAP files)
@@ -68,6 +68,8 @@ CHECK_INTERVAL_RANGE_S = (0.1, 3600.0)
 TIMEOUT_RANGE_S = (0.05, 60.0)
 #: ``[[arms]] stale_after``: above 0 (and longer than the push period), at most a minute.
 STALE_AFTER_MAX_S = 60.0
+#: ``[gateway] workers``: processes the arms are split over (1 = one process, no supervisor).
+WORKERS_RANGE = (1, 64)
 #: Zenoh transports that listen on a TCP port (the others, udp and quic, on a UDP port).
 ZENOH_TCP_PROTOCOLS = frozenset({"tcp", "tls", "ws"})
 
@@ -309,6 +311,9 @@ class GatewaySection(_Section):
         le=TIMEOUT_RANGE_S[1],
         alias="reply_timeout",
     )
+    #: Worker processes the arms are split over (arms ``i::workers`` each); above 1 the
+    #: process started becomes their supervisor (gateway.supervisor).
+    workers: int = Field(default=1, ge=WORKERS_RANGE[0], le=WORKERS_RANGE[1])
 
 
 class ZenohConfig(_Section):
@@ -484,6 +489,7 @@ class GatewayConfig(_Section):
     @model_validator(mode="after")
     def _arms_distinct(self) -> Self:
         findings = _cross_check_arms(self.arms) + _cross_check_ports(self)
+        findings += _cross_check_workers(self)
         if findings:
             raise _FindingsError(findings)
         return self
@@ -585,6 +591,30 @@ def _cross_check_ports(config: GatewayConfig) -> list[tuple[Loc, str]]:
         elif port in udp_ports:
             arm = udp_ports[port]
             findings.append((where, f"UDP port {port} is also arms[{arm}].udp_port"))
+    return findings
+
+
+def _cross_check_workers(config: GatewayConfig) -> list[tuple[Loc, str]]:
+    """``workers``: each worker needs an arm; N processes cannot listen on one endpoint."""
+    workers = config.gateway.workers
+    findings: list[tuple[Loc, str]] = []
+    if workers > len(config.arms):
+        findings.append(
+            (
+                ("gateway", "workers"),
+                f"{workers} workers for {len(config.arms)} arm(s): each worker needs at "
+                "least one arm",
+            )
+        )
+    if workers > 1 and config.zenoh.listen:
+        findings.append(
+            (
+                ("zenoh", "listen"),
+                f"with [gateway] workers = {workers}, {workers} processes cannot listen on "
+                "one endpoint: run `armada router --listen <endpoint>` there and set "
+                'mode = "client", connect = ["<endpoint>"] (docs/scale-out.md)',
+            )
+        )
     return findings
 
 
