@@ -146,9 +146,13 @@ async def _resolve_sources(host: str) -> set[str]:
 class Gateway:
     """Runs until ``stop()``; ``ready`` is set once every socket is bound."""
 
-    def __init__(self, config: GatewayConfig, *, policy: PushPolicy | None = None) -> None:
+    def __init__(
+        self, config: GatewayConfig, *, policy: PushPolicy | None = None, serve_metrics: bool = True
+    ) -> None:
         self.config = config
         self.policy = _policy_from(config, policy)
+        #: False in a worker process: its supervisor serves ``[metrics]`` (gateway.supervisor)
+        self.serve_metrics = serve_metrics
         self.arms: dict[str, ArmRuntime] = {}
         self.ready = threading.Event()
         self._stop: asyncio.Event | None = None
@@ -241,13 +245,14 @@ class Gateway:
         for arm_config in self.config.arms:
             self.arms[arm_config.id] = await self._start_arm(arm_config, session)
         metrics = self.config.metrics
-        self._metrics = start_metrics_server(
-            [arm.monitor for arm in self.arms.values()],
-            host=metrics.listen_host,
-            port=metrics.listen_port,
-            web_config=metrics.web_config,
-        )
-        self.metrics_port = self._metrics.port
+        if self.serve_metrics:
+            self._metrics = start_metrics_server(
+                [arm.monitor for arm in self.arms.values()],
+                host=metrics.listen_host,
+                port=metrics.listen_port,
+                web_config=metrics.web_config,
+            )
+            self.metrics_port = self._metrics.port
         _logger.info(
             "gateway %s serving %d arm(s): %s",
             self.config.gateway.id,

@@ -346,6 +346,54 @@ def _lift_expand_rows(s: _Scrape, rows: list[Row], by_arm: dict[str, str], state
         rows.append(s.expand_mode.row(mode, 1.0))
 
 
+# --- across processes (gateway.supervisor) ------------------------------------------------
+
+#: A sample as plain data: sample name, labels, value.
+ExportedSample = tuple[str, dict[str, str], float]
+#: A metric family as plain data, to cross a process boundary (pickled by a worker):
+#: name, documentation, type, unit, samples.
+ExportedFamily = tuple[str, str, str, str, list[ExportedSample]]
+#: The label that puts a series in exactly one worker (each arm is served by one).
+_OWNED_BY_ONE = "arm"
+
+
+def export_families(collector: Collector) -> list[ExportedFamily]:
+    """Run ``collector`` and return its families as plain data (tuples, dicts, floats)."""
+    return [
+        (m.name, m.documentation, m.type, m.unit, [(s.name, s.labels, s.value) for s in m.samples])
+        for m in collector.collect()
+    ]
+
+
+def merge_families(exports: Iterable[Sequence[ExportedFamily]]) -> list[Metric]:
+    """One metric family per name (in order of first appearance) from several collectors.
+
+    A series with an ``arm`` label comes from the one process serving that arm and is
+    taken as is; equal series without one (``armada_udp_rejected``: one per process) are
+    summed, so that every series appears once and ``promtool check metrics`` passes.
+    """
+    merged: dict[str, Metric] = {}
+    shared: dict[tuple[str, str, tuple[tuple[str, str], ...]], int] = {}
+    for families in exports:
+        for name, documentation, kind, unit, samples in families:
+            metric = merged.get(name)
+            if metric is None:
+                metric = merged[name] = Metric(name, documentation, kind, unit)
+            into = metric.samples
+            for sample_name, labels, value in samples:
+                if _OWNED_BY_ONE in labels:
+                    into.append(Sample(sample_name, labels, value))
+                    continue
+                key = (name, sample_name, tuple(sorted(labels.items())))
+                at = shared.get(key)
+                if at is None:
+                    shared[key] = len(into)
+                    into.append(Sample(sample_name, labels, value))
+                else:
+                    into[at] = into[at]._replace(value=into[at].value + value)
+    return list(merged.values())
+
+
 def build_registry(monitors: Sequence[ArmMonitor]) -> CollectorRegistry:
     """A private registry holding only the gateway's collector."""
     registry = CollectorRegistry(auto_describe=False)

@@ -17,16 +17,20 @@ DEBUG_DUMP_INTERVAL_S = 1.0
 
 def run_until_signalled(config: GatewayConfig, *, debug: bool = False) -> int:
     """Run until SIGINT or SIGTERM; 0 on a clean stop, 1 when the gateway failed."""
+    return run_gateway(Gateway(config), debug=debug)
+
+
+def run_gateway(gateway: Gateway, *, debug: bool = False) -> int:
+    """Run ``gateway`` (a worker's, gateway.worker) until a signal or ``gateway.stop()``."""
     try:
-        asyncio.run(_main(config, debug=debug))
+        asyncio.run(_main(gateway, debug=debug))
     except GatewayError as exc:
         _logger.error("%s", exc)
         return 1
     return 0
 
 
-async def _main(config: GatewayConfig, *, debug: bool) -> None:
-    gateway = Gateway(config)
+async def _main(gateway: Gateway, *, debug: bool) -> None:
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(sig, gateway.stop)
