@@ -1,0 +1,290 @@
+"""``[gateway] workers = 2``: a real ``armada gateway`` supervisor and its worker processes.
+
+    4 simulated arms (this process) --UDP--> worker w0 (a0, a2), worker w1 (a1, a3)
+                                                 | Zenoh peers, connecting to
+                                                 v
+                              a peer in this process on 127.0.0.1: arm/*/joints
+    supervisor: /metrics on 127.0.0.1 (every worker's arms, merged), restarts, stop
+
+Everything is a real process, socket and Zenoh session on loopback, multicast scouting
+off and explicit endpoints.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import itertools
+import json
+import signal
+import subprocess
+import threading
+import time
+import urllib.request
+from collections.abc import Iterator
+from dataclasses import dataclass
+from functools import partial
+from pathlib import Path
+
+import psutil
+import pytest
+import zenoh
+from gateway_support import ARMADA, free_tcp_port, require_tool, wait_for
+from prometheus_client.core import Metric
+from prometheus_client.parser import text_string_to_metric_families
+
+from armada import keys
+from simulator import ArmSpec, SimulatorThread
+
+ARMS = ("a0", "a1", "a2", "a3")
+#: arms i::2
+BY_WORKER = {0: ("a0", "a2"), 1: ("a1", "a3")}
+#: An arm streams when its last joints sample is younger than this (it pushes every 5 ms).
+FRESH_S = 0.3
+
+
+class Arrivals:
+    """Arrival times of every arm's joints samples (written on Zenoh's thread)."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self.times: dict[str, list[float]] = {}
+
+    def __call__(self, sample: zenoh.Sample) -> None:
+        parsed = keys.parse_arm_key(str(sample.key_expr))
+        assert parsed is not None, sample.key_expr
+        now = time.monotonic()
+        with self._lock:
+            self.times.setdefault(parsed[0], []).append(now)
+
+    def fresh(self, arm: str) -> bool:
+        with self._lock:
+            seen = self.times.get(arm, [])
+            return bool(seen) and time.monotonic() - seen[-1] < FRESH_S
+
+    def since(self, arm: str, start: float) -> list[float]:
+        with self._lock:
+            return [t for t in self.times.get(arm, []) if t >= start]
+
+
+@dataclass
+class Deployment:
+    process: subprocess.Popen[bytes]
+    arrivals: Arrivals
+    metrics_url: str
+    log: Path
+    recording: Path
+
+    def workers(self) -> dict[int, psutil.Process]:
+        """The supervisor's live worker processes by index (from their command lines)."""
+        found: dict[int, psutil.Process] = {}
+        try:
+            children = psutil.Process(self.process.pid).children()
+        except psutil.NoSuchProcess:
+            return found
+        for child in children:
+            with contextlib.suppress(psutil.Error):
+                command = child.cmdline()
+                if "--worker" in command and child.status() != psutil.STATUS_ZOMBIE:
+                    found[int(command[command.index("--worker") + 1])] = child
+        return found
+
+    def scrape(self) -> str:
+        with urllib.request.urlopen(self.metrics_url, timeout=10) as reply:
+            body: bytes = reply.read()
+        return body.decode()
+
+
+def _peer(port: int) -> zenoh.Config:
+    """This test's peer: listens on loopback, where the workers connect."""
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+    conf.insert_json5("connect/endpoints", "[]")
+    return conf
+
+
+def write_config(path: Path, tcp_ports: list[int], **gateway: object) -> Path:
+    lines = ["[gateway]", 'id = "gw-workers"']
+    lines += [f"{key} = {json.dumps(value)}" for key, value in gateway.items()]
+    for index, port in enumerate(tcp_ports):
+        lines += ["[[arms]]", f'id = "a{index}"', 'host = "127.0.0.1"', f"port = {port}"]
+        lines += ["udp_port = 0"]
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def by_worker(families: dict[str, Metric], name: str) -> dict[str, float]:
+    return {s.labels["worker"]: s.value for s in families[name].samples}
+
+
+def _has_recording(folder: Path) -> bool:
+    return any(folder.glob("raw-*.mcap"))
+
+
+def _alive(process: psutil.Process) -> bool:
+    try:
+        return process.is_running() and process.status() != psutil.STATUS_ZOMBIE
+    except psutil.NoSuchProcess:
+        return False
+
+
+@pytest.fixture
+def deployment(tmp_path: Path) -> Iterator[Deployment]:
+    zenoh_port, metrics_port = free_tcp_port(), free_tcp_port()
+    recording = tmp_path / "raw"
+    recording.mkdir()
+    arrivals = Arrivals()
+    with (
+        SimulatorThread([ArmSpec(model="RM65-B")] * 4, host="127.0.0.1", base_port=0) as sim,
+        zenoh.open(_peer(zenoh_port)) as session,
+    ):
+        subscriber = session.declare_subscriber(keys.arm_selector("joints"), arrivals)
+        config = write_config(
+            tmp_path / "gateway.toml", [arm.tcp_port for arm in sim.arms], workers=2
+        )
+        with config.open("a") as file:
+            file.write(
+                f'[zenoh]\nmode = "peer"\nconnect = ["tcp/127.0.0.1:{zenoh_port}"]\n'
+                f'[metrics]\nlisten = "127.0.0.1:{metrics_port}"\n[recording]\ndir = "raw"\n'
+            )
+        log = tmp_path / "gateway.log"
+        with log.open("wb") as out:
+            command = [*ARMADA, "--log-level", "INFO", "gateway", "--config", str(config)]
+            process = subprocess.Popen([*command, "--debug"], stderr=out)
+        found = Deployment(process, arrivals, f"http://127.0.0.1:{metrics_port}/", log, recording)
+        started: list[psutil.Process] = []
+        try:
+            wait_for(lambda: len(found.workers()) == 2, 20, "two worker processes")
+            started += found.workers().values()
+            yield found
+        finally:
+            started += found.workers().values()
+            if process.poll() is None:
+                process.kill()
+                process.wait(5)
+            for worker in started:
+                with contextlib.suppress(psutil.Error):
+                    worker.kill()
+            subscriber.undeclare()
+
+
+def test_four_arms_over_two_workers_stream_and_scrape_as_one_gateway(
+    deployment: Deployment,
+) -> None:
+    wait_for(lambda: all(deployment.arrivals.fresh(a) for a in ARMS), 20, "every arm's joints")
+    workers = deployment.workers()
+    assert sorted(workers) == [0, 1]
+    assert all("--debug" in w.cmdline() for w in workers.values()), "options reach the workers"
+    assert psutil.Process(deployment.process.pid).num_threads() > 1
+
+    text = deployment.scrape()
+    promtool = require_tool("promtool")
+    check = subprocess.run(
+        [promtool, "check", "metrics"], input=text.encode(), check=False, capture_output=True
+    )
+    assert check.returncode == 0, check.stdout + check.stderr
+    types = [line.split()[2] for line in text.splitlines() if line.startswith("# TYPE ")]
+    assert len(types) == len(set(types)), "a metric family twice"
+    families = {f.name: f for f in text_string_to_metric_families(text)}
+    series = [
+        (s.name, tuple(sorted(s.labels.items()))) for f in families.values() for s in f.samples
+    ]
+    assert len(series) == len(set(series)), "a series twice"
+    up = {s.labels["arm"]: s.value for s in families["armada_arm_up"].samples}
+    assert up == dict.fromkeys(ARMS, 1.0)
+    assert [s.value for s in families["armada_gateway_workers"].samples] == [2.0]
+    assert by_worker(families, "armada_gateway_worker_up") == {"0": 1.0, "1": 1.0}
+    assert len(families["armada_udp_rejected"].samples) == 1  # one per process, summed
+
+    log = deployment.log.read_text()
+    assert "[w0] " in log and "[w1] " in log, "the workers' lines, tagged, in the supervisor's log"
+    for index in (0, 1):  # [recording]: a subdirectory per worker
+        folder = deployment.recording / f"w{index}"
+        wait_for(partial(_has_recording, folder), 5, f"raw files in {folder}")
+
+    stopped = workers[0]  # a worker that does not answer: the scrape still does, without it
+    stopped.send_signal(signal.SIGSTOP)
+    try:
+        began = time.monotonic()
+        text = deployment.scrape()
+        took_s = time.monotonic() - began
+    finally:
+        stopped.send_signal(signal.SIGCONT)
+    assert took_s < 2.5
+    families = {f.name: f for f in text_string_to_metric_families(text)}
+    assert {s.labels["arm"] for s in families["armada_arm_up"].samples} == set(BY_WORKER[1])
+    assert by_worker(families, "armada_gateway_worker_scrape_misses") == {"0": 1.0, "1": 0.0}
+
+
+def test_a_killed_worker_is_restarted_while_the_other_streams_on_and_sigterm_stops_all(
+    deployment: Deployment,
+) -> None:
+    arrivals = deployment.arrivals
+    wait_for(lambda: all(arrivals.fresh(a) for a in ARMS), 20, "every arm's joints")
+    workers = deployment.workers()
+    killed_at = time.monotonic()
+    workers[1].kill()
+    wait_for(lambda: not any(arrivals.fresh(a) for a in BY_WORKER[1]), 5, "w1's arms silent")
+    wait_for(lambda: deployment.workers().get(1) not in (None, workers[1]), 10, "w1 started again")
+    wait_for(lambda: all(arrivals.fresh(a) for a in BY_WORKER[1]), 20, "w1's arms streaming again")
+    for arm in BY_WORKER[0]:  # the other worker's arms never stopped
+        times = [killed_at, *arrivals.since(arm, killed_at), time.monotonic()]  # fresh at kill
+        gap_s = max(b - a for a, b in itertools.pairwise(times))
+        assert gap_s < FRESH_S, f"{arm}: a {gap_s:.3f} s gap while w1 restarted"
+    assert deployment.workers()[0].pid == workers[0].pid
+    families = {f.name: f for f in text_string_to_metric_families(deployment.scrape())}
+    assert by_worker(families, "armada_gateway_worker_restarts") == {"0": 0.0, "1": 1.0}
+    assert {s.labels["arm"] for s in families["armada_arm_up"].samples} == set(ARMS)
+
+    everyone = [psutil.Process(deployment.process.pid), *deployment.workers().values()]
+    began = time.monotonic()
+    deployment.process.send_signal(signal.SIGTERM)
+    wait_for(lambda: not any(_alive(p) for p in everyone), 2.0, "every process gone")
+    assert time.monotonic() - began < 2.0
+    assert deployment.process.wait(1) == 0
+
+
+def test_workers_stop_by_themselves_when_their_supervisor_is_killed(
+    deployment: Deployment,
+) -> None:
+    wait_for(lambda: all(deployment.arrivals.fresh(a) for a in ARMS), 20, "every arm's joints")
+    workers = list(deployment.workers().values())
+    deployment.process.kill()
+    deployment.process.wait(5)
+    wait_for(lambda: not any(_alive(w) for w in workers), 5, "the orphaned workers exit")
+
+
+@pytest.mark.parametrize(
+    ("workers", "key"),
+    [(0, "gateway.workers"), (3, "gateway.workers"), ("2", "gateway.workers")],
+)
+def test_a_bad_workers_value_exits_2_naming_the_key(
+    tmp_path: Path, workers: object, key: str
+) -> None:
+    config = write_config(tmp_path / "gateway.toml", [18080, 18081], workers=workers)
+    for check in ([], ["--check"]):
+        result = subprocess.run(
+            [*ARMADA, "gateway", "--config", str(config), *check],
+            check=False,
+            capture_output=True,
+            text=True,
+            timeout=30,
+        )
+        assert result.returncode == 2, result.stderr
+        assert f"{key}: " in result.stderr
+
+
+def test_a_listen_endpoint_with_workers_exits_2_saying_what_to_do(tmp_path: Path) -> None:
+    config = write_config(tmp_path / "gateway.toml", [18080, 18081], workers=2)
+    with config.open("a") as file:
+        file.write('[zenoh]\nlisten = ["tcp/127.0.0.1:17447"]\n')
+    result = subprocess.run(
+        [*ARMADA, "gateway", "--config", str(config)],
+        check=False,
+        capture_output=True,
+        text=True,
+        timeout=30,
+    )
+    assert result.returncode == 2
+    assert "zenoh.listen: " in result.stderr and "armada router" in result.stderr
