@@ -67,6 +67,9 @@ _logger = logging.getLogger(__name__)
 #: (worker index, the control socket's fd in the child) -> the worker's command line.
 WorkerCommand = Callable[[int, int], list[str]]
 EXIT_FAILED = 1
+#: Scrapes a worker may leave unanswered before it is not even asked (a stopped worker
+#: would otherwise fill its control socket, and a scrape would block on sending).
+MAX_UNANSWERED = 4
 #: How often the main thread looks at the stop flag (bounds the reaction to a signal).
 STOP_POLL_S = 0.05
 
@@ -126,6 +129,9 @@ class WorkerChannel:
         with self._lock:
             if self._closed:
                 future.set_exception(ChannelClosedError("closed"))
+                return future
+            if len(self._pending) >= MAX_UNANSWERED:  # it stopped reading: do not fill its socket
+                future.set_exception(TimeoutError(f"{len(self._pending)} scrapes unanswered"))
                 return future
             self._pending[request_id] = future
         try:
@@ -192,6 +198,8 @@ class WorkerSlot:
         self.serving = False
         self.restarts = 0
         self.scrape_misses = 0
+        #: Its last scrape went unanswered (logged once per change).
+        self.missing = False
         self._ever_served = False
         self._served_at = 0.0
         #: Exited since it last served: the next Ready is logged as a recovery.
@@ -348,10 +356,15 @@ class SupervisorCollector(Collector):
                 exports.append(future.result(timeout=max(0.0, deadline - time.monotonic())))
             except (TimeoutError, ChannelClosedError) as exc:
                 slot.scrape_misses += 1
-                level = logging.WARNING if slot.scrape_misses == 1 else logging.DEBUG
-                _logger.log(
-                    level, "metrics: worker %s left out of a scrape (%s)", slot.name, exc or "late"
-                )
+                if not slot.missing:  # logged once per change: missing, answering again
+                    slot.missing = True
+                    reason = str(exc) or f"no answer within {self._policy.scrape_timeout_s:g} s"
+                    _logger.warning("metrics: worker %s left out of a scrape (%s)", slot.name,
+                                    reason)  # fmt: skip
+            else:
+                if slot.missing:
+                    slot.missing = False
+                    _logger.info("metrics: worker %s answers scrapes again", slot.name)
         yield from merge_families(exports)
         yield from self._own()
 

@@ -16,6 +16,7 @@ import contextlib
 import itertools
 import json
 import signal
+import socket
 import subprocess
 import threading
 import time
@@ -288,3 +289,22 @@ def test_a_listen_endpoint_with_workers_exits_2_saying_what_to_do(tmp_path: Path
     )
     assert result.returncode == 2
     assert "zenoh.listen: " in result.stderr and "armada router" in result.stderr
+
+
+def test_a_worker_that_cannot_start_stops_the_supervisor_with_exit_1(tmp_path: Path) -> None:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as taken:
+        taken.bind(("127.0.0.1", 0))
+        port = taken.getsockname()[1]
+        config = write_config(tmp_path / "gateway.toml", [18080, 18081], workers=2)
+        text = config.read_text().replace("udp_port = 0", f"udp_port = {port}", 1)
+        config.write_text(text + f'[metrics]\nlisten = "127.0.0.1:{free_tcp_port()}"\n')
+        result = subprocess.run(
+            [*ARMADA, "gateway", "--config", str(config)],
+            check=False,
+            capture_output=True,
+            text=True,
+            timeout=30,
+        )
+    assert result.returncode == 1, result.stderr
+    assert "[w0] " in result.stderr and f"UDP port {port}" in result.stderr
+    assert "worker w0 exited with code 1 before serving" in result.stderr
