@@ -228,10 +228,10 @@ class Gateway:
             self._metrics.close()
         for arm in self.arms.values():
             arm.receiver.close()
-        if self._raw is not None:
-            self._raw.close(timeout_s=1.0)  # finishes the file (within the stop bound)
             with contextlib.suppress(zenoh.ZError):
                 arm.publisher.request_close()
+        if self._raw is not None:
+            self._raw.close(timeout_s=1.0)  # finishes the file (within the stop bound)
         deadline = time.monotonic() + CLOSE_FLUSH_S
         for arm in self.arms.values():
             with contextlib.suppress(zenoh.ZError):

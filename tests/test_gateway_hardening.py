@@ -270,6 +270,27 @@ def test_sigterm_stops_a_gateway_with_the_shortest_check_interval_every_time(
                 assert proc.returncode == 0
 
 
+def test_a_clean_stop_waits_for_no_timeout_and_flushes_every_arm(tmp_path: Path) -> None:
+    """Every arm's sender is told to flush at once: a stop with nothing blocked takes none
+    of the 1 s bounds (``STOP_GRACE_S``, ``CLOSE_FLUSH_S``) and warns of nothing."""
+    with SimulatorThread([ArmSpec(model="RM65-B")] * 2, host="127.0.0.1", base_port=0) as sim:
+        zenoh_port = free_tcp_port()
+        config = write_config(
+            tmp_path / "gw.toml",
+            f'[zenoh]\nlisten = ["tcp/127.0.0.1:{zenoh_port}"]\n'
+            '[metrics]\nlisten = "127.0.0.1:0"\n'
+            + arm_table("a1", sim.arms[0].tcp_port)
+            + arm_table("a2", sim.arms[1].tcp_port),
+        )
+        with gateway_process(config) as proc:
+            _wait_for_joints(zenoh_port)
+            elapsed = stop_time(proc)
+            _, stderr = proc.communicate(timeout=5)
+    assert proc.returncode == 0
+    assert "still blocked" not in stderr, stderr
+    assert elapsed < 0.7, f"{elapsed:.2f}s: the stop waited for a timeout"
+
+
 def _wait_for_joints(zenoh_port: int) -> None:
     got = Collector()
     wait_for(lambda: _connects(zenoh_port), timeout_s=20, what="the gateway's Zenoh peer")
