@@ -308,3 +308,19 @@ def test_a_worker_that_cannot_start_stops_the_supervisor_with_exit_1(tmp_path: P
     assert result.returncode == 1, result.stderr
     assert "[w0] " in result.stderr and f"UDP port {port}" in result.stderr
     assert "worker w0 exited with code 1 before serving" in result.stderr
+
+
+def test_a_zenoh_config_file_that_listens_with_workers_exits_2(tmp_path: Path) -> None:
+    (tmp_path / "zenoh.json5").write_text('{listen: {endpoints: ["tcp/127.0.0.1:17447"]}}')
+    config = write_config(tmp_path / "gateway.toml", [18080, 18081], workers=2)
+    with config.open("a") as file:
+        file.write('[zenoh]\nconfig_file = "zenoh.json5"\n')
+    result = subprocess.run(
+        [*ARMADA, "gateway", "--config", str(config), "--check"],
+        check=False,
+        capture_output=True,
+        text=True,
+        timeout=30,
+    )
+    assert result.returncode == 2, result.stderr
+    assert "zenoh.config_file: " in result.stderr and "armada router" in result.stderr
