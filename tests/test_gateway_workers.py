@@ -41,6 +41,8 @@ ARMS = ("a0", "a1", "a2", "a3")
 BY_WORKER = {0: ("a0", "a2"), 1: ("a1", "a3")}
 #: An arm streams when its last joints sample is younger than this (it pushes every 5 ms).
 FRESH_S = 0.3
+#: The arms' default ``stale_after``: a longer gap would have made an arm stale.
+STALE_AFTER_S = 0.5
 
 
 class Arrivals:
@@ -232,7 +234,7 @@ def test_a_killed_worker_is_restarted_while_the_other_streams_on_and_sigterm_sto
     for arm in BY_WORKER[0]:  # the other worker's arms never stopped
         times = [killed_at, *arrivals.since(arm, killed_at), time.monotonic()]  # fresh at kill
         gap_s = max(b - a for a, b in itertools.pairwise(times))
-        assert gap_s < FRESH_S, f"{arm}: a {gap_s:.3f} s gap while w1 restarted"
+        assert gap_s < STALE_AFTER_S, f"{arm}: a {gap_s:.3f} s gap while w1 restarted"
     assert deployment.workers()[0].pid == workers[0].pid
     families = {f.name: f for f in text_string_to_metric_families(deployment.scrape())}
     assert by_worker(families, "armada_gateway_worker_restarts") == {"0": 0.0, "1": 1.0}
@@ -295,7 +297,8 @@ def test_a_worker_that_cannot_start_stops_the_supervisor_with_exit_1(tmp_path: P
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as taken:
         taken.bind(("127.0.0.1", 0))
         port = taken.getsockname()[1]
-        config = write_config(tmp_path / "gateway.toml", [18080, 18081], workers=2)
+        nobody = [free_tcp_port(), free_tcp_port()]  # controllers that are not there
+        config = write_config(tmp_path / "gateway.toml", nobody, workers=2)
         text = config.read_text().replace("udp_port = 0", f"udp_port = {port}", 1)
         config.write_text(text + f'[metrics]\nlisten = "127.0.0.1:{free_tcp_port()}"\n')
         result = subprocess.run(
