@@ -50,6 +50,8 @@ _logger = logging.getLogger(__name__)
 
 FRESHNESS_TICK_S = 0.1
 PERIODIC_PUBLISH_S = 1.0
+#: The periodic publish runs a slice of the arms every PERIODIC_PUBLISH_S / this.
+PERIODIC_SLICES = 10
 #: How long ``run`` waits for its tasks to finish after a stop before it closes anyway.
 STOP_GRACE_S = 1.0
 #: The receive socket listens on every local address; the controller only knows report_ip.
@@ -332,10 +334,16 @@ class Gateway:
                 _guarded(arm, _refresh)
 
     async def _periodic_loop(self) -> None:
+        """Each arm once per ``PERIODIC_PUBLISH_S``, spread over ``PERIODIC_SLICES`` ticks:
+        a hundred arms' link/errors/status/thermal at once (and their senders waking
+        together) held the receive loop for milliseconds once a second."""
+        arms = list(self.arms.values())
+        tick = 0
         while True:
-            await asyncio.sleep(PERIODIC_PUBLISH_S)
-            for arm in self.arms.values():
+            await asyncio.sleep(PERIODIC_PUBLISH_S / PERIODIC_SLICES)
+            for arm in arms[tick % PERIODIC_SLICES :: PERIODIC_SLICES]:
                 _guarded(arm, _publish_periodic)
+            tick += 1
 
 
 def _guarded(arm: ArmRuntime, step: Callable[[ArmRuntime], object]) -> None:

@@ -413,3 +413,25 @@ def test_configured_cycle_custom_and_force_frame_reach_the_controller() -> None:
         assert 190 <= len(got.bodies("/joints")) <= 210  # 100/s at cycle 2
         assert gateway.arms["a1"].monitor.push_period_s == 0.01
         sub.undeclare()
+
+
+def test_the_periodic_round_reaches_every_arm_once_a_second_spread_over_the_second() -> None:
+    """thermal is published only by the periodic round: each arm gets it once a second,
+    and the arms get it at different times (slices of the second), not all in one burst
+    that holds the receive loop."""
+    specs = [ArmSpec(model="RM65-B", motion=False)] * 10
+    with stack(specs) as (_sim, gateway, port), zenoh_client(port) as session:
+        wait_for(lambda: all(streaming(gateway, f"a{i + 1}") for i in range(10)), 20)
+        got = Collector()
+        sub = session.declare_subscriber("arm/*/thermal", got)
+        time.sleep(3.2)
+        sub.undeclare()
+    arrivals: dict[str, list[float]] = {}
+    for key, _body, at in got.samples:
+        arrivals.setdefault(key.split("/")[1], []).append(at)
+    assert sorted(arrivals) == sorted(f"a{i + 1}" for i in range(10))
+    for arm, times in arrivals.items():
+        assert 2 <= len(times) <= 4, (arm, len(times))
+    phases = sorted(times[0] % 1.0 for times in arrivals.values())
+    gaps = [b - a for a, b in zip(phases, [*phases[1:], phases[0] + 1.0], strict=True)]
+    assert max(gaps) < 0.5, f"every arm within one part of the second: {phases}"
