@@ -12,9 +12,12 @@ with ``time.perf_counter``. Two cases:
 - warm: the same states again, sections already scaled.
 
 Prints the median and p99 of ``--runs`` runs (default 50), the exposition size and the
-sample count. The target is a cold median under 50 ms for 100 arms. For context it also
-times the collector alone (building the samples, no text) and the OpenMetrics text that
-Prometheus itself asks for, both cold.
+sample count. What ``/metrics`` runs is ``gateway.metrics.metrics_app``: the collector
+rendered by ``gateway.exposition.render`` (byte for byte what ``generate_latest`` writes);
+it is timed first, beside ``generate_latest`` (prometheus_client's renderer, the baseline:
+the same collector and the same text). Issue 11's target is 10 ms of the gateway's time
+per 100-arm scrape. For context it also times the collector alone (building the samples,
+no text) and the OpenMetrics text that Prometheus itself asks for, both cold.
 """
 
 from __future__ import annotations
@@ -31,11 +34,12 @@ from prometheus_client import CollectorRegistry, generate_latest
 from prometheus_client.openmetrics.exposition import generate_latest as generate_openmetrics
 
 from armada.protocol import decode_datagram
+from gateway.exposition import render_collector
 from gateway.metrics import GatewayCollector, build_registry
 from gateway.monitor import ArmMonitor
 
 DATAGRAM = Path(__file__).resolve().parent.parent / "tests" / "data" / "current-7dof-plus.json"
-TARGET_MS = 50.0
+TARGET_MS = 10.0
 
 
 def make_monitors(count: int, data: bytes) -> list[ArmMonitor]:
@@ -107,6 +111,9 @@ def main() -> int:
     def text() -> bytes:
         return generate_latest(registry)
 
+    def armada() -> bytes:
+        return render_collector(registry)
+
     def collect() -> list[object]:
         return list(collector.collect())
 
@@ -114,8 +121,17 @@ def main() -> int:
         body: bytes = generate_openmetrics(registry)  # type: ignore[no-untyped-call]
         return body
 
+    assert armada() == text(), "gateway.exposition must write what generate_latest writes"
     print(f"{runs} runs each:")
     cold_median = report(
+        "/metrics (exposition.render), cold",
+        time_runs(monitors, data, armada, runs=runs, cold=True),
+    )
+    report(
+        "/metrics (exposition.render), warm",
+        time_runs(monitors, data, armada, runs=runs, cold=False),
+    )
+    baseline = report(
         "generate_latest, cold", time_runs(monitors, data, text, runs=runs, cold=True)
     )
     report("generate_latest, warm", time_runs(monitors, data, text, runs=runs, cold=False))
@@ -123,6 +139,10 @@ def main() -> int:
         "collector alone (no text), cold", time_runs(monitors, data, collect, runs=runs, cold=True)
     )
     report("OpenMetrics text, cold", time_runs(monitors, data, openmetrics, runs=runs, cold=True))
+    print(
+        f"/metrics / generate_latest (the same collector, prometheus_client's renderer): "
+        f"{cold_median / baseline:.2f}x"
+    )
     verdict = "OK" if cold_median < TARGET_MS else "OVER TARGET"
     print(f"target: cold median < {TARGET_MS:.0f} ms for 100 arms: {verdict}")
     return 0

@@ -23,6 +23,7 @@ Listening beyond loopback without TLS logs a warning when the server starts.
 from __future__ import annotations
 
 import asyncio
+import gzip
 import ipaddress
 import logging
 import socket
@@ -36,13 +37,14 @@ from typing import Any
 
 from prometheus_client import CollectorRegistry
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, Metric
-from prometheus_client.exposition import make_wsgi_app
+from prometheus_client.exposition import CONTENT_TYPE_PLAIN_0_0_4, gzip_accepted
 from prometheus_client.registry import Collector
 from prometheus_client.samples import Sample
 
 from armada.protocol import ArmState
 from armada.protocol.codes import ARM_STATUSES
 from armada.protocol.errors import DECODE_REASONS
+from gateway import exposition
 from gateway.errors import MetricsListenError
 from gateway.monitor import PUSH_STATES, REASSERT_REASONS, ArmMonitor
 from gateway.webconfig import WebConfig, WebSecurity
@@ -441,20 +443,52 @@ _STATUS_TEXT = {
 Wsgi = Callable[[dict[str, Any], Callable[..., Any]], Iterable[bytes]]
 
 
-def _text_format_app(registry: Collector) -> Wsgi:
-    """prometheus_client's WSGI app, always answering in the text format 0.0.4.
+def metrics_app(registry: Collector) -> Wsgi:
+    """The ``/metrics`` WSGI app: prometheus_client's ``make_wsgi_app``, rendered by
+    ``gateway.exposition`` and always in the text format 0.0.4.
 
-    Prometheus asks for OpenMetrics first, which prometheus_client renders ~1.7x slower
-    (100 arms x 7 joints: 82 ms against 47 ms); the plain text format carries the same
-    samples, and Prometheus accepts it.
+    It answers as ``make_wsgi_app`` does (OPTIONS, 405 for other methods, an empty
+    favicon, ``name[]`` filters, gzip when accepted; a test holds the two together), in
+    about half the time for a 100-arm gateway. Prometheus asks for OpenMetrics first,
+    which prometheus_client renders ~1.7x slower than the text format; the text format
+    carries the same samples, and Prometheus accepts it.
     """
-    app = make_wsgi_app(registry)
 
     def serve(environ: dict[str, Any], start_response: Callable[..., Any]) -> Iterable[bytes]:
-        result: Iterable[bytes] = app({**environ, "HTTP_ACCEPT": "text/plain"}, start_response)
-        return result
+        method = environ["REQUEST_METHOD"]
+        headers: list[tuple[str, str]]
+        if method == "OPTIONS":
+            status, headers, body = "200 OK", [("Allow", "OPTIONS,GET")], b""
+        elif method != "GET":
+            status = "405 Method Not Allowed"
+            headers = [("Allow", "OPTIONS,GET")]
+            body = f"# HTTP {status}: {method}; use OPTIONS or GET\n".encode()
+        elif environ["PATH_INFO"] == "/favicon.ico":
+            status, headers, body = "200 OK", [], b""
+        else:
+            families: Iterable[Metric] = registry.collect()
+            names = urllib.parse.parse_qs(environ.get("QUERY_STRING", "")).get("name[]")
+            if names:
+                families = _restricted(families, set(names))
+            status, body = "200 OK", exposition.render(families)
+            headers = [("Content-Type", CONTENT_TYPE_PLAIN_0_0_4)]
+            if gzip_accepted(environ.get("HTTP_ACCEPT_ENCODING", "")):
+                body = gzip.compress(body)
+                headers.append(("Content-Encoding", "gzip"))
+        start_response(status, headers)
+        return [body]
 
     return serve
+
+
+def _restricted(families: Iterable[Metric], names: set[str]) -> Iterator[Metric]:
+    """Only the samples named in ``names`` (prometheus_client's ``restricted_registry``)."""
+    for metric in families:
+        samples = [sample for sample in metric.samples if sample.name in names]
+        if samples:
+            kept = Metric(metric.name, metric.documentation, metric.type, metric.unit)
+            kept.samples = samples
+            yield kept
 
 
 def _response(status: str, headers: Sequence[tuple[str, str]], body: bytes) -> bytes:
@@ -525,7 +559,7 @@ class MetricsServer:
             raise MetricsListenError(host, port, exc.strerror or str(exc)) from exc
         self.port: int = listener.getsockname()[1]
         _warn_if_exposed(host, self.port, self._security)
-        self._app = _text_format_app(registry)
+        self._app = metrics_app(registry)
         self._render = ThreadPoolExecutor(limits.render_threads, "armada-metrics-render")
         #: Open connections, oldest first; True once the request is read (being answered).
         self._connections: dict[asyncio.StreamWriter, bool] = {}
