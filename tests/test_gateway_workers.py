@@ -34,6 +34,8 @@ from prometheus_client.core import Metric
 from prometheus_client.parser import text_string_to_metric_families
 
 from armada import keys
+from gateway.control import Collect, ControlChannelError, read_frame, write_frame
+from gateway.metrics import ExportedFamily, merge_families
 from simulator import ArmSpec, SimulatorThread
 
 ARMS = ("a0", "a1", "a2", "a3")
@@ -327,3 +329,29 @@ def test_a_zenoh_config_file_that_listens_with_workers_exits_2(tmp_path: Path) -
     )
     assert result.returncode == 2, result.stderr
     assert "zenoh.config_file: " in result.stderr and "armada router" in result.stderr
+
+
+def test_merged_families_keep_each_arm_and_sum_the_series_of_every_process() -> None:
+    def exported(arm: str, rejected: float) -> list[ExportedFamily]:
+        up = ("armada_arm_up", "up", "gauge", "", [("armada_arm_up", {"arm": arm}, 1.0)])
+        sample = ("armada_udp_rejected_total", {"reason": "unknown_source"}, rejected)
+        return [up, ("armada_udp_rejected", "dropped", "counter", "", [sample])]
+
+    merged = {m.name: m for m in merge_families([exported("a0", 2), exported("a1", 3)])}
+    assert [s.labels["arm"] for s in merged["armada_arm_up"].samples] == ["a0", "a1"]
+    assert [s.value for s in merged["armada_udp_rejected"].samples] == [5]
+
+
+def test_a_control_frame_cut_short_is_an_error_and_eof_between_frames_is_none() -> None:
+    ours, theirs = socket.socketpair()
+    with ours, theirs:
+        write_frame(ours, Collect(7))
+        assert read_frame(theirs) == Collect(7)
+        ours.sendall(b"\x00\x00\x00\x10abc")
+        ours.shutdown(socket.SHUT_WR)
+        with pytest.raises(ControlChannelError):
+            read_frame(theirs)
+    ours, theirs = socket.socketpair()
+    with ours, theirs:
+        ours.close()
+        assert read_frame(theirs) is None
