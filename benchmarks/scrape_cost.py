@@ -13,7 +13,7 @@ with ``time.perf_counter``. Two cases:
 
 Prints the median and p99 of ``--runs`` runs (default 50), the exposition size and the
 sample count. What ``/metrics`` runs is ``gateway.metrics.metrics_app``: the collector
-rendered by ``gateway.exposition.render`` (byte for byte what ``generate_latest`` writes);
+rendered by ``gateway.exposition.Renderer`` (byte for byte what ``generate_latest`` writes);
 it is timed first, beside ``generate_latest`` (prometheus_client's renderer, the baseline:
 the same collector and the same text). Issue 11's target is 10 ms of the gateway's time
 per 100-arm scrape. For context it also times the collector alone (building the samples,
@@ -34,7 +34,7 @@ from prometheus_client import CollectorRegistry, generate_latest
 from prometheus_client.openmetrics.exposition import generate_latest as generate_openmetrics
 
 from armada.protocol import decode_datagram
-from gateway.exposition import render_collector
+from gateway.exposition import Renderer
 from gateway.metrics import GatewayCollector, build_registry
 from gateway.monitor import ArmMonitor
 
@@ -111,8 +111,10 @@ def main() -> int:
     def text() -> bytes:
         return generate_latest(registry)
 
+    renderer = Renderer()  # as /metrics keeps one
+
     def armada() -> bytes:
-        return render_collector(registry)
+        return renderer.render(registry.collect())
 
     def collect() -> list[object]:
         return list(collector.collect())
@@ -124,11 +126,11 @@ def main() -> int:
     assert armada() == text(), "gateway.exposition must write what generate_latest writes"
     print(f"{runs} runs each:")
     cold_median = report(
-        "/metrics (exposition.render), cold",
+        "/metrics (exposition.Renderer), cold",
         time_runs(monitors, data, armada, runs=runs, cold=True),
     )
     report(
-        "/metrics (exposition.render), warm",
+        "/metrics (exposition.Renderer), warm",
         time_runs(monitors, data, armada, runs=runs, cold=False),
     )
     baseline = report(

@@ -1,22 +1,24 @@
 """The Prometheus text format 0.0.4, rendered fast: byte for byte what prometheus_client's
-``generate_latest`` writes for the same families, in about a fifth of its time.
+``generate_latest`` writes for the same families.
 
-A 100-arm gateway scrape is about 11,000 samples. ``generate_latest`` formats each
-sample's labels afresh (sorting, escaping and joining the label dict), which is most of
-its ~47 ms; our collectors share one label dict between the many samples of an arm or a
-joint, so here each distinct dict is rendered once per scrape (keyed by identity, while
-the families that hold it are alive), metric and label names are escaped once per name,
-and the common values (0, 1) are formatted once.
+A 100-arm gateway scrape is about 11,000 samples over about 5,000 label sets.
+``generate_latest`` formats each sample's labels afresh (sorting, escaping and joining the
+label dict), which is most of its ~40 ms of text. Here each distinct label dict is
+formatted once (keyed by identity), and a ``Renderer`` keeps those texts for the next
+scrape that reuses the same dicts (the gateway's collector does); metric and label names
+are escaped once, and repeated values formatted once per scrape. A 100-arm scrape's text
+takes about 7 ms with a kept ``Renderer`` (``benchmarks/scrape_cost.py``).
 
 Covers what the Armada collectors produce: gauge, counter, untyped, info and stateset
-families without timestamps or exemplars. ``render`` falls back to ``generate_latest``
-for anything else (a histogram, a sample with a timestamp), so it is never wrong, only
-sometimes not faster. A differential test holds the two together.
+families without timestamps or exemplars. Anything else (a histogram, a sample with a
+timestamp) is handed to ``generate_latest``, so the output is never different, only
+sometimes not faster. Differential tests hold the two together.
 """
 
 from __future__ import annotations
 
 import math
+import threading
 from collections.abc import Iterable
 
 from prometheus_client.exposition import generate_latest
@@ -41,6 +43,8 @@ _INF = math.inf
 #: Distinct values formatted once per scrape at most (counters and flags repeat; readings
 #: rarely do, so the cache stays small and bounded).
 MAX_CACHED_VALUES = 4096
+#: Metric and label names kept escaped between scrapes at most (then forgotten at once).
+MAX_CACHED_NAMES = 10_000
 
 
 def go_float(value: float) -> str:
@@ -68,24 +72,86 @@ def _escape_doc(doc: str) -> str:
     return doc.replace("\\", r"\\").replace("\n", r"\n")
 
 
-class _Renderer:
-    """One scrape's caches: label strings by dict identity, names, common values."""
+LabelEntry = tuple[dict[str, str], str]
+
+
+class Renderer:
+    """Renders scrapes, keeping each label dict's text for the next scrape that uses the
+    same dict again.
+
+    A collector that reuses its label dicts from scrape to scrape (the gateway's does:
+    ``gateway.metrics._ArmLabels``) pays for each one's text once. The kept entries hold
+    their dicts, so an id is never taken by another dict while it is kept; after each
+    scrape only the entries it used are kept, so a collector making new dicts every time
+    costs one scrape's worth of them. A label dict must not change once rendered.
+    Thread-safe: a scrape that finds another one rendering renders without the cache.
+    """
 
     def __init__(self) -> None:
-        #: id(label dict) -> (the dict, kept alive so that its id stays its own; its text)
-        self.label_cache: dict[int, tuple[dict[str, str], str]] = {}
-        self.names: dict[str, str] = {}
+        self._lock = threading.Lock()
+        self._kept: dict[int, LabelEntry] = {}
+        self._names: dict[str, str] = {}
         self._label_names: dict[str, str] = {}
-        #: formatted values (zero is not kept: -0.0 == 0.0 but prints differently)
-        self.values: dict[float, str] = {1.0: "1.0"}
 
-    def name(self, name: str) -> str:
-        escaped = self.names.get(name)
+    def render(self, families: Iterable[Metric]) -> bytes:
+        """The text format 0.0.4 of ``families``, as ``generate_latest`` writes it."""
+        if not self._lock.acquire(blocking=False):
+            return Renderer().render(families)
+        try:
+            if len(self._names) > MAX_CACHED_NAMES:
+                self._names.clear()
+                self._label_names.clear()
+            used: dict[int, LabelEntry] = {}
+            text = self._render(families, used)
+            self._kept = used
+            return text
+        finally:
+            self._lock.release()
+
+    def _render(self, families: Iterable[Metric], used: dict[int, LabelEntry]) -> bytes:
+        out: list[str] = []
+        append = out.append
+        kept, names = self._kept, self._names
+        #: formatted values (zero is not kept: -0.0 == 0.0 but prints differently)
+        values: dict[float, str] = {1.0: "1.0"}
+        for metric in families:
+            if not _plain(metric):
+                append(generate_latest(_Families([metric])).decode())
+                continue
+            name = self._name(metric.name + _NAME_SUFFIX.get(metric.type, ""))
+            append(
+                f"# HELP {name} {_escape_doc(metric.documentation)}\n"
+                f"# TYPE {name} {_TYPES[metric.type]}\n"
+            )
+            # The loop below is the whole cost of a scrape's text: lookups inlined.
+            for sample_name, labels, value, _, _, _ in metric.samples:
+                sample_text = names.get(sample_name) or self._name(sample_name)
+                if labels:
+                    key = id(labels)
+                    entry = used.get(key)
+                    if entry is None or entry[0] is not labels:
+                        entry = kept.get(key)
+                        if entry is None or entry[0] is not labels:
+                            entry = (labels, self._labels(labels))
+                        used[key] = entry
+                    label_text = entry[1]
+                else:
+                    label_text = ""
+                value_text = values.get(value)
+                if value_text is None:
+                    value_text = go_float(value)
+                    if value and len(values) < MAX_CACHED_VALUES:
+                        values[value] = value_text
+                append(f"{sample_text}{label_text} {value_text}\n")
+        return "".join(out).encode()
+
+    def _name(self, name: str) -> str:
+        escaped = self._names.get(name)
         if escaped is None:
-            escaped = self.names[name] = escape_metric_name(name)
+            escaped = self._names[name] = escape_metric_name(name)
         return escaped
 
-    def labels(self, labels: dict[str, str]) -> str:
+    def _labels(self, labels: dict[str, str]) -> str:
         label_names = self._label_names
         parts = []
         for key, value in sorted(labels.items()):
@@ -93,15 +159,7 @@ class _Renderer:
             if escaped is None:
                 escaped = label_names[key] = escape_label_name(key)
             parts.append(f'{escaped}="{_escape_value(value)}"')
-        text = "{" + ",".join(parts) + "}"
-        self.label_cache[id(labels)] = (labels, text)
-        return text
-
-    def value(self, value: float) -> str:
-        text = go_float(value)
-        if value and len(self.values) < MAX_CACHED_VALUES:
-            self.values[value] = text
-        return text
+        return "{" + ",".join(parts) + "}"
 
 
 def _plain(metric: Metric) -> bool:
@@ -126,33 +184,9 @@ class _Families(Collector):
 
 
 def render(families: Iterable[Metric]) -> bytes:
-    """The text format 0.0.4 of ``families``, as ``generate_latest`` writes it."""
-    out: list[str] = []
-    append = out.append
-    r = _Renderer()
-    label_cache, names, values = r.label_cache, r.names, r.values
-    for metric in families:
-        if not _plain(metric):
-            append(generate_latest(_Families([metric])).decode())
-            continue
-        name = r.name(metric.name + _NAME_SUFFIX.get(metric.type, ""))
-        append(
-            f"# HELP {name} {_escape_doc(metric.documentation)}\n"
-            f"# TYPE {name} {_TYPES[metric.type]}\n"
-        )
-        # The loop below is the whole cost of a scrape's text: lookups inlined.
-        for sample_name, labels, value, _, _, _ in metric.samples:
-            sample_text = names.get(sample_name) or r.name(sample_name)
-            if labels:
-                entry = label_cache.get(id(labels))
-                label_text = (
-                    entry[1] if entry is not None and entry[0] is labels else r.labels(labels)
-                )
-            else:
-                label_text = ""
-            value_text = values.get(value) or r.value(value)
-            append(f"{sample_text}{label_text} {value_text}\n")
-    return "".join(out).encode()
+    """The text format 0.0.4 of ``families``, as ``generate_latest`` writes it (no cache
+    kept between calls: see ``Renderer``)."""
+    return Renderer().render(families)
 
 
 def render_collector(collector: Collector) -> bytes:

@@ -170,20 +170,120 @@ class _Scrape:
         return _Series(family, family.name + "_total")
 
 
+Labels = dict[str, str]
+#: Distinct fault label sets an arm keeps between scrapes (beyond, the set starts over).
+MAX_CACHED_ERROR_LABELS = 4 * MAX_ERROR_SERIES_PER_ARM
+
+
+class _ArmLabels:
+    """One arm's label dicts, made once and reused by every scrape.
+
+    A 100-arm scrape has about 11,000 samples over about 5,000 label sets, nearly all of
+    them the same from one scrape to the next (the arm, a joint, a push state, a reason):
+    made once here, they cost no dict per scrape, and the renderer formats each one's
+    text once for as long as it is reused (``gateway.exposition.Renderer``). Never
+    mutated once made: samples of past scrapes may still hold them.
+    """
+
+    __slots__ = (
+        "arm",
+        "by_arm",
+        "decode",
+        "errors",
+        "expand_mode",
+        "force",
+        "force_info",
+        "info",
+        "joints",
+        "push_state",
+        "reassert",
+        "skipped",
+        "status",
+    )
+
+    def __init__(self, arm: str) -> None:
+        self.arm = arm
+        self.by_arm: Labels = {"arm": arm}
+        self.skipped: Labels = {"arm": arm}
+        self.push_state = [({"arm": arm, "state": p}, p) for p in PUSH_STATES]
+        self.decode = [({"arm": arm, "reason": r}, r) for r in DECODE_REASONS]
+        self.reassert = [({"arm": arm, "reason": r}, r) for r in REASSERT_REASONS]
+        self.status = [({"arm": arm, "status": k}, k) for k in ARM_STATUSES]
+        self.joints: list[Labels] = []
+        self.force = {
+            (axis, kind): {"arm": arm, "axis": axis, "kind": kind}
+            for kind in ("raw", "external")
+            for axis in AXES
+        }
+        self.info: tuple[tuple[str, ...], Labels] | None = None
+        self.force_info: tuple[tuple[str, str], Labels] | None = None
+        self.expand_mode: dict[str, Labels] = {}
+        self.errors: dict[tuple[str, str, str, str], Labels] = {}
+
+    def joint(self, index: int) -> Labels:
+        joints = self.joints
+        while len(joints) <= index:
+            joints.append({"arm": self.arm, "joint": str(len(joints) + 1)})
+        return joints[index]
+
+    def identity(self, host: str, model: str, dof: str, firmware: str) -> Labels:
+        key = (host, model, dof, firmware)
+        if self.info is None or self.info[0] != key:
+            labels = {
+                "arm": self.arm,
+                "host": host,
+                "model": model,
+                "dof": dof,
+                "firmware_format": firmware,
+            }
+            self.info = (key, labels)
+        return self.info[1]
+
+    def sensor(self, sensor: str, frame: str) -> Labels:
+        key = (sensor, frame)
+        if self.force_info is None or self.force_info[0] != key:
+            self.force_info = (key, {"arm": self.arm, "sensor": sensor, "frame": frame})
+        return self.force_info[1]
+
+    def mode(self, mode: str) -> Labels:
+        labels = self.expand_mode.get(mode)
+        if labels is None:
+            labels = self.expand_mode[mode] = {"arm": self.arm, "mode": mode}
+        return labels
+
+    def error(self, source: str, code: str, text: str, joint: str) -> Labels:
+        key = (source, code, text, joint)
+        labels = self.errors.get(key)
+        if labels is None:
+            if len(self.errors) >= MAX_CACHED_ERROR_LABELS:
+                self.errors.clear()
+            labels = self.errors[key] = {
+                "arm": self.arm,
+                "source": source,
+                "code": code,
+                "text": text,
+                "joint": joint,
+            }
+        return labels
+
+
 class GatewayCollector(Collector):
     """Builds every ``armada_*`` metric from the monitors at each scrape."""
 
     def __init__(self, monitors: Sequence[ArmMonitor]) -> None:
         self._monitors = tuple(monitors)
         self._skipped = dict.fromkeys((m.arm_id for m in self._monitors), 0)
+        self._labels = {m.arm_id: _ArmLabels(m.arm_id) for m in self._monitors}
+        self._rejected_labels: Labels = {"reason": "unknown_source"}
 
     def collect(self) -> Iterator[Metric]:
         scrape = _Scrape()
         rejected = 0
         for monitor in self._monitors:
             arm_id = monitor.arm_id
+            labels = self._labels[arm_id]
             try:
-                rows = _arm_rows(scrape, monitor)
+                rows = _arm_rows(scrape, monitor, labels)
                 rejected += monitor.counters.rejected
             except Exception:
                 self._skipped[arm_id] += 1
@@ -194,44 +294,41 @@ class GatewayCollector(Collector):
             for samples, sample in rows:
                 samples.append(sample)
             scrape.skipped.samples.append(
-                Sample(scrape.skipped.name, {"arm": arm_id}, self._skipped[arm_id])
+                Sample(scrape.skipped.name, labels.skipped, self._skipped[arm_id])
             )
-        rejected_labels = {"reason": "unknown_source"}
+        rejected_labels = self._rejected_labels
         scrape.rejected.samples.append(Sample(scrape.rejected.name, rejected_labels, rejected))
         yield from scrape.families
 
 
-def _arm_rows(s: _Scrape, monitor: ArmMonitor) -> list[Row]:
+def _arm_rows(s: _Scrape, monitor: ArmMonitor, labels: _ArmLabels) -> list[Row]:
     """Every sample of one arm, staged so that a failure leaves none half-written."""
-    arm = monitor.arm_id
     state = monitor.latest
     fresh = monitor.fresh and state is not None
-    rows = _link_rows(s, monitor, arm, state, fresh)
+    rows = _link_rows(s, monitor, labels, state, fresh)
     if fresh and state is not None:
-        by_arm = {"arm": arm}
-        _error_rows(s, rows, by_arm, state)
-        _status_rows(s, rows, arm, state.status)
-        _joint_rows(s, rows, arm, state)
-        _force_rows(s, rows, arm, state)
-        _lift_expand_rows(s, rows, by_arm, state)
+        _error_rows(s, rows, labels, state)
+        _status_rows(s, rows, labels, state.status)
+        _joint_rows(s, rows, labels, state)
+        _force_rows(s, rows, labels, state)
+        _lift_expand_rows(s, rows, labels, state)
     return rows
 
 
 def _link_rows(
-    s: _Scrape, monitor: ArmMonitor, arm: str, state: ArmState | None, fresh: bool
+    s: _Scrape, monitor: ArmMonitor, labels: _ArmLabels, state: ArmState | None, fresh: bool
 ) -> list[Row]:
     """The series that stay while the arm is stale: identity, link, rates, counters."""
     counters = monitor.counters
     push_state = monitor.push_state
     last_ts = monitor.last_datagram_ts
-    info = {
-        "arm": arm,
-        "host": monitor.host,
-        "model": monitor.info.model[:MAX_MODEL_LABEL_LENGTH],
-        "dof": "" if state is None else str(state.dof),
-        "firmware_format": "" if state is None else state.firmware_format,
-    }
-    by_arm = {"arm": arm}
+    info = labels.identity(
+        monitor.host,
+        monitor.info.model[:MAX_MODEL_LABEL_LENGTH],
+        "" if state is None else str(state.dof),
+        "" if state is None else state.firmware_format,
+    )
+    by_arm = labels.by_arm
     rows: list[Row] = [
         s.up.row(by_arm, 1.0 if fresh else 0.0),
         s.info.row(info, 1.0),
@@ -246,25 +343,19 @@ def _link_rows(
     if last_ts > 0:
         rows.append(s.last_ts.row(by_arm, last_ts))
     rows.extend(
-        s.push_state.row({"arm": arm, "state": p}, 1.0 if p == push_state else 0.0)
-        for p in PUSH_STATES
+        s.push_state.row(lbl, 1.0 if p == push_state else 0.0) for lbl, p in labels.push_state
     )
     decode_errors = counters.decode_errors
-    rows.extend(
-        s.decode_errors.row({"arm": arm, "reason": r}, decode_errors.get(r, 0))
-        for r in DECODE_REASONS
-    )
+    rows.extend(s.decode_errors.row(lbl, decode_errors.get(r, 0)) for lbl, r in labels.decode)
     reassertions = counters.reassertions
-    rows.extend(
-        s.reassertions.row({"arm": arm, "reason": r}, reassertions.get(r, 0))
-        for r in REASSERT_REASONS
-    )
+    rows.extend(s.reassertions.row(lbl, reassertions.get(r, 0)) for lbl, r in labels.reassert)
     return rows
 
 
-def _error_rows(s: _Scrape, rows: list[Row], by_arm: dict[str, str], state: ArmState) -> None:
+def _error_rows(s: _Scrape, rows: list[Row], labels: _ArmLabels, state: ArmState) -> None:
     codes = state.system_codes
     errors = state.errors
+    by_arm = labels.by_arm
     rows.append(s.error_code.row(by_arm, codes[0][1] if codes else 0))
     rows.append(s.active_errors.row(by_arm, len(errors)))
     seen: set[tuple[str, str, str]] = set()
@@ -278,59 +369,49 @@ def _error_rows(s: _Scrape, rows: list[Row], by_arm: dict[str, str], state: ArmS
         if len(seen) > MAX_ERROR_SERIES_PER_ARM:
             dropped += 1
             continue
-        labels = {
-            "arm": by_arm["arm"],
-            "source": error.source,
-            "code": error.hex,
-            "text": error.text,
-            "joint": joint,
-        }
-        rows.append(s.error_active.row(labels, 1.0))
+        fault = labels.error(error.source, error.hex, error.text, joint)
+        rows.append(s.error_active.row(fault, 1.0))
     rows.append(s.error_dropped.row(by_arm, dropped))
 
 
-def _status_rows(s: _Scrape, rows: list[Row], arm: str, status: str | None) -> None:
-    rows.extend(
-        s.status.row({"arm": arm, "status": k}, 1.0 if k == status else 0.0) for k in ARM_STATUSES
-    )
-    if status and status not in ARM_STATUSES:
-        rows.append(s.status.row({"arm": arm, "status": status}, 1.0))
+def _status_rows(s: _Scrape, rows: list[Row], labels: _ArmLabels, status: str | None) -> None:
+    rows.extend(s.status.row(lbl, 1.0 if k == status else 0.0) for lbl, k in labels.status)
+    if status and status not in ARM_STATUSES:  # made per scrape: any text can come here
+        rows.append(s.status.row({"arm": labels.arm, "status": status}, 1.0))
 
 
-def _joint_rows(s: _Scrape, rows: list[Row], arm: str, state: ArmState) -> None:
+def _joint_rows(s: _Scrape, rows: list[Row], labels: _ArmLabels, state: ArmState) -> None:
     joints = state.joints
     speed = joints.speed_rpm
     for i in range(state.dof):
-        labels = {"arm": arm, "joint": str(i + 1)}  # shared by this joint's samples
-        rows.append(s.temperature.row(labels, joints.temperature_c[i]))
-        rows.append(s.current.row(labels, joints.current_ma[i] / MILLIAMPERE_PER_AMPERE))
-        rows.append(s.voltage.row(labels, joints.voltage_v[i]))
-        rows.append(s.position.row(labels, joints.position_deg[i]))
-        rows.append(s.enabled.row(labels, 1.0 if joints.enabled[i] else 0.0))
-        rows.append(s.joint_error.row(labels, joints.error_code[i]))
+        joint = labels.joint(i)  # shared by this joint's samples
+        rows.append(s.temperature.row(joint, joints.temperature_c[i]))
+        rows.append(s.current.row(joint, joints.current_ma[i] / MILLIAMPERE_PER_AMPERE))
+        rows.append(s.voltage.row(joint, joints.voltage_v[i]))
+        rows.append(s.position.row(joint, joints.position_deg[i]))
+        rows.append(s.enabled.row(joint, 1.0 if joints.enabled[i] else 0.0))
+        rows.append(s.joint_error.row(joint, joints.error_code[i]))
         if speed is not None:
-            rows.append(s.speed.row(labels, speed[i]))
+            rows.append(s.speed.row(joint, speed[i]))
 
 
-def _force_rows(s: _Scrape, rows: list[Row], arm: str, state: ArmState) -> None:
+def _force_rows(s: _Scrape, rows: list[Row], labels: _ArmLabels, state: ArmState) -> None:
     force = state.force
     if force is None:
         return
-    info = {"arm": arm, "sensor": force.sensor, "frame": force.frame_name}
-    rows.append(s.force_info.row(info, 1.0))
+    rows.append(s.force_info.row(labels.sensor(force.sensor, force.frame_name), 1.0))
     axes = AXES if force.sensor == "six_axis" else (ONE_AXIS_AXIS,)
     for kind, forces, torques in (
         ("raw", force.force_n, force.torque_nm),
         ("external", force.external_force_n, force.external_torque_nm),
     ):
-        labels = [{"arm": arm, "axis": a, "kind": kind} for a in AXES]
-        if len(axes) == 1:
-            labels = [{"arm": arm, "axis": ONE_AXIS_AXIS, "kind": kind}]
-        rows.extend(s.force.row(lbl, v) for lbl, v in zip(labels, forces, strict=True))
-        rows.extend(s.torque.row(lbl, v) for lbl, v in zip(labels, torques, strict=False))
+        by_axis = [labels.force[axis, kind] for axis in axes]
+        rows.extend(s.force.row(lbl, v) for lbl, v in zip(by_axis, forces, strict=True))
+        rows.extend(s.torque.row(lbl, v) for lbl, v in zip(by_axis, torques, strict=False))
 
 
-def _lift_expand_rows(s: _Scrape, rows: list[Row], by_arm: dict[str, str], state: ArmState) -> None:
+def _lift_expand_rows(s: _Scrape, rows: list[Row], labels: _ArmLabels, state: ArmState) -> None:
+    by_arm = labels.by_arm
     lift = state.lift
     if lift is not None:
         rows.append(s.lift_height.row(by_arm, lift.height_m))
@@ -344,8 +425,7 @@ def _lift_expand_rows(s: _Scrape, rows: list[Row], by_arm: dict[str, str], state
         rows.append(s.expand_current.row(by_arm, expand.current_ma / MILLIAMPERE_PER_AMPERE))
         rows.append(s.expand_enabled.row(by_arm, 1.0 if expand.enabled else 0.0))
         rows.append(s.expand_error.row(by_arm, expand.error_code))
-        mode = {"arm": by_arm["arm"], "mode": expand.mode_name}
-        rows.append(s.expand_mode.row(mode, 1.0))
+        rows.append(s.expand_mode.row(labels.mode(expand.mode_name), 1.0))
 
 
 # --- across processes (gateway.supervisor) ------------------------------------------------
@@ -454,6 +534,8 @@ def metrics_app(registry: Collector) -> Wsgi:
     carries the same samples, and Prometheus accepts it.
     """
 
+    renderer = exposition.Renderer()  # keeps label texts from one scrape to the next
+
     def serve(environ: dict[str, Any], start_response: Callable[..., Any]) -> Iterable[bytes]:
         method = environ["REQUEST_METHOD"]
         headers: list[tuple[str, str]]
@@ -470,7 +552,7 @@ def metrics_app(registry: Collector) -> Wsgi:
             names = urllib.parse.parse_qs(environ.get("QUERY_STRING", "")).get("name[]")
             if names:
                 families = _restricted(families, set(names))
-            status, body = "200 OK", exposition.render(families)
+            status, body = "200 OK", renderer.render(families)
             headers = [("Content-Type", CONTENT_TYPE_PLAIN_0_0_4)]
             if gzip_accepted(environ.get("HTTP_ACCEPT_ENCODING", "")):
                 body = gzip.compress(body)

@@ -32,7 +32,7 @@ from prometheus_client.registry import Collector
 from prometheus_client.samples import Sample
 
 from armada.protocol import decode_datagram
-from gateway.exposition import go_float, render, render_collector
+from gateway.exposition import Renderer, go_float, render, render_collector
 from gateway.metrics import build_registry, metrics_app
 
 
@@ -97,10 +97,41 @@ def families(draw: st.DrawFn) -> list[Metric]:
     return out
 
 
+KEPT = Renderer()  # one renderer across examples: what it keeps must never leak into the next
+
+
 @settings(max_examples=300, suppress_health_check=[HealthCheck.too_slow], deadline=None)
 @given(families())
 def test_generated_families(generated: list[Metric]) -> None:
-    same(Families(generated))
+    expected = same(Families(generated))
+    assert KEPT.render(generated) == expected
+    assert KEPT.render(generated) == expected  # every label text from the kept entries
+
+
+def test_a_kept_renderer_follows_the_arms_from_scrape_to_scrape() -> None:
+    """The gateway's label dicts are reused between scrapes and the renderer keeps their
+    texts: what changes (values, the controller model, faults, a stale arm) still shows."""
+    clock = ManualClock()
+    monitor = make_monitor("a1", clock)
+    registry = build_registry([monitor, fed(fixture_bytes("legacy-6dof.json"), "b")])
+    renderer = Renderer()
+    scrapes = [
+        fixture_bytes("current-7dof-plus.json"),
+        fixture_bytes("current-6dof-faults.json"),
+        fixture_bytes("current-7dof-err-int.json"),
+        fixture_bytes("legacy-7dof.json"),
+    ]
+    for index, data in enumerate(scrapes):
+        monitor.accept(decode_datagram(data), 1.0 + index)
+        monitor.info.model = f"model {index}"
+        text = renderer.render(registry.collect())
+        assert text == generate_latest(registry)
+        assert f'model="model {index}"'.encode() in text
+        dof = len(decode_datagram(data).joints.position_deg)
+        assert f'joint="{dof}"'.encode() in text
+        assert f'joint="{dof + 1}"'.encode() not in text
+    clock.now_s += 3600.0  # stale: value series vanish
+    assert renderer.render(registry.collect()) == generate_latest(registry)
 
 
 @given(values)
