@@ -44,6 +44,8 @@ PROFILE = "armada-raw"
 LIBRARY = f"armada-rawlog/{__version__}"
 MESSAGE_ENCODING = "armada.datagram"
 FILE_GLOB = "raw-*.mcap"
+#: Serial numbers tried for a new file's name in one second before giving up.
+MAX_NAME_TRIES = 1000
 
 #: Bounds: the largest UDP payload; what may wait for the writer.
 MAX_DATAGRAM_BYTES = 65_535
@@ -248,9 +250,18 @@ class RawRecorder:
     def _rotate(self) -> None:
         if self._file is not None:
             self.stats.written += self._file.close()
+            self._file = None
         stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ")
-        self._serial += 1
-        self._file = _File(path=self.directory / f"raw-{stamp}-{self._serial:04d}.mcap")
+        for _ in range(MAX_NAME_TRIES):  # a process restarted within the second of the
+            self._serial += 1  # last one's first file finds that name taken: the next one
+            path = self.directory / f"raw-{stamp}-{self._serial:04d}.mcap"
+            try:
+                self._file = _File(path=path)
+                break
+            except FileExistsError:
+                continue
+        else:
+            raise FileExistsError(f"{MAX_NAME_TRIES} names raw-{stamp}-*.mcap are all taken")
         self.stats.files += 1
         if self.max_files is not None:
             self._prune(self.max_files)

@@ -70,8 +70,6 @@ EXIT_FAILED = 1
 #: Scrapes a worker may leave unanswered before it is not even asked (a stopped worker
 #: would otherwise fill its control socket, and a scrape would block on sending).
 MAX_UNANSWERED = 4
-#: With ``[recording]``, a worker is started again no sooner than this after it exited.
-RECORDING_RESTART_MIN_S = 1.0
 #: How often the main thread looks at the stop flag (bounds the reaction to a signal).
 STOP_POLL_S = 0.05
 
@@ -260,19 +258,11 @@ class WorkerSlot:
                 process.pid,
                 ", ".join(self.arm_ids),
                 code,
-                self._restart_wait_s(delay_s),
+                delay_s,
             )
-            if self._stopping.wait(self._restart_wait_s(delay_s)):
+            if self._stopping.wait(delay_s):
                 return
             delay_s = min(delay_s * 2, self._policy.restart_max_s)
-
-    def _restart_wait_s(self, delay_s: float) -> float:
-        """The back-off; with ``[recording]`` at least a second: a raw file is named by the
-        second it was opened in (armada.rawlog), and a worker restarted within the second
-        its predecessor opened a file would find that name taken and fail."""
-        if self._hello.config.recording.dir is not None:
-            return max(delay_s, RECORDING_RESTART_MIN_S)
-        return delay_s
 
     def _spawn(self) -> subprocess.Popen[bytes] | None:
         parent, child = socket.socketpair()

@@ -552,6 +552,24 @@ def test_raw_files_rotate_by_size_and_age_and_the_oldest_go(tmp_path: Path) -> N
     assert b"after" in [m[2] for m in _raw_messages(after)]
 
 
+def test_a_recorder_restarted_within_the_same_second_takes_the_next_name(
+    tmp_path: Path,
+) -> None:
+    """A gateway (or a worker) restarted at once opens its first file in the second its
+    last run opened one: the name is taken, the next serial number is used."""
+    directory = tmp_path / "raw"
+    runs: list[Path] = []
+    for run in range(3):
+        recorder = rawlog.RawRecorder.open(directory, 2_000_000, 3600.0)
+        recorder.write("arm1", 1.0, f"run {run}".encode())
+        assert recorder.current_file is not None
+        runs.append(recorder.current_file)
+        recorder.close()
+    files = _raw_files(directory)
+    assert len(set(runs)) == 3 and sorted(runs) == files
+    assert [[m[2] for m in _raw_messages(f)] for f in files] == [[b"run 0"], [b"run 1"], [b"run 2"]]
+
+
 def test_a_raw_recording_replays_into_a_gateways_udp_port(tmp_path: Path) -> None:
     import socket
 
