@@ -22,6 +22,7 @@ from harness import HOST, parse_int_list, print_json
 
 from gateway.app import Gateway
 from gateway.config import GatewayConfig, parse_config
+from gateway.runner import freeze_heap_when_ready
 
 READY_TIMEOUT_S = 60.0
 
@@ -54,6 +55,7 @@ async def serve(gateway: Gateway) -> None:
         gateway.stop()
         await runner
         raise SystemExit("the gateway did not start")
+    await freeze_heap_when_ready(gateway)  # as armada gateway does (gateway.runner)
     loop.add_reader(sys.stdin.fileno(), lambda: _on_stdin(gateway))
     print_json({"ready": True, "metrics_port": gateway.metrics_port})
     await runner

@@ -13,6 +13,7 @@ import signal
 import socket
 import struct
 import subprocess
+import sys
 import threading
 import time
 from collections.abc import Iterator
@@ -382,3 +383,30 @@ def test_a_listen_beyond_loopback_without_tls_is_warned_once(
     warn_if_exposed(ZenohConfig(listen=["tcp/0.0.0.0:7447", "tcp/127.0.0.1:7448"]), "gateway g")
     [record] = caplog.records
     assert "tcp/0.0.0.0:7447 beyond loopback without TLS" in record.getMessage()
+
+
+def test_the_process_freezes_its_start_up_heap_once_the_gateway_is_ready() -> None:
+    """gateway.runner moves what start-up made out of the cyclic collector's way (full
+    collections walked ~54,000 objects of a 50-arm gateway, 15 ms on the receive loop).
+    Run in a child: freezing is process-wide."""
+    script = (
+        "import asyncio, gc, threading\n"
+        "from gateway.runner import freeze_heap_when_ready\n"
+        "class G:\n"
+        "    ready = threading.Event()\n"
+        "g = G()\n"
+        "async def main():\n"
+        "    task = asyncio.create_task(freeze_heap_when_ready(g))\n"
+        "    await asyncio.sleep(0.2)\n"
+        "    before = gc.get_freeze_count()\n"
+        "    g.ready.set()\n"
+        "    await task\n"
+        "    print(before, gc.get_freeze_count())\n"
+        "asyncio.run(main())\n"
+    )
+    done = subprocess.run(
+        [sys.executable, "-c", script], capture_output=True, text=True, timeout=30, check=True
+    )
+    before, after = map(int, done.stdout.split())
+    assert before == 0, "frozen before the gateway was ready"
+    assert after > 10_000, f"only {after} objects frozen"
