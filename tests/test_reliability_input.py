@@ -32,6 +32,15 @@ import hypothesis
 import orjson
 import pytest
 import zenoh
+from datagram_strategies import (
+    any_datagram,
+    dropped,
+    encode,
+    hostile_values,
+    json_values,
+    paths,
+    replaced,
+)
 from gateway_support import free_tcp_port
 from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis import strategies as st
@@ -55,15 +64,6 @@ from reliability_support import (
     udp_sender,
     udp_socket_drops,
     wait_until,
-)
-from test_decode_properties import (
-    any_datagram,
-    dropped,
-    encode,
-    hostile_values,
-    json_values,
-    paths,
-    replaced,
 )
 
 from armada import keys
