@@ -2,12 +2,6 @@
 
 Datagrams are built as ``armada.protocol.wire``'s TypedDicts (``DatagramWire`` and its
 parts), so the type checker holds every key and value to the schema the gateway decodes.
-Until wire.py gives its TypedDicts their pydantic config with ``@with_config`` (today
-``__pydantic_config__ = ...``, which mypy takes for a required key), each literal below
-carries ``# type: ignore[typeddict-item]``: mypy then checks the assignments into the
-dicts and where they flow, not the literals' keys. mypy's ``warn_unused_ignores`` flags
-each ignore once wire.py is fixed; until then ``tests/test_simulator.py`` decodes every
-kind of datagram and checks the decoder kept every key.
 
 The arm does point-to-point ``move_J`` moves through a few waypoints around its home
 pose, with an idle pause between moves. Each move follows a cosine profile, so
@@ -202,7 +196,7 @@ class SignalModel:
             current.append(round(current_ma * units.CURRENT_RAW_PER_MA))
             voltage.append(_VOLTAGE_MV - round(abs(current_ma) * 0.05))
             speed.append(round(velocity_deg_s / 6.0 * units.SPEED_RAW_PER_RPM))
-        joint_status: JointStatusWire = {  # type: ignore[typeddict-item]
+        joint_status: JointStatusWire = {
             "joint_position": position,
             "joint_current": current,
             "joint_temperature": [
@@ -219,7 +213,7 @@ class SignalModel:
         }
         if layout.joint_speed:
             joint_status["joint_speed"] = speed
-        body: DatagramWire = {  # type: ignore[typeddict-item]
+        body: DatagramWire = {
             "state": "realtime_arm_joint_state",  # DatagramWire["state"], the one Literal
             "joint_status": joint_status,
             "waypoint": self._waypoint(position),
@@ -261,7 +255,7 @@ class SignalModel:
         ry = 0.4 * _wrap(shoulder + elbow_r + w2 * _DEG - _PI)
         rz = _wrap(base + w3 * _DEG)
         quat = _quat_wxyz(rx, ry, rz)
-        return {  # type: ignore[typeddict-item]
+        return {
             "position": [
                 round(reach * math.cos(base) * units.MICROMETRE_PER_M),
                 round(reach * math.sin(base) * units.MICROMETRE_PER_M),
@@ -281,14 +275,14 @@ class SignalModel:
             return
         external = [speed_raw[k % self._dof] * (3 if k < 3 else 1) for k in range(6)]
         if force_type == "six_axis":
-            six: SixForceWire = {  # type: ignore[typeddict-item]
+            six: SixForceWire = {
                 "force": [z + e for z, e in zip(_SIX_FORCE_ZERO_MN, external, strict=True)],
                 "zero_force": external,
                 "coordinate": layout.force_coordinate,
             }
             body["six_force_sensor"] = six
         else:
-            one: OneForceWire = {  # type: ignore[typeddict-item]
+            one: OneForceWire = {
                 "force": [_SIX_FORCE_ZERO_MN[2] + external[2]],
                 "zero_force": [external[2]],
                 "coordinate": layout.force_coordinate,
@@ -300,7 +294,7 @@ class SignalModel:
     ) -> None:
         if layout.lift:
             height_mm = 400 + round(200 * s) if segment % 2 else 600 - round(200 * s)
-            lift: LiftWire = {  # type: ignore[typeddict-item]
+            lift: LiftWire = {
                 "height": height_mm,
                 "pos": height_mm * 360,
                 "current": 420 if moving else 180,
@@ -309,7 +303,7 @@ class SignalModel:
             }
             body["lift_state"] = lift
         if layout.expand:
-            expand: ExpandWire = {  # type: ignore[typeddict-item]
+            expand: ExpandWire = {
                 "pos": round(90_000 * s),
                 "current": 350 if moving else 120,
                 "err_flag": 0,
@@ -320,7 +314,7 @@ class SignalModel:
             body["expand_state"] = expand
         if layout.hand:
             grip = round(1000 * s) if segment % 2 else 1000 - round(1000 * s)
-            hand: HandWire = {  # type: ignore[typeddict-item]
+            hand: HandWire = {
                 "hand_pos": [grip] * 6,
                 "hand_angle": [grip * 2] * 6,
                 "hand_force": [round(150 * s)] * 6,
@@ -329,7 +323,7 @@ class SignalModel:
             }
             body["hand"] = hand
         if layout.aloha:
-            aloha: AlohaWire = {"io1_state": segment % 2, "io2_state": 0}  # type: ignore[typeddict-item]
+            aloha: AlohaWire = {"io1_state": segment % 2, "io2_state": 0}
             body["aloha_state"] = aloha
 
 

@@ -35,6 +35,7 @@ from pydantic import (
     Field,
     StrictBool,
     TypeAdapter,
+    with_config,
 )
 from pydantic_core import PydanticCustomError
 from typing_extensions import TypedDict
@@ -83,8 +84,8 @@ Status = Annotated[str, Field(max_length=MAX_STATUS_LENGTH), Meta(max_length=MAX
 _STRICT = ConfigDict(strict=True, extra="ignore")
 
 
+@with_config(_STRICT)
 class JointStatusWire(TypedDict):
-    __pydantic_config__ = _STRICT  # type: ignore[misc]
     joint_position: JointArray
     joint_current: JointArray
     joint_temperature: JointArray
@@ -94,29 +95,29 @@ class JointStatusWire(TypedDict):
     joint_speed: NotRequired[JointArray]
 
 
+@with_config(_STRICT)
 class WaypointWire(TypedDict):
-    __pydantic_config__ = _STRICT  # type: ignore[misc]
     position: Vec3
     euler: Vec3
     quat: Vec4
 
 
+@with_config(_STRICT)
 class SixForceWire(TypedDict):
-    __pydantic_config__ = _STRICT  # type: ignore[misc]
     force: Vec6
     zero_force: Vec6
     coordinate: Int32
 
 
+@with_config(_STRICT)
 class OneForceWire(TypedDict):
-    __pydantic_config__ = _STRICT  # type: ignore[misc]
     force: Vec1
     zero_force: Vec1
     coordinate: Int32
 
 
+@with_config(_STRICT)
 class LiftWire(TypedDict):
-    __pydantic_config__ = _STRICT  # type: ignore[misc]
     height: Int32
     pos: Int32
     current: Int32
@@ -124,8 +125,8 @@ class LiftWire(TypedDict):
     en_flag: Int32
 
 
+@with_config(_STRICT)
 class ExpandWire(TypedDict):
-    __pydantic_config__ = _STRICT  # type: ignore[misc]
     pos: Int32
     current: Int32
     err_flag: Int32
@@ -134,14 +135,14 @@ class ExpandWire(TypedDict):
     joint_id: Int32
 
 
+@with_config(_STRICT)
 class AlohaWire(TypedDict):
-    __pydantic_config__ = _STRICT  # type: ignore[misc]
     io1_state: Int32
     io2_state: Int32
 
 
+@with_config(_STRICT)
 class HandWire(TypedDict):
-    __pydantic_config__ = _STRICT  # type: ignore[misc]
     hand_pos: HandArray
     hand_angle: HandArray
     hand_force: HandArray
@@ -253,10 +254,10 @@ PlusWire = Annotated[
 ]
 
 
+@with_config(_STRICT)
 class DatagramWire(TypedDict):
     """One realtime push datagram, either firmware generation."""
 
-    __pydantic_config__ = _STRICT  # type: ignore[misc]
     state: Literal["realtime_arm_joint_state"]
     joint_status: JointStatusWire
     waypoint: WaypointWire
