@@ -151,6 +151,17 @@ def bad(name: str, /, **reply: Any) -> dict[str, dict[str, Any]]:
             bad("get_realtime_push", **{**GOOD["get_realtime_push"], "custom": [1] * 50}),
             "bad get_realtime_push reply: custom: Input should be a valid dictionary, got [1, 1,",
         ),
+        (
+            bad("get_realtime_push", **{**GOOD["get_realtime_push"], "ip": "1" * 300}),
+            "bad get_realtime_push reply: ip: String should have at most 253 characters",
+        ),
+        (
+            bad(
+                "get_realtime_push",
+                **{**GOOD["get_realtime_push"], "custom": {f"k{i}": True for i in range(65)}},
+            ),
+            "bad get_realtime_push reply: custom: Dictionary should have at most 64 items",
+        ),
     ],
 )
 def test_a_reply_that_does_not_fit_its_model_ends_the_session_with_its_reason(

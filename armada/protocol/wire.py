@@ -320,6 +320,14 @@ class PushCustom(_Message):
         return {k: v for k, v in self.model_dump().items() if v is not None}
 
 
+#: An ``ip`` in a push command or reply: an IPv4 or IPv6 address (at most 45 characters)
+#: or a host name (at most 253); longer is refused as a bad message.
+MAX_PUSH_IP_CHARS = 253
+#: ``custom`` switches in a ``get_realtime_push`` reply at most (the protocol has 8).
+MAX_PUSH_CUSTOM_KEYS = 64
+PushIp = Annotated[str, Field(max_length=MAX_PUSH_IP_CHARS)]
+
+
 class SetRealtimePush(_Message):
     """``{"command":"set_realtime_push","cycle":1,"enable":true,"port":8089,"ip":...}``"""
 
@@ -327,7 +335,7 @@ class SetRealtimePush(_Message):
     cycle: Annotated[int, Field(ge=1, le=10_000)] = 1
     enable: StrictBool = True
     port: Annotated[int, Field(ge=1, le=65535)] = 8089
-    ip: str = ""
+    ip: PushIp = ""
     force_coordinate: Annotated[int, Field(ge=-1, le=2)] | None = None
     custom: PushCustom | None = None
 
@@ -345,9 +353,9 @@ class RealtimePushConfig(_Message):
     cycle: int
     enable: StrictBool
     port: int
-    ip: str
+    ip: PushIp
     force_coordinate: int | None = None
-    custom: dict[str, bool] | None = None
+    custom: Annotated[dict[str, bool], Field(max_length=MAX_PUSH_CUSTOM_KEYS)] | None = None
 
 
 class CommandReply(_Message):
