@@ -29,10 +29,14 @@ import time
 from dataclasses import dataclass
 from typing import Any
 
-from pydantic import BaseModel, ConfigDict, Field, StrictStr
-
 from armada.protocol.errors import FrameTooLongError
-from armada.protocol.wire import CommandReply, PushCustom, RealtimePushConfig, SetRealtimePush
+from armada.protocol.wire import (
+    CommandReply,
+    PushCustom,
+    RealtimePushConfig,
+    SetRealtimePush,
+    SoftwareInfo,
+)
 from gateway.controller import ControllerError, ControllerLink
 from gateway.faults import FaultLatch
 from gateway.monitor import ArmMonitor, PushState, ReassertReason
@@ -41,17 +45,6 @@ _logger = logging.getLogger(__name__)
 
 #: The controller's ``Product_version`` is kept up to this many characters.
 MAX_MODEL_CHARS = 64
-
-
-class SoftwareInfo(BaseModel):
-    """The reply to ``get_arm_software_info``: the part the gateway reads.
-
-    ``{"state":"arm_software_info","Product_version":"RM75-B",...}``
-    """
-
-    model_config = ConfigDict(extra="ignore", frozen=True)
-
-    product_version: StrictStr = Field(alias="Product_version")
 
 
 @dataclass(frozen=True, slots=True)

@@ -34,6 +34,7 @@ from pydantic import (
     ConfigDict,
     Field,
     StrictBool,
+    StrictStr,
     TypeAdapter,
     with_config,
 )
@@ -356,6 +357,15 @@ class RealtimePushConfig(_Message):
     ip: PushIp
     force_coordinate: int | None = None
     custom: Annotated[dict[str, bool], Field(max_length=MAX_PUSH_CUSTOM_KEYS)] | None = None
+
+
+class SoftwareInfo(_Message):
+    """The reply to ``get_arm_software_info``: the part the gateway reads.
+
+    ``{"state":"arm_software_info","Product_version":"RM75-B",...}``
+    """
+
+    product_version: StrictStr = Field(alias="Product_version")
 
 
 class CommandReply(_Message):
