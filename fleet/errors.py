@@ -49,4 +49,19 @@ class UnknownAlarmError(FleetError):
         self.alarm_id = alarm_id
 
 
-__all__ = ["ConfigError", "ConfigProblem", "FleetError", "JournalError", "UnknownAlarmError"]
+class UnknownArmError(FleetError):
+    """The fleet service knows no arm with this id (never seen, or already forgotten)."""
+
+    def __init__(self, arm_id: str) -> None:
+        super().__init__(f"no arm {arm_id!r} is known to the fleet service")
+        self.arm_id = arm_id
+
+
+__all__ = [
+    "ConfigError",
+    "ConfigProblem",
+    "FleetError",
+    "JournalError",
+    "UnknownAlarmError",
+    "UnknownArmError",
+]

@@ -14,6 +14,9 @@ kind is about and says is in :mod:`fleet.conditions`; ``docs/fleet.md`` has the 
 - An arm is offline when its liveliness token is withdrawn or no errors/status/thermal
   came for ``offline_after``. Its alarms of ``HELD_KINDS`` are then held: its data does not
   change them, and a pending clear starts afresh once it is back.
+- An arm is forgotten on an operator's word (:meth:`AlarmEngine.forget`): its alarms clear
+  with the operator's reason and the arm is dropped. Data or a liveliness token of it later
+  makes it a new arm; a withdrawn token of an arm not known creates nothing.
 """
 
 from __future__ import annotations
@@ -31,7 +34,7 @@ from armada.payloads import AlarmEvent, AlarmKind, ArmSummary, Severity
 from fleet import conditions
 from fleet.conditions import HELD_KINDS, Key, Spec, event_key, joint_key
 from fleet.config import ArmRules, RulesConfig, valid_arm_id
-from fleet.errors import UnknownAlarmError
+from fleet.errors import UnknownAlarmError, UnknownArmError
 from fleet.trend import ThermalTrend
 
 _logger = logging.getLogger(__name__)
@@ -43,6 +46,8 @@ MAX_ARMS: Final = 1000
 MAX_ALARMS_PER_ARM: Final = 256
 #: ``acked_by`` is cut to this many characters.
 MAX_ACKED_BY_CHARS: Final = 64
+#: The reason of a forget is cut to this many characters.
+MAX_FORGET_REASON_CHARS: Final = 256
 #: A raised prediction clears only once crit is further away than horizon x this.
 PREDICT_CLEAR_FACTOR: Final = 1.25
 
@@ -165,7 +170,12 @@ class AlarmEngine:
         self._observe_single(arm, "controller_link_down", link_down, confirm_s=confirm_s)
 
     def on_alive(self, arm: str, alive: bool) -> None:
-        """The gateway declared (True) or withdrew (False) the arm's liveliness token."""
+        """The gateway declared (True) or withdrew (False) the arm's liveliness token.
+
+        A withdrawn token of an arm not known (e.g. forgotten) says nothing about it: ignored.
+        """
+        if not alive and arm not in self._arms and valid_arm_id(arm):
+            return  # (an invalid id is counted as refused below, as any message of it)
         state = self._arm(arm)
         if state is None:
             return
@@ -193,6 +203,28 @@ class AlarmEngine:
             by = by.strip()[:MAX_ACKED_BY_CHARS] or "anonymous"
             self._transition(arm, alarm, state="acknowledged", acked_at=self._clock(), acked_by=by)
         return self._view(arm, alarm)
+
+    def forget(self, arm_id: str, *, by: str, reason: str = "") -> list[AlarmEvent]:
+        """Drop a decommissioned arm: clear every alarm of it, forget its state.
+
+        The clears are queued for :meth:`drain` like any (``detail.cleared_because`` says
+        who forgot the arm and why) and returned, oldest alarm first.
+        ``UnknownArmError`` when no arm has this id. ``by`` and ``reason`` are stripped and
+        cut as an acknowledgement's ``by`` is (``MAX_ACKED_BY_CHARS``,
+        ``MAX_FORGET_REASON_CHARS``).
+        """
+        arm = self._arms.get(arm_id)
+        if arm is None:
+            raise UnknownArmError(arm_id)
+        by = by.strip()[:MAX_ACKED_BY_CHARS] or "anonymous"
+        reason = reason.strip()[:MAX_FORGET_REASON_CHARS]
+        because = f"arm forgotten by {by}" + (f": {reason}" if reason else "")
+        first = len(self._pending)
+        alarms = sorted(arm.alarms.items(), key=lambda item: item[1].event.raised_at)
+        for key, alarm in alarms:
+            self._clear(arm, key, alarm, reason=because)
+        del self._arms[arm_id]
+        return self._pending[first:]
 
     # --- outputs --------------------------------------------------------------------------
 

@@ -28,7 +28,7 @@ from armada.protocol.codes import SYSTEM_ERRORS
 from fleet import conditions
 from fleet.conditions import HELD_KINDS
 from fleet.config import RulesConfig, parse_fleet_config
-from fleet.errors import UnknownAlarmError
+from fleet.errors import UnknownAlarmError, UnknownArmError
 from fleet.rules import MAX_ALARMS_PER_ARM, MAX_ARMS, AlarmEngine
 from fleet.trend import MAX_SAMPLES, ThermalTrend
 from gateway import payloads as gateway_payloads
@@ -647,6 +647,81 @@ def test_ack_by_is_bounded_and_never_empty() -> None:
     site2.arm().set(arm_err=0x100D)
     [raised2] = site2.run(2)
     assert site2.engine.ack(raised2.id, "   ").acked_by == "anonymous"
+
+
+# --- forgetting an arm ---------------------------------------------------------------------
+
+
+def test_forget_clears_every_alarm_of_the_arm_with_who_and_why_and_drops_it() -> None:
+    site = Site("arm1", "arm2")
+    site.arm("arm1").set(arm_err=0x100D, arm_current_status="stop")
+    site.arm("arm2").set(arm_err=0x100D)
+    site.run(2)
+    mine = [e for e in site.engine.active() if e.arm == "arm1"]
+    site.engine.ack(mine[0].id, "bob")
+    site.drain()
+    site.arm("arm1").silence()  # decommissioned: the arm falls silent, goes offline
+    site.run(5)
+    active = {e.id: e for e in site.engine.active() if e.arm == "arm1"}
+    assert {e.kind for e in active.values()} == {"arm_error", "emergency_stop", "arm_offline"}
+    site.clock.now += 0.25
+    cleared = site.engine.forget("arm1", by="  alice ", reason=" decommissioned ")
+    assert site.drain() == cleared  # queued for the journal like any transition
+    assert sorted(e.id for e in cleared) == sorted(active)
+    assert [e.raised_at for e in cleared] == sorted(e.raised_at for e in cleared)
+    for event in cleared:
+        assert (event.state, event.cleared_at, event.held) == ("cleared", site.clock.now, False)
+        assert (event.detail or {})["cleared_because"] == "arm forgotten by alice: decommissioned"
+    assert cleared[0].acked_by == "bob"  # what it was stays
+    assert [a.arm for a in site.engine.arms()] == ["arm2"]
+    assert {e.arm for e in site.engine.active()} == {"arm2"}
+    with pytest.raises(UnknownAlarmError):  # its alarm ids are gone too
+        site.engine.ack(mine[0].id, "bob")
+    site.arm("arm1").gateway_up = False  # out of its gateway's config: nothing of it comes
+    site.arm("arm2").set(arm_err=0)
+    later = site.run(10)
+    assert states(later) == [("arm_error", "cleared")] and later[0].arm == "arm2"
+    assert [a.arm for a in site.engine.arms()] == ["arm2"]
+
+
+def test_forget_of_an_unknown_arm_changes_nothing() -> None:
+    site = Site("arm1")
+    site.arm().set(arm_err=0x100D)
+    [raised] = site.run(2)
+    with pytest.raises(UnknownArmError) as info:
+        site.engine.forget("arm9", by="alice")
+    assert info.value.arm_id == "arm9" and "arm9" in str(info.value)
+    assert site.drain() == []
+    assert [e.id for e in site.engine.active()] == [raised.id]
+    cleared = site.engine.forget("arm1", by="   ", reason="x" * 1000)
+    because = (only(cleared).detail or {})["cleared_because"]
+    assert because == "arm forgotten by anonymous: " + "x" * 256  # bounded, never empty
+    with pytest.raises(UnknownArmError):  # forgotten: unknown now
+        site.engine.forget("arm1", by="alice")
+
+
+def test_a_forgotten_arm_heard_again_is_a_new_arm_but_a_withdrawn_token_creates_nothing() -> None:
+    site = Site("arm1", rules={"clear_after": 0})
+    site.arm().set(arm_err=0x100D)
+    [first] = site.run(2)
+    site.arm().gateway_up = False  # the gateway stops publishing the arm
+    site.engine.on_alive("arm1", False)
+    site.drain()
+    site.engine.forget("arm1", by="alice")
+    site.drain()
+    site.engine.on_alive("arm1", False)  # e.g. the gateway's token withdrawn late
+    site.run(10)
+    assert site.engine.arms() == [] and site.engine.active() == []
+    assert site.drain() == []
+    site.arm().gateway_up = True  # its data comes again: a new arm, alarmed on as usual
+    again = site.run(2)
+    assert states(again) == [("arm_error", "raised")]
+    assert again[0].id != first.id
+    assert [a.arm for a in site.engine.arms()] == ["arm1"]
+    site.engine.forget("arm1", by="alice")
+    site.drain()
+    site.engine.on_alive("arm1", True)  # a token declared again: a new arm too
+    assert [a.arm for a in site.engine.arms()] == ["arm1"]
 
 
 # --- restore after a restart -------------------------------------------------------------
