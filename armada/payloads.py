@@ -318,3 +318,17 @@ class AckReply(Payload):
     ok: bool
     alarm: AlarmEvent | None = None
     error: str | None = None
+
+
+class ForgetReply(Payload):
+    """The reply of ``fleet/forget``: the arm forgotten and the alarms it cleared, or why not.
+
+    ``warning`` when the arm is forgotten but not durably: a clear that the journal did not
+    take (the arm's alarms come back from the journal after a restart).
+    """
+
+    ok: bool
+    arm: str
+    cleared: list[AlarmEvent] = []
+    error: str | None = None
+    warning: str | None = None

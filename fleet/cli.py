@@ -1,12 +1,14 @@
-"""``armada fleet``, ``armada alarms``, ``armada ack``: arguments, and the small Zenoh client.
+"""``armada fleet``, ``alarms``, ``ack``, ``forget``: arguments, and the small Zenoh client.
 
-``armada fleet --config FILE`` runs the fleet service. ``armada alarms`` and ``armada ack``
-talk to a running one over Zenoh as a client of any endpoint that reaches it (the site's
-router, or the service's own listen endpoint), through its queryables ``fleet/alarms`` and
-``fleet/ack`` (``armada.keys``). Building the parser imports neither Zenoh nor the service.
+``armada fleet --config FILE`` runs the fleet service. ``armada alarms``, ``armada ack`` and
+``armada forget`` talk to a running one over Zenoh as a client of any endpoint that reaches
+it (the site's router, or the service's own listen endpoint), through its queryables
+``fleet/alarms``, ``fleet/ack`` (``armada.keys``) and ``fleet/forget`` (``fleet.queries``).
+Building the parser imports neither Zenoh nor the service.
 
-Exit status: 0 success; 1 the service refused (an unknown alarm) or failed; 2 bad arguments
-or configuration; 3 no Zenoh router, or no fleet service, reachable within ``--timeout``.
+Exit status: 0 success; 1 the service refused (an unknown alarm or arm) or failed; 2 bad
+arguments or configuration; 3 no Zenoh router, or no fleet service, reachable within
+``--timeout``.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ from typing import TYPE_CHECKING, NamedTuple
 
 from armada import keys, payloads, zclient
 from fleet.errors import FleetError
+from fleet.queries import fleet_forget_key
 
 if TYPE_CHECKING:
     import zenoh
@@ -168,6 +171,37 @@ def _add_ack_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--by", type=_parameter_argument, metavar="NAME", help="who acknowledges (default: $USER)"
+    )
+    _add_connection_arguments(parser)
+
+
+def _add_forget_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.description = (
+        "Forget a decommissioned arm: the fleet service clears every active alarm of it (the "
+        "clear says who forgot it and why; journaled, published and resolved in Alertmanager "
+        "as any clear), and drops it from fleet/arms and its metrics. If the arm's data or "
+        "liveliness token comes again, it is a new arm. Exit 0 done, 1 refused (unknown arm), "
+        "2 bad arguments, 3 no router or no fleet service within --timeout."
+    )
+    parser.add_argument(
+        "arm",
+        type=_parameter_argument,
+        metavar="ARM",
+        help="the arm id, as `armada alarms` shows it",
+    )
+    parser.add_argument(
+        "--user",
+        "--by",
+        dest="by",
+        type=_parameter_argument,
+        metavar="U",
+        help="who forgets it (default: $USER)",
+    )
+    parser.add_argument(
+        "--reason",
+        type=_parameter_argument,
+        metavar="TEXT",
+        help="why, in the clears' reason (e.g. 'decommissioned'; no ; = & #)",
     )
     _add_connection_arguments(parser)
 
@@ -349,6 +383,44 @@ def acknowledge(
     return EXIT_REFUSED
 
 
+def forget_arm(
+    arm: str,
+    *,
+    by: str,
+    reason: str,
+    connect: Sequence[str],
+    prefix: str,
+    timeout_s: float,
+    config_file: Path | None = None,
+) -> int:
+    parameters = {"arm": arm, "by": by}
+    if reason:
+        parameters["reason"] = reason
+    deadline = time.monotonic() + timeout_s
+    try:
+        with client_session(connect, deadline, config_file) as session:
+            answers = ask(session, fleet_forget_key(prefix), parameters, deadline)
+        replies = [payloads.ForgetReply.decode(answer) for answer in answers]
+    except UnreachableError as exc:
+        print(f"armada forget: {exc}", file=sys.stderr)
+        return EXIT_UNREACHABLE
+    except (RefusedError, ValueError) as exc:
+        print(f"armada forget: {exc}", file=sys.stderr)
+        return EXIT_REFUSED
+    done = [r for r in replies if r.ok]
+    for reply in done:
+        print(f"forgot {reply.arm} by {by}: {len(reply.cleared)} alarm(s) cleared")
+        for a in reply.cleared:
+            print(f"  cleared {a.id} {a.kind} ({a.severity}): {a.text}")
+        if reply.warning:
+            print(f"armada forget: {reply.arm}: {reply.warning}", file=sys.stderr)
+    if done:
+        return 0
+    errors = "; ".join(r.error or "refused" for r in replies)
+    print(f"armada forget: {arm}: {errors}", file=sys.stderr)
+    return EXIT_REFUSED
+
+
 def _default_user() -> str:
     try:
         return getpass.getuser()
@@ -380,5 +452,18 @@ def _run_ack(args: argparse.Namespace) -> int:
     )
 
 
+def _run_forget(args: argparse.Namespace) -> int:
+    return forget_arm(
+        args.arm,
+        by=args.by or _default_user(),
+        reason=args.reason or "",
+        connect=args.connect,
+        config_file=args.zenoh_config,
+        prefix=args.prefix,
+        timeout_s=args.timeout,
+    )
+
+
 alarms = Subcommand(_add_alarms_arguments, _run_alarms)
 ack = Subcommand(_add_ack_arguments, _run_ack)
+forget = Subcommand(_add_forget_arguments, _run_forget)

@@ -11,6 +11,7 @@ Metrics (all documented in docs/fleet.md, section Metrics):
     armada_fleet_alarms_active{arm,kind,severity}    active (not cleared) alarms
     armada_fleet_arms                                arms the service knows
     armada_fleet_arms_online                         of them, online
+    armada_fleet_arm_watched{arm}                    1 per arm it knows and can alarm on
     armada_fleet_alarm_transitions_total{kind,state} transitions since start
     armada_fleet_bad_payloads_total{key}             payloads that did not decode
     armada_fleet_journal_up                          1 while the journal takes writes
@@ -92,6 +93,14 @@ def _families(s: FleetSnapshot) -> Iterator[Metric]:
     online = GaugeMetricFamily("armada_fleet_arms_online", "Arms online (streaming, not silent)")
     online.add_metric([], sum(1 for a in s.arms if a.online))
     yield online
+    watched = GaugeMetricFamily(
+        "armada_fleet_arm_watched",
+        "1 for every arm the fleet service knows and alarms on (gone once the arm is forgotten)",
+        labels=["arm"],
+    )
+    for summary in s.arms:
+        watched.add_metric([summary.arm], 1.0)
+    yield watched
     transitions = CounterMetricFamily(
         "armada_fleet_alarm_transitions",
         "Alarm transitions committed and published since the service started",

@@ -5,7 +5,8 @@
         -->  AlarmEngine.on_*   and, 10 times a second, AlarmEngine.tick
     AlarmEngine.drain  -->  Journal.append (committed first)  -->  AlarmPublisher.put
                        -->  Journal.mark_published  -->  AlertmanagerNotifier.update
-    queryables fleet/alarms, fleet/arms, fleet/ack  --call_soon_threadsafe-->  answered on the loop
+    queryables fleet/alarms, fleet/arms, fleet/ack, fleet/forget
+        --call_soon_threadsafe-->  answered on the loop
     /metrics  -->  FleetCollector  -->  snapshot() taken on the loop
 
 Everything that touches the engine or the journal runs on the event loop's thread; Zenoh's
@@ -34,11 +35,12 @@ from armada import keys, payloads
 from armada.bridge import ServiceThread
 from armada.validation import location
 from fleet.alertmanager import AlertmanagerNotifier
-from fleet.config import FleetConfig
-from fleet.errors import FleetError, JournalError, UnknownAlarmError
+from fleet.config import MAX_ARM_ID_CHARS, FleetConfig, valid_arm_id
+from fleet.errors import FleetError, JournalError, UnknownAlarmError, UnknownArmError
 from fleet.journal import Journal
 from fleet.metrics import FleetSnapshot, start_metrics_server
-from fleet.rules import MAX_ACKED_BY_CHARS, AlarmEngine
+from fleet.queries import fleet_forget_key
+from fleet.rules import MAX_ACKED_BY_CHARS, MAX_FORGET_REASON_CHARS, AlarmEngine
 from gateway.errors import GatewayError
 from gateway.metrics import MetricsServer
 from gateway.session import build_zenoh_config, warn_if_exposed
@@ -153,6 +155,12 @@ class AlarmPublisher:
             )
             self._publishers[(event.arm, event.kind)] = publisher
         publisher.put(event.encode())
+
+    def forget(self, arm: str) -> None:
+        """Undeclare the arm's publishers (a forgotten arm's cache goes with them)."""
+        for owner in [k for k in self._publishers if k[0] == arm]:
+            with contextlib.suppress(zenoh.ZError):
+                self._publishers.pop(owner).undeclare()
 
     def close(self) -> None:
         for publisher in self._publishers.values():
@@ -310,6 +318,7 @@ class FleetService:
                 (keys.fleet_alarms_key(self._prefix), self._answer_alarms),
                 (keys.fleet_arms_key(self._prefix), self._answer_arms),
                 (keys.fleet_ack_key(self._prefix), self._answer_ack),
+                (fleet_forget_key(self._prefix), self._answer_forget),
             ):
                 declared.append(
                     session.declare_queryable(key, self._query_handler(key, answer), complete=True)
@@ -542,6 +551,44 @@ class FleetService:
         committed = [self._commit(e) for e in self._engine.drain()]
         mine = [e for e in committed if e.id == acked.id and e.state == "acknowledged"]
         return payloads.AckReply(ok=True, alarm=mine[-1] if mine else acked).encode()
+
+    def _answer_forget(self, parameters: zenoh.Parameters) -> bytes:
+        """``fleet/forget?arm=<arm id>;by=<name>[;reason=<text>]``: a ForgetReply, ok or not.
+
+        The clears are committed and published (as any clear) before the reply; then the
+        arm's publishers go. A clear the journal did not take makes the reply's ``warning``.
+        """
+        assert self._engine is not None and self._publisher is not None
+        arm = parameters.get("arm") or ""
+        by = parameters.get("by") or "unknown"
+        reason = parameters.get("reason") or ""
+        if (
+            not valid_arm_id(arm)
+            or len(by) > MAX_ACKED_BY_CHARS
+            or len(reason) > MAX_FORGET_REASON_CHARS
+        ):
+            raise _BadQueryError(
+                f"need arm (an arm id: 1..{MAX_ARM_ID_CHARS} of A-Z a-z 0-9 _ -), by (up to "
+                f"{MAX_ACKED_BY_CHARS} chars) and optionally reason (up to "
+                f"{MAX_FORGET_REASON_CHARS})"
+            )
+        self._flush()  # what the engine made before this belongs to the arm's last life
+        try:
+            self._engine.forget(arm, by=by, reason=reason)
+        except UnknownArmError as exc:
+            return payloads.ForgetReply(ok=False, arm=arm, error=str(exc)).encode()
+        cleared = [self._commit(e) for e in self._engine.drain()]
+        self._publisher.forget(arm)
+        _logger.info(
+            "arm %s forgotten by %s (%s): %d alarm(s) cleared", arm, by, reason or "-", len(cleared)
+        )
+        warning = None
+        if any(not e.seq for e in cleared):
+            warning = (
+                "the journal did not take every clear: the arm's alarms come back from the "
+                "journal after a restart of the fleet service"
+            )
+        return payloads.ForgetReply(ok=True, arm=arm, cleared=cleared, warning=warning).encode()
 
     # --- metrics --------------------------------------------------------------------------
 

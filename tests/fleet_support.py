@@ -26,6 +26,7 @@ from zenoh import ext
 from armada import keys, payloads
 from armada.protocol.codes import system_error
 from fleet.config import FleetConfig, parse_fleet_config
+from fleet.queries import fleet_forget_key
 
 ARMADA = [sys.executable, "-m", "armada.cli"]
 REPO = Path(__file__).resolve().parents[1]
@@ -332,6 +333,38 @@ def query(
             raise AssertionError(f"{selector}: error reply {reply.err.payload.to_string()!r}")
         bodies.append(json.loads(reply.ok.payload.to_bytes()))
     return bodies
+
+
+def query_errors(
+    session: zenoh.Session, key: str, parameters: str, timeout_s: float = 5.0
+) -> tuple[list[bytes], list[str]]:
+    """``(ok payloads, error texts)`` of every reply to ``key?parameters``."""
+    oks: list[bytes] = []
+    errors: list[str] = []
+    replies = session.get(
+        f"{key}?{parameters}",
+        target=zenoh.QueryTarget.ALL,
+        consolidation=zenoh.ConsolidationMode.NONE,
+        timeout=timeout_s,
+    )
+    for reply in replies:
+        if reply.ok is not None:
+            oks.append(reply.ok.payload.to_bytes())
+        elif reply.err is not None:
+            errors.append(reply.err.payload.to_string())
+    return oks, errors
+
+
+def forget(session: zenoh.Session, parameters: str, prefix: str = "") -> list[payloads.ForgetReply]:
+    """Every fleet service's ok reply to ``fleet/forget?parameters`` (errors raise)."""
+    found = query_errors(session, fleet_forget_key(prefix), parameters)
+    assert not found[1], found[1]
+    return [payloads.ForgetReply.decode(body) for body in found[0]]
+
+
+def known_arms(session: zenoh.Session, prefix: str = "") -> list[str]:
+    """The arms ``fleet/arms`` lists (every service's answer)."""
+    return [row["arm"] for body in query(session, keys.fleet_arms_key(prefix)) for row in body]
 
 
 def active_alarms(session: zenoh.Session, parameters: str = "") -> list[payloads.AlarmEvent]:

@@ -20,6 +20,14 @@ from alertmanager_support import (
     alarm,
     alertmanager_with_webhook,
 )
+from fleet_support import (
+    SyntheticArms,
+    alarm_watcher,
+    fleet_config,
+    forget,
+    router_process,
+    zenoh_clients,
+)
 from gateway_support import free_tcp_port, require_tool, wait_for
 
 from armada.payloads import AlarmKind
@@ -31,6 +39,7 @@ from fleet.alertmanager import (
     alert_annotations,
     alert_labels,
 )
+from fleet.service import FleetThread
 
 DOCS = Path(__file__).parent.parent / "docs" / "fleet.md"
 
@@ -418,3 +427,48 @@ def test_a_per_arm_alert_is_inhibited_while_its_arm_is_offline_or_its_gateway_do
             )
             wait_for(lambda: inhibited_by("err2") != [], what="err2 inhibited by gateway down")
             assert inhibited_by("err1") == []
+
+
+# --- the fleet service forgets an arm ------------------------------------------------------
+
+
+def test_a_forgotten_arm_s_alerts_resolve_in_alertmanager(tmp_path: Path) -> None:
+    """A decommissioned arm: offline, its error held; forgotten, both alerts resolve."""
+    with (
+        alertmanager_with_webhook(tmp_path) as (manager, webhook),
+        router_process(free_tcp_port()) as router,
+    ):
+        config = fleet_config(
+            tmp_path / "journal.sqlite3",
+            connect=[router.endpoint],
+            alertmanager={"url": manager.url, "resend_interval": 1},
+        )
+        with (
+            FleetThread(config),
+            zenoh_clients(router.endpoint) as (session,),
+            alarm_watcher(session) as watcher,
+            SyntheticArms(session, ["keep1"], period_s=0.5) as kept,
+        ):
+            kept.set_errors("keep1", 0x1001)
+            with SyntheticArms(session, ["gone1"], period_s=0.5) as arms:
+                arms.set_errors("gone1", 0x100D)
+                error = watcher.wait_for("gone1", "arm_error", "raised")
+            offline = watcher.wait_for("gone1", "arm_offline", "raised")
+            other = watcher.wait_for("keep1", "arm_error", "raised")
+            ids = {error.id, offline.id, other.id}
+            wait_for(lambda: manager.active_ids() >= ids, what="the three alerts in Alertmanager")
+            wait_for(lambda: webhook.last_status(offline.id) == "firing", what="offline paged")
+            assert manager.stored(error.id)["annotations"]["held"] == "true"
+
+            (reply,) = forget(session, "arm=gone1;by=oncall;reason=scrapped")
+            assert reply.ok and {e.id for e in reply.cleared} == {error.id, offline.id}
+            wait_for(
+                lambda: not manager.active_ids() & {error.id, offline.id},
+                timeout_s=15,
+                what="the forgotten arm's alerts resolved",
+            )
+            wait_for(lambda: webhook.last_status(offline.id) == "resolved", what="resolved")
+            assert other.id in manager.active_ids()  # the other arm's alert stays
+            wait_for(  # paged before the arm went offline, or never (held): not firing now
+                lambda: webhook.last_status(error.id) in (None, "resolved"), what="not firing"
+            )

@@ -156,6 +156,29 @@ def test_a_router_without_a_service_is_exit_3() -> None:
     assert "no fleet service answered on fleet/alarms" in done.stderr
 
 
+def test_forget_without_a_router_or_without_a_service_is_exit_3() -> None:
+    port = free_tcp_port()  # nothing listens there
+    done = run_armada("forget", "arm1", "--connect", f"tcp/127.0.0.1:{port}", "--timeout", "1")
+    assert done.returncode == EXIT_UNREACHABLE
+    assert "armada forget: no Zenoh router reachable" in done.stderr
+    with router_process(free_tcp_port()) as router:
+        done = run_armada("forget", "arm1", "--connect", router.endpoint, "--timeout", "1")
+    assert done.returncode == EXIT_UNREACHABLE
+    assert "no fleet service answered on fleet/forget" in done.stderr
+
+
+def test_forget_arguments_are_checked_before_anything_is_sent() -> None:
+    for args in (["a;b"], ["arm1", "--user", "x=y"], ["arm1", "--reason", "why#not"], []):
+        done = run_armada("forget", *args, "--connect", "tcp/127.0.0.1:1", "--timeout", "0.1")
+        assert done.returncode == EXIT_CONFIG, (args, done.stderr)
+    shown = run_armada("forget", "--help")
+    assert shown.returncode == 0
+    assert "--user U, --by U" in shown.stdout and "--reason TEXT" in shown.stdout
+    assert "new arm" in shown.stdout  # says what forgetting does
+    listed = run_armada("--help")
+    assert "forget" in listed.stdout
+
+
 # --- against a running service ------------------------------------------------------------------
 
 
@@ -214,6 +237,27 @@ def test_alarms_and_ack_against_the_service(router: RouterProcess, service: Flee
         unknown = run_armada("ack", "no-such-alarm", "--connect", router.endpoint)
         assert unknown.returncode == EXIT_REFUSED
         assert "no-such-alarm" in unknown.stderr
+
+        # c2 has no active alarm; c1 has one, acknowledged: forget both, as operators do
+        user = run_armada("forget", "c2", "--connect", router.endpoint)
+        assert user.returncode == 0, user.stderr
+        assert user.stdout.startswith("forgot c2 by ") and "0 alarm(s) cleared" in user.stdout
+        done = run_armada(
+            "forget", "c1", "--by", "alice", "--reason", "retired",
+            "--connect", router.endpoint,
+        )  # fmt: skip
+        assert done.returncode == 0, done.stderr
+        assert done.stdout.splitlines() == [
+            "forgot c1 by alice: 1 alarm(s) cleared",
+            f"  cleared {raised.id} arm_error (critical): collision detected",
+        ]
+        forgotten = watcher.wait_for("c1", "arm_error", "cleared")
+        assert (forgotten.id, forgotten.acked_by) == (raised.id, "alice")
+        assert (forgotten.detail or {})["cleared_because"] == "arm forgotten by alice: retired"
+        # both still stream here: new arms, c1's fault a new alarm, not acknowledged
+        wait_until(lambda: alarms_cli(router, "--active"), what="c1's fault raised again")
+        (anew,) = alarms_cli(router, "--active")
+        assert (anew["arm"], anew["state"]) == ("c1", "raised") and anew["id"] != raised.id
 
 
 def test_a_late_cli_gets_the_state_from_the_queryable(

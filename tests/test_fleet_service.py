@@ -29,8 +29,11 @@ from fleet_support import (
     alarm_watcher,
     fleet_config,
     fleet_raw_config,
+    forget,
+    known_arms,
     measure_fleet_cpu,
     query,
+    query_errors,
     router_process,
     run_armada,
     wait_until,
@@ -42,7 +45,9 @@ from prometheus_client.parser import text_string_to_metric_families
 
 from armada import keys, payloads
 from armada.protocol.codes import SYSTEM_ERRORS
+from fleet.cli import EXIT_CONFIG, EXIT_REFUSED
 from fleet.journal import Journal
+from fleet.queries import fleet_forget_key
 from fleet.service import FleetService, FleetThread
 from gateway.app import GatewayThread
 from gateway.config import parse_config
@@ -126,8 +131,8 @@ FAULTS = [
         clear={"fault": "resume_push"},
     ),
 ]
-#: Arms for the other tests: ack, metrics, bad payloads, restarts.
-OTHER_ARMS = ["k1", "m1", "b1", "r1", "r2"]
+#: Arms for the other tests: ack, metrics, bad payloads, restarts, forget.
+OTHER_ARMS = ["k1", "m1", "b1", "r1", "r2", "g1"]
 ARMS = [f.arm for f in FAULTS] + OTHER_ARMS
 SPECS = [f.spec for f in FAULTS] + [ArmSpec(motion=False)] * len(OTHER_ARMS)
 #: The temperature arm raises on its threshold, not on a prediction (ramps are fast here).
@@ -278,6 +283,9 @@ def test_metrics_show_active_alarms_arms_and_transitions(stack: Stack) -> None:
     assert during[("armada_fleet_journal_up", ())] == 1
     assert during[("armada_fleet_journal_write_errors_total", ())] == 0
     assert during[("armada_fleet_up", ())] == 1
+    watched = {dict(labels)["arm"] for name, labels in during if name == "armada_fleet_arm_watched"}
+    assert watched >= set(ARMS) - {"g1"}  # one series per arm known (g1 may be forgotten)
+    assert during[("armada_fleet_arm_watched", (("arm", "m1"),))] == 1
     stack.inject("m1", {"fault": "clear"})
     stack.watcher.wait_for("m1", "arm_error", "cleared")
     assert ("armada_fleet_alarms_active", active) not in scrape(stack.fleet)
@@ -547,3 +555,204 @@ def test_a_full_disk_is_counted_and_events_are_still_published(tmp_path: Path) -
         assert fleet.stop() == 0
     finally:
         fleet.kill()
+
+
+# --- forgetting an arm -----------------------------------------------------------------------
+
+
+def test_forget_from_the_cli_clears_the_arm_and_its_stream_makes_it_a_new_arm(
+    stack: Stack,
+) -> None:
+    """The real gateway still streams g1: forgotten, it is a new arm at its next sample."""
+    stack.inject("g1", {"fault": "arm_err", "code": 0x100D})
+    raised = stack.watcher.wait_for("g1", "arm_error", "raised")
+    done = run_armada(
+        "forget", "g1", "--user", "bob", "--reason", "moved to cell 3",
+        "--connect", stack.router.endpoint,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    assert "forgot g1 by bob: 1 alarm(s) cleared" in done.stdout
+    assert f"cleared {raised.id} arm_error (critical): collision detected" in done.stdout
+    cleared = stack.watcher.wait_for("g1", "arm_error", "cleared")
+    assert cleared.id == raised.id and cleared.seq > 0
+    assert (cleared.detail or {})["cleared_because"] == "arm forgotten by bob: moved to cell 3"
+    journaled = [(e.id, e.state) for e in stack.journal("g1")]
+    assert journaled[:2] == [(raised.id, "raised"), (raised.id, "cleared")]
+
+    def again() -> list[payloads.AlarmEvent]:
+        found = [e for e in stack.events("g1") if e.kind == "arm_error" and e.state == "raised"]
+        return [e for e in found if e.id != raised.id]
+
+    wait_until(again, 10, "g1's fault raised again as a new arm's alarm")
+    assert "g1" in known_arms(stack.session)
+    stack.inject("g1", {"fault": "clear"})
+    wait_until(lambda: not active_alarms(stack.session, "arm=g1"), 10, "g1's new alarm cleared")
+
+
+def test_forget_refuses_unknown_arms_and_bad_parameters_and_changes_nothing(stack: Stack) -> None:
+    before = sorted(known_arms(stack.session))
+    active = sorted(a.id for a in active_alarms(stack.session))
+    (reply,) = forget(stack.session, "arm=nope1;by=alice")
+    assert (reply.ok, reply.arm, reply.cleared) == (False, "nope1", [])
+    assert reply.error == "no arm 'nope1' is known to the fleet service"
+    key = fleet_forget_key()
+    for parameters in (
+        "by=alice",  # no arm
+        "arm=;by=alice",
+        "arm=b1.x;by=alice",  # not an arm id
+        "arm=" + "a" * 65,
+        "arm=b1;by=" + "b" * 65,
+        "arm=b1;reason=" + "r" * 257,
+    ):
+        oks, errors = query_errors(stack.session, key, parameters)
+        assert oks == [], parameters
+        assert len(errors) == 1 and errors[0].startswith("need arm (an arm id"), (
+            parameters,
+            errors,
+        )
+    assert sorted(known_arms(stack.session)) == before
+    assert sorted(a.id for a in active_alarms(stack.session)) == active
+    unknown = run_armada("forget", "nope1", "--connect", stack.router.endpoint)
+    assert unknown.returncode == EXIT_REFUSED
+    assert "armada forget: nope1: no arm 'nope1' is known" in unknown.stderr
+    too_long = run_armada("forget", "a" * 65, "--connect", stack.router.endpoint)
+    assert too_long.returncode == EXIT_REFUSED and "need arm" in too_long.stderr
+    usage = run_armada("forget", "b1", "--reason", "a;b", "--connect", stack.router.endpoint)
+    assert usage.returncode == EXIT_CONFIG
+    assert "b1" in known_arms(stack.session)
+
+
+def test_a_forgotten_arm_stays_forgotten_after_a_restart_until_its_data_comes_again(
+    stack: Stack, tmp_path: Path
+) -> None:
+    """``armada fleet`` as a process on its own site (key prefix), restarted after a forget."""
+    site = "site-f"
+    metrics_port = free_tcp_port()
+    journal_path = tmp_path / "journal.sqlite3"
+    raw = fleet_raw_config(
+        journal_path,
+        connect=[stack.router.endpoint],
+        fleet={"id": "fleet-forget"},
+        zenoh={"key_prefix": site},
+        metrics={"listen": f"127.0.0.1:{metrics_port}"},
+    )
+    config = write_toml(tmp_path / "fleet.toml", raw)
+    session = stack.session
+    watched_f1 = ("armada_fleet_arm_watched", (("arm", "f1"),))
+    watched_f2 = ("armada_fleet_arm_watched", (("arm", "f2"),))
+
+    def metrics() -> dict[tuple[str, tuple[tuple[str, str], ...]], float]:
+        body = httpx.get(f"http://127.0.0.1:{metrics_port}/metrics", timeout=5).text
+        return {
+            (s.name, tuple(sorted(s.labels.items()))): s.value
+            for family in text_string_to_metric_families(body)
+            for s in family.samples
+        }
+
+    with (
+        alarm_watcher(session, site) as watcher,
+        SyntheticArms(session, ["f2"], prefix=site, period_s=0.5),
+    ):
+        first = ArmadaProcess(["fleet", "--config", str(config)])
+        try:
+            first.stderr.wait_for("watching")
+            with SyntheticArms(session, ["f1"], prefix=site, period_s=0.5) as decommissioned:
+                decommissioned.set_errors("f1", 0x100D)
+                error = watcher.wait_for("f1", "arm_error", "raised")
+                wait_until(lambda: metrics().get(watched_f1) == 1, 10, "f1 watched")
+            # f1 leaves its gateway: its token goes, it is offline (its error held)
+            offline = watcher.wait_for("f1", "arm_offline", "raised")
+            before = metrics()
+            assert before[("armada_fleet_arms", ())] == 2
+            assert before[watched_f1] == 1  # offline, and still watched: it pages ArmadaArmOffline
+
+            (reply,) = forget(session, "arm=f1;by=alice;reason=decommissioned", site)
+            assert reply.ok and reply.arm == "f1" and reply.warning is None
+            assert [e.id for e in reply.cleared] == [error.id, offline.id]  # oldest first
+            assert all(e.state == "cleared" and e.seq > 0 for e in reply.cleared)  # journaled
+            for kind in ("arm_error", "arm_offline"):
+                published = watcher.wait_for("f1", kind, "cleared")
+                because = (published.detail or {})["cleared_because"]
+                assert because == "arm forgotten by alice: decommissioned"
+            assert known_arms(session, site) == ["f2"]
+            after = metrics()
+            assert watched_f1 not in after and after[watched_f2] == 1
+            assert after[("armada_fleet_arms", ())] == 1
+            assert not [k for k in after if k[0] == "armada_fleet_alarms_active"]
+            (again,) = forget(session, "arm=f1;by=alice", site)
+            assert not again.ok and again.error == "no arm 'f1' is known to the fleet service"
+            assert first.stop() == 0, first.stderr.text()
+        finally:
+            first.kill()
+        events_before_restart = len(watcher.of("f1"))
+
+        second = ArmadaProcess(["fleet", "--config", str(config)])
+        try:
+            second.stderr.wait_for("watching")
+            wait_until(lambda: metrics().get(watched_f2) == 1, 10, "f2 known after the restart")
+            time.sleep(raw["rules"]["offline_after"] + 0.5)  # a restored f1 would go offline
+            now = metrics()
+            assert watched_f1 not in now and now[("armada_fleet_arms", ())] == 1
+            assert known_arms(session, site) == ["f2"]
+            assert "restored" not in second.stderr.text()
+            assert len(watcher.of("f1")) == events_before_restart  # nothing of f1, not even
+            # a re-publication of its clears
+            with SyntheticArms(session, ["f1"], prefix=site, period_s=0.5) as back:
+                back.set_errors("f1", 0x100D)  # f1 streams again: a new arm, watched as usual
+
+                def new_error() -> list[payloads.AlarmEvent]:
+                    found = watcher.of("f1", "arm_error")
+                    return [e for e in found if e.state == "raised" and e.id != error.id]
+
+                wait_until(new_error, 10, "a new alarm of f1")
+                assert metrics().get(watched_f1) == 1
+                assert sorted(known_arms(session, site)) == ["f1", "f2"]
+                back.set_errors("f1")
+                watcher.wait_for("f1", "arm_error", "cleared", code=0x100D)
+                wait_until(
+                    lambda: (
+                        new_error()[0].id
+                        in {e.id for e in watcher.of("f1") if e.state == "cleared"}
+                    ),
+                    10,
+                    "the new alarm cleared",
+                )
+            assert second.stop() == 0, second.stderr.text()
+        finally:
+            second.kill()
+    journal = Journal.open(journal_path)
+    try:
+        rows = journal.history(arm="f1")
+    finally:
+        journal.close()
+    forgotten = [(e.id, e.state) for e in rows if e.id in (error.id, offline.id)]
+    assert Counter(forgotten) == Counter(
+        [
+            (error.id, "raised"),
+            (offline.id, "raised"),
+            (error.id, "cleared"),
+            (offline.id, "cleared"),
+        ]
+    )
+
+
+def test_a_forget_the_journal_does_not_take_is_published_and_says_it_is_not_durable(
+    stack: Stack, tmp_path: Path
+) -> None:
+    site = "site-w"
+    config = fleet_config(
+        tmp_path / "journal.sqlite3", connect=[stack.router.endpoint], zenoh={"key_prefix": site}
+    )
+    with (
+        FleetThread(config) as fleet,
+        alarm_watcher(stack.session, site) as watcher,
+        SyntheticArms(stack.session, ["w1"], prefix=site, period_s=0.5) as arms,
+    ):
+        arms.set_errors("w1", 0x100D)
+        raised = watcher.wait_for("w1", "arm_error", "raised")
+        assert fleet._journal is not None
+        fleet._journal.close()  # every append fails from now on ("the journal is closed")
+        (reply,) = forget(stack.session, "arm=w1;by=alice", site)
+        assert reply.ok and [(e.id, e.seq) for e in reply.cleared] == [(raised.id, 0)]
+        assert reply.warning is not None and "after a restart" in reply.warning
+        assert watcher.wait_for("w1", "arm_error", "cleared").id == raised.id  # published
