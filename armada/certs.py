@@ -82,10 +82,11 @@ def access_control(prefix: str = "") -> dict[str, Any]:
     to the router) carry the policy: gateways put, hold liveliness tokens and answer
     queries on ``arm/**``; the fleet identity does the same on ``fleet/**``; readers,
     operators and the fleet service subscribe and query; only operators query
-    ``fleet/ack``. Egress (what the router hands to a client) is open on the readable keys
-    to every identity of the site CA, since it only forwards what an ingress rule let in;
-    ``fleet/ack`` is shown only to the fleet service and operators, so a reader's
-    ``armada ack`` finds no service instead of waiting for an answer that never comes.
+    ``fleet/ack`` and ``fleet/forget``. Egress (what the router hands to a client) is open on
+    the readable keys to every identity of the site CA, since it only forwards what an
+    ingress rule let in; ``fleet/ack`` and ``fleet/forget`` are shown only to the fleet
+    service and operators, so a reader's ``armada ack`` or ``armada forget`` finds no service
+    instead of waiting for an answer that never comes.
     ``@adv`` chunks are the zenoh-ext advanced publishers' caches and detection tokens
     (the fleet's alarm events); wildcards do not match ``@`` chunks, so they are named.
     """
@@ -94,7 +95,12 @@ def access_control(prefix: str = "") -> dict[str, Any]:
     fleet = keys.fleet_selector(prefix)
     fleet_out = [fleet, f"{fleet}/@adv/**"]
     readable = [*arm, alarms, f"{alarms}/**", f"{alarms}/**/@adv/**", keys.fleet_arms_key(prefix)]
-    ack = keys.fleet_ack_key(prefix)
+    # fleet/forget: fleet.queries.fleet_forget_key (armada does not import fleet; a test
+    # holds the two together)
+    operator_only = [
+        keys.fleet_ack_key(prefix),
+        f"{keys.fleet_selector(prefix).removesuffix('/**')}/forget",
+    ]
     publish: list[str] = ["put", "delete", "liveliness_token", "declare_queryable", "reply"]
     read: list[str] = [
         "declare_subscriber",
@@ -107,9 +113,9 @@ def access_control(prefix: str = "") -> dict[str, Any]:
         _rule("gateway-publishes-arms", "ingress", publish, arm),
         _rule("fleet-publishes-alarms", "ingress", publish, fleet_out),
         _rule("read-arms-and-alarms", "ingress", read, readable),
-        _rule("acknowledge-alarms", "ingress", ["query"], [ack]),
+        _rule("acknowledge-alarms", "ingress", ["query"], operator_only),
         _rule("deliver-readable", "egress", everything, readable),
-        _rule("deliver-acknowledgements", "egress", everything, [ack]),
+        _rule("deliver-acknowledgements", "egress", everything, operator_only),
     ]
     subjects = [{"id": role, "cert_common_names": [role]} for role in ROLES if role != "router"]
     policies = [

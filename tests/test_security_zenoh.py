@@ -33,12 +33,14 @@ from armada import keys, payloads
 from armada.certs import (
     ROLES,
     CertsError,
+    access_control,
     exposed_without_tls,
     init_site,
     render_json5,
     site_configs,
 )
 from fleet.cli import UnreachableError, ask
+from fleet.queries import fleet_forget_key
 
 REPO = Path(__file__).resolve().parents[1]
 EXAMPLES = REPO / "config" / "zenoh" / "secure"
@@ -227,6 +229,21 @@ def test_shipped_examples_are_what_init_writes() -> None:
         assert json.loads(body) == expected[role], role
         assert render_json5(expected[role], header="x").endswith(body)
         zenoh.Config.from_file(str(EXAMPLES / f"{role}.json5"))  # Zenoh reads it
+
+
+@pytest.mark.parametrize("prefix", ["", "site-a"])
+def test_forget_is_an_operator_right_like_ack(prefix: str) -> None:
+    acl = access_control(prefix)
+    rules = {rule["id"]: rule for rule in acl["rules"]}
+    operator_only = [keys.fleet_ack_key(prefix), fleet_forget_key(prefix)]
+    assert rules["acknowledge-alarms"]["key_exprs"] == operator_only
+    assert rules["deliver-acknowledgements"]["key_exprs"] == operator_only
+    policies = {policy["id"]: policy for policy in acl["policies"]}
+    granted = [p["subjects"] for p in policies.values() if "acknowledge-alarms" in p["rules"]]
+    assert granted == [["operator"]]
+    for rule in rules.values():  # no other rule (a reader's) reaches fleet/forget
+        if rule["id"] not in ("acknowledge-alarms", "deliver-acknowledgements"):
+            assert fleet_forget_key(prefix) not in rule["key_exprs"], rule["id"]
 
 
 def test_hash_password_prints_a_bcrypt_hash_of_standard_input() -> None:
@@ -449,5 +466,24 @@ def test_demo_over_mtls_alarm_reaches_a_reader_and_only_an_operator_acknowledges
         assert reply.ok and reply.alarm is not None and reply.alarm.acked_by == "op"
         acked = watcher.wait_for("mtls1", "arm_error", "acknowledged", timeout_s=5)
         assert acked.acked_by == "op"
+
+        # forgetting an arm is an operator's right too: a reader finds no service
+        forget = {"arm": "mtls1", "by": "reader", "reason": "not mine"}
+        with pytest.raises(UnreachableError):
+            ask(s["reader"], fleet_forget_key(), forget, time.monotonic() + 1.5)
+        assert [a.state for a in active_alarms(s["reader"]) if a.id == raised.id] == [
+            "acknowledged"
+        ]
+        assert not [e for e in watcher.of("mtls1") if e.state == "cleared"]
+        answers = ask(
+            s["operator"],
+            fleet_forget_key(),
+            {"arm": "mtls1", "by": "op", "reason": "retired"},
+            time.monotonic() + 5,
+        )
+        forgot = payloads.ForgetReply.decode(answers[0])
+        assert forgot.ok and [e.id for e in forgot.cleared] == [raised.id]
+        cleared = watcher.wait_for("mtls1", "arm_error", "cleared", timeout_s=5)
+        assert (cleared.detail or {})["cleared_because"] == "arm forgotten by op: retired"
         for process in reversed(processes):
             assert process.stop() == 0, process.stderr.text()[-2000:]
