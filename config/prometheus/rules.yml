@@ -4,11 +4,13 @@
 # The fleet service raises every alarm and pages through Alertmanager itself. These rules
 # cover what it cannot report: a gateway that is down (its arms' fleet alerts are then
 # inhibited by ArmadaGatewayDown, see config/alertmanager/alertmanager.yml), and the fleet
-# service itself down or unable to page. While the fleet service is not paging for every
-# streaming arm (`armada_fleet:paging` below has no value), the per-arm backstops (telemetry
-# stale, errors active, joint hot) fire from the gateways' metrics instead, so an arm's
-# faults page even with the fleet service down; while it pages they stay silent, so one
-# fault pages once.
+# service itself down or unable to page. The per-arm backstops (telemetry stale, errors
+# active, joint hot) fire from the gateways' metrics for every arm the fleet service does
+# not page for (`armada_fleet:paging` below has no value for that arm): an arm's faults
+# page even with the fleet service down, or while it does not watch that arm (its stream
+# does not reach it, the arm was forgotten); for the arms it pages for they stay silent,
+# so one fault pages once. One arm the fleet service cannot see un-suppresses that arm's
+# backstops only, not every arm's.
 #
 # Labels: `arm` on every per-arm alert (Alertmanager groups and inhibits by it) and
 # `severity` (`critical` or `warning`, routed as the fleet service's alerts are).
@@ -19,15 +21,17 @@
 groups:
   - name: armada-backstop
     rules:
-      # 1 while every fleet service is up, reaches Alertmanager, and sees at least as many
-      # arms online as the gateways stream; no value otherwise. The per-arm backstops
-      # below fire only while it has no value.
+      # Per arm: 1 while a fleet service that is up and reaches Alertmanager watches the
+      # arm (armada_fleet_arm_watched, docs/fleet.md "Metrics": the arm is known to it and
+      # it alarms on it, ArmadaArmOffline included); no value for any other arm. An arm's
+      # backstops below fire only while it has no value for that arm.
       - record: armada_fleet:paging
         expr: >-
-          min(armada_fleet_up{job="armada-fleet"}) == 1
-          and on () min(armada_fleet_alertmanager_up{job="armada-fleet"}) == 1
-          and on () sum(armada_fleet_arms_online{job="armada-fleet"})
-          >= (count(armada_arm_up{job="armada-gateway"} == 1) or vector(0))
+          max by (arm) (
+            armada_fleet_arm_watched{job="armada-fleet"} == 1
+            and on (instance) (armada_fleet_up{job="armada-fleet"} == 1)
+            and on (instance) (armada_fleet_alertmanager_up{job="armada-fleet"} == 1)
+          )
 
       # One alert per arm of a gateway Prometheus cannot scrape (the arms it served in the
       # last 6 h), so that Alertmanager inhibits that arm's fleet alerts; a gateway with no
@@ -109,13 +113,14 @@ groups:
             the fleet service sees {{ $value }} arms online, fewer than the gateways stream
           description: >-
             The fleet service does not receive some arms' streams (Zenoh routing, or a
-            [zenoh] key_prefix that differs from the gateway's). Prometheus' per-arm
-            backstops fire for all arms meanwhile.
+            [zenoh] key_prefix that differs from the gateway's). The arms it does not
+            watch page through Prometheus' per-arm backstops; those it watches but sees
+            offline page as ArmadaArmOffline.
 
       - alert: ArmadaArmTelemetryStale
         expr: >-
           armada_arm_up{job="armada-gateway"} == 0
-          unless on () armada_fleet:paging
+          unless on (arm) armada_fleet:paging
         for: 1m
         labels:
           severity: critical
@@ -129,7 +134,7 @@ groups:
       - alert: ArmadaArmErrorsActive
         expr: >-
           armada_arm_error_active{job="armada-gateway"} == 1
-          unless on () armada_fleet:paging
+          unless on (arm) armada_fleet:paging
         for: 15s
         labels:
           severity: critical
@@ -146,7 +151,7 @@ groups:
       - alert: ArmadaJointHot
         expr: >-
           armada_joint_temperature_celsius{job="armada-gateway"} >= 70
-          unless on () armada_fleet:paging
+          unless on (arm) armada_fleet:paging
         for: 30s
         keep_firing_for: 1m
         labels:
@@ -160,7 +165,7 @@ groups:
       - alert: ArmadaJointHot
         expr: >-
           armada_joint_temperature_celsius{job="armada-gateway"} >= 60 < 70
-          unless on () armada_fleet:paging
+          unless on (arm) armada_fleet:paging
         for: 30s
         keep_firing_for: 1m
         labels:

@@ -158,6 +158,10 @@ tests:
       # the gateway streams two arms; the fleet service sees one
       - series: 'armada_fleet_arms_online{job="armada-fleet", instance="fleet:9109"}'
         values: '2 2 1x18'
+      - series: 'armada_fleet_arm_watched{job="armada-fleet", instance="fleet:9109", arm="arm1"}'
+        values: '1x20'
+      - series: 'armada_fleet_arm_watched{job="armada-fleet", instance="fleet:9109", arm="arm2"}'
+        values: '1x20'
       - series: 'armada_arm_up{job="armada-gateway", instance="gateway:9108", arm="arm1"}'
         values: '1x20'
       - series: 'armada_arm_up{job="armada-gateway", instance="gateway:9108", arm="arm2"}'
@@ -196,19 +200,22 @@ tests:
               summary: "the fleet service sees 1 arms online, fewer than the gateways stream"
               description: >-
                 The fleet service does not receive some arms' streams (Zenoh routing, or a
-                [zenoh] key_prefix that differs from the gateway's). Prometheus' per-arm
-                backstops fire for all arms meanwhile.
+                [zenoh] key_prefix that differs from the gateway's). The arms it does not
+                watch page through Prometheus' per-arm backstops; those it watches but sees
+                offline page as ArmadaArmOffline.
     promql_expr_test:
       - expr: armada_fleet:paging
         eval_time: 15s
         exp_samples:
-          - labels: "armada_fleet:paging"
+          - labels: 'armada_fleet:paging{arm="arm1"}'
             value: 1
-      - expr: armada_fleet:paging
+          - labels: 'armada_fleet:paging{arm="arm2"}'
+            value: 1
+      - expr: armada_fleet:paging # Alertmanager unreachable: no arm is paged for
         eval_time: 1m
         exp_samples: []
 
-  # --- the per-arm backstops: silent while the fleet service pages -----------------------
+  # --- the per-arm backstops: silent while the fleet service pages for their arm ---------
   - name: arm faults page through the backstops only once the fleet service stops
     interval: 15s
     input_series:
@@ -219,9 +226,14 @@ tests:
         values: '1x20 stale'
       - series: 'armada_fleet_alertmanager_up{job="armada-fleet", instance="fleet:9109"}'
         values: '1x20 stale'
-      # arm2 goes silent at 1m15s; the fleet service sees it offline as well
+      # arm2 goes silent at 1m15s; the fleet service sees it offline as well (and still
+      # watches it: it pages ArmadaArmOffline)
       - series: 'armada_fleet_arms_online{job="armada-fleet", instance="fleet:9109"}'
         values: '2x4 1x16 stale'
+      - series: 'armada_fleet_arm_watched{job="armada-fleet", instance="fleet:9109", arm="arm1"}'
+        values: '1x20 stale'
+      - series: 'armada_fleet_arm_watched{job="armada-fleet", instance="fleet:9109", arm="arm2"}'
+        values: '1x20 stale'
       - series: 'armada_arm_up{job="armada-gateway", instance="gateway:9108", arm="arm1"}'
         values: '1x40'
       - series: 'armada_arm_up{job="armada-gateway", instance="gateway:9108", arm="arm2"}'
@@ -240,7 +252,9 @@ tests:
       - expr: armada_fleet:paging
         eval_time: 4m
         exp_samples:
-          - labels: "armada_fleet:paging"
+          - labels: 'armada_fleet:paging{arm="arm1"}'
+            value: 1
+          - labels: 'armada_fleet:paging{arm="arm2"}'
             value: 1
       - expr: armada_fleet:paging
         eval_time: 5m15s
@@ -324,6 +338,75 @@ tests:
                 The gateway receives no datagrams from the arm. Its push state
                 (armada_push_state) tells why: down (no TCP link), stale (configured,
                 nothing arrives), conflict (another tool keeps taking the push).
+
+  - name: an arm the fleet service does not watch pages through its backstops, the others do not
+    interval: 15s
+    input_series:
+      # the fleet service is up and pages, but watches arm1 only (arm2's stream does not
+      # reach it, or arm2 was forgotten while its gateway still streams it)
+      - series: 'up{job="armada-fleet", instance="fleet:9109"}'
+        values: '1x20'
+      - series: 'armada_fleet_up{job="armada-fleet", instance="fleet:9109"}'
+        values: '1x20'
+      - series: 'armada_fleet_alertmanager_up{job="armada-fleet", instance="fleet:9109"}'
+        values: '1x20'
+      - series: 'armada_fleet_arms_online{job="armada-fleet", instance="fleet:9109"}'
+        values: '1x20'
+      - series: 'armada_fleet_arm_watched{job="armada-fleet", instance="fleet:9109", arm="arm1"}'
+        values: '1x20'
+      # both arms stream, and both have the same fault and a hot joint
+      - series: 'armada_arm_up{job="armada-gateway", instance="gateway:9108", arm="arm1"}'
+        values: '1x20'
+      - series: 'armada_arm_up{job="armada-gateway", instance="gateway:9108", arm="arm2"}'
+        values: '1x20'
+      - series: 'armada_arm_error_active{job="armada-gateway", instance="gateway:9108", arm="arm1", source="arm", code="0x100D", text="collision detected"}'
+        values: '1x20'
+      - series: 'armada_arm_error_active{job="armada-gateway", instance="gateway:9108", arm="arm2", source="arm", code="0x100D", text="collision detected"}'
+        values: '1x20'
+      - series: 'armada_joint_temperature_celsius{job="armada-gateway", instance="gateway:9108", arm="arm1", joint="4"}'
+        values: '71x20'
+      - series: 'armada_joint_temperature_celsius{job="armada-gateway", instance="gateway:9108", arm="arm2", joint="4"}'
+        values: '71x20'
+    promql_expr_test:
+      - expr: armada_fleet:paging
+        eval_time: 1m
+        exp_samples:
+          - labels: 'armada_fleet:paging{arm="arm1"}'
+            value: 1
+    alert_rule_test:
+      - eval_time: 1m
+        alertname: ArmadaArmErrorsActive
+        exp_alerts:
+          - exp_labels:
+              job: armada-gateway
+              instance: gateway:9108
+              arm: arm2
+              source: arm
+              code: "0x100D"
+              text: collision detected
+              severity: critical
+            exp_annotations:
+              summary: "arm arm2 0x100D: collision detected"
+              description: "Active arm fault 0x100D (collision detected), reported by the controller."
+      - eval_time: 1m
+        alertname: ArmadaJointHot
+        exp_alerts:
+          - exp_labels:
+              job: armada-gateway
+              instance: gateway:9108
+              arm: arm2
+              joint: "4"
+              severity: critical
+            exp_annotations:
+              summary: "arm arm2 joint 4 at 71.0 °C (critical at 70 °C)"
+              description: "The joint is at or above 70 °C; the controller may stop the arm."
+      - eval_time: 1m
+        alertname: ArmadaArmTelemetryStale
+        exp_alerts: []
+      # the fleet service stays up and reaches Alertmanager all along
+      - eval_time: 5m
+        alertname: ArmadaFleetDown
+        exp_alerts: []
 
   - name: a hot joint keeps its alert for a minute after it cools, and moves between severities
     interval: 15s
