@@ -95,12 +95,7 @@ def access_control(prefix: str = "") -> dict[str, Any]:
     fleet = keys.fleet_selector(prefix)
     fleet_out = [fleet, f"{fleet}/@adv/**"]
     readable = [*arm, alarms, f"{alarms}/**", f"{alarms}/**/@adv/**", keys.fleet_arms_key(prefix)]
-    # fleet/forget: fleet.queries.fleet_forget_key (armada does not import fleet; a test
-    # holds the two together)
-    operator_only = [
-        keys.fleet_ack_key(prefix),
-        f"{keys.fleet_selector(prefix).removesuffix('/**')}/forget",
-    ]
+    operator_only = [keys.fleet_ack_key(prefix), keys.fleet_forget_key(prefix)]
     publish: list[str] = ["put", "delete", "liveliness_token", "declare_queryable", "reply"]
     read: list[str] = [
         "declare_subscriber",

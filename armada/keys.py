@@ -117,6 +117,11 @@ def fleet_ack_key(prefix: str = "") -> str:
     return _prefixed(prefix, f"{_FLEET}/ack")
 
 
+def fleet_forget_key(prefix: str = "") -> str:
+    """Queryable: forget a decommissioned arm (``?arm=<id>;by=<name>;reason=<text>``)."""
+    return _prefixed(prefix, f"{_FLEET}/forget")
+
+
 def fleet_selector(prefix: str = "") -> str:
     """``<prefix>/fleet/**``: everything the fleet service publishes."""
     return _prefixed(prefix, f"{_FLEET}/**")

@@ -3,7 +3,7 @@
 ``armada fleet --config FILE`` runs the fleet service. ``armada alarms``, ``armada ack`` and
 ``armada forget`` talk to a running one over Zenoh as a client of any endpoint that reaches
 it (the site's router, or the service's own listen endpoint), through its queryables
-``fleet/alarms``, ``fleet/ack`` (``armada.keys``) and ``fleet/forget`` (``fleet.queries``).
+``fleet/alarms``, ``fleet/ack`` and ``fleet/forget`` (``armada.keys``).
 Building the parser imports neither Zenoh nor the service.
 
 Exit status: 0 success; 1 the service refused (an unknown alarm or arm) or failed; 2 bad
@@ -27,7 +27,6 @@ from typing import TYPE_CHECKING, NamedTuple
 
 from armada import keys, payloads, zclient
 from fleet.errors import FleetError
-from fleet.queries import fleet_forget_key
 
 if TYPE_CHECKING:
     import zenoh
@@ -399,7 +398,7 @@ def forget_arm(
     deadline = time.monotonic() + timeout_s
     try:
         with client_session(connect, deadline, config_file) as session:
-            answers = ask(session, fleet_forget_key(prefix), parameters, deadline)
+            answers = ask(session, keys.fleet_forget_key(prefix), parameters, deadline)
         replies = [payloads.ForgetReply.decode(answer) for answer in answers]
     except UnreachableError as exc:
         print(f"armada forget: {exc}", file=sys.stderr)

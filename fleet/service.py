@@ -39,7 +39,6 @@ from fleet.config import MAX_ARM_ID_CHARS, FleetConfig, valid_arm_id
 from fleet.errors import FleetError, JournalError, UnknownAlarmError, UnknownArmError
 from fleet.journal import Journal
 from fleet.metrics import FleetSnapshot, start_metrics_server
-from fleet.queries import fleet_forget_key
 from fleet.rules import MAX_ACKED_BY_CHARS, MAX_FORGET_REASON_CHARS, AlarmEngine
 from gateway.errors import GatewayError
 from gateway.metrics import MetricsServer
@@ -318,7 +317,7 @@ class FleetService:
                 (keys.fleet_alarms_key(self._prefix), self._answer_alarms),
                 (keys.fleet_arms_key(self._prefix), self._answer_arms),
                 (keys.fleet_ack_key(self._prefix), self._answer_ack),
-                (fleet_forget_key(self._prefix), self._answer_forget),
+                (keys.fleet_forget_key(self._prefix), self._answer_forget),
             ):
                 declared.append(
                     session.declare_queryable(key, self._query_handler(key, answer), complete=True)

@@ -26,7 +26,6 @@ from zenoh import ext
 from armada import keys, payloads
 from armada.protocol.codes import system_error
 from fleet.config import FleetConfig, parse_fleet_config
-from fleet.queries import fleet_forget_key
 
 ARMADA = [sys.executable, "-m", "armada.cli"]
 REPO = Path(__file__).resolve().parents[1]
@@ -357,7 +356,7 @@ def query_errors(
 
 def forget(session: zenoh.Session, parameters: str, prefix: str = "") -> list[payloads.ForgetReply]:
     """Every fleet service's ok reply to ``fleet/forget?parameters`` (errors raise)."""
-    found = query_errors(session, fleet_forget_key(prefix), parameters)
+    found = query_errors(session, keys.fleet_forget_key(prefix), parameters)
     assert not found[1], found[1]
     return [payloads.ForgetReply.decode(body) for body in found[0]]
 

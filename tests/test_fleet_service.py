@@ -47,7 +47,6 @@ from armada import keys, payloads
 from armada.protocol.codes import SYSTEM_ERRORS
 from fleet.cli import EXIT_CONFIG, EXIT_REFUSED
 from fleet.journal import Journal
-from fleet.queries import fleet_forget_key
 from fleet.service import FleetService, FleetThread
 from gateway.app import GatewayThread
 from gateway.config import parse_config
@@ -595,7 +594,7 @@ def test_forget_refuses_unknown_arms_and_bad_parameters_and_changes_nothing(stac
     (reply,) = forget(stack.session, "arm=nope1;by=alice")
     assert (reply.ok, reply.arm, reply.cleared) == (False, "nope1", [])
     assert reply.error == "no arm 'nope1' is known to the fleet service"
-    key = fleet_forget_key()
+    key = keys.fleet_forget_key()
     for parameters in (
         "by=alice",  # no arm
         "arm=;by=alice",

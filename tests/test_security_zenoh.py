@@ -40,7 +40,6 @@ from armada.certs import (
     site_configs,
 )
 from fleet.cli import UnreachableError, ask
-from fleet.queries import fleet_forget_key
 
 REPO = Path(__file__).resolve().parents[1]
 EXAMPLES = REPO / "config" / "zenoh" / "secure"
@@ -235,7 +234,7 @@ def test_shipped_examples_are_what_init_writes() -> None:
 def test_forget_is_an_operator_right_like_ack(prefix: str) -> None:
     acl = access_control(prefix)
     rules = {rule["id"]: rule for rule in acl["rules"]}
-    operator_only = [keys.fleet_ack_key(prefix), fleet_forget_key(prefix)]
+    operator_only = [keys.fleet_ack_key(prefix), keys.fleet_forget_key(prefix)]
     assert rules["acknowledge-alarms"]["key_exprs"] == operator_only
     assert rules["deliver-acknowledgements"]["key_exprs"] == operator_only
     policies = {policy["id"]: policy for policy in acl["policies"]}
@@ -243,7 +242,7 @@ def test_forget_is_an_operator_right_like_ack(prefix: str) -> None:
     assert granted == [["operator"]]
     for rule in rules.values():  # no other rule (a reader's) reaches fleet/forget
         if rule["id"] not in ("acknowledge-alarms", "deliver-acknowledgements"):
-            assert fleet_forget_key(prefix) not in rule["key_exprs"], rule["id"]
+            assert keys.fleet_forget_key(prefix) not in rule["key_exprs"], rule["id"]
 
 
 def test_hash_password_prints_a_bcrypt_hash_of_standard_input() -> None:
@@ -470,14 +469,14 @@ def test_demo_over_mtls_alarm_reaches_a_reader_and_only_an_operator_acknowledges
         # forgetting an arm is an operator's right too: a reader finds no service
         forget = {"arm": "mtls1", "by": "reader", "reason": "not mine"}
         with pytest.raises(UnreachableError):
-            ask(s["reader"], fleet_forget_key(), forget, time.monotonic() + 1.5)
+            ask(s["reader"], keys.fleet_forget_key(), forget, time.monotonic() + 1.5)
         assert [a.state for a in active_alarms(s["reader"]) if a.id == raised.id] == [
             "acknowledged"
         ]
         assert not [e for e in watcher.of("mtls1") if e.state == "cleared"]
         answers = ask(
             s["operator"],
-            fleet_forget_key(),
+            keys.fleet_forget_key(),
             {"arm": "mtls1", "by": "op", "reason": "retired"},
             time.monotonic() + 5,
         )
