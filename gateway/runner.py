@@ -6,6 +6,7 @@ import asyncio
 import gc
 import logging
 import signal
+import time
 
 from gateway.app import Gateway
 from gateway.config import GatewayConfig
@@ -17,6 +18,7 @@ DEBUG_DUMP_INTERVAL_S = 1.0
 #: How long the heap freeze waits for the gateway to be ready (a start that takes longer
 #: is not frozen: it costs tail latency, nothing else).
 READY_WAIT_S = 120.0
+READY_POLL_S = 0.05
 
 
 def run_until_signalled(config: GatewayConfig, *, debug: bool = False) -> int:
@@ -57,9 +59,13 @@ async def freeze_heap_when_ready(gateway: Gateway) -> None:
     objects, a tenth). The process's, not the ``Gateway``'s: a test process running many
     gateways keeps its own collector as it is.
     """
-    if await asyncio.to_thread(gateway.ready.wait, READY_WAIT_S):
-        gc.collect()
-        gc.freeze()
+    deadline = time.monotonic() + READY_WAIT_S
+    while not gateway.ready.is_set():  # polled: a thread blocked in wait() would hold up
+        if time.monotonic() > deadline:  # asyncio.run's exit until it timed out
+            return
+        await asyncio.sleep(READY_POLL_S)
+    gc.collect()
+    gc.freeze()
 
 
 async def _dump_bad_datagrams(gateway: Gateway) -> None:
