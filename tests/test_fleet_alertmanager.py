@@ -326,6 +326,18 @@ def test_a_30s_outage_in_which_one_alert_clears_and_another_is_raised(tmp_path: 
 # --- bounds --------------------------------------------------------------------------------
 
 
+def retained_traced_memory(window_s: float = 0.3) -> int:
+    """The least traced memory over ``window_s``: what stays, not the notifier thread's
+    passing allocations (a retry's request body of up to 1000 alarms is megabytes while it
+    lives; against a closed port it lives for well under a millisecond)."""
+    least = tracemalloc.get_traced_memory()[0]
+    deadline = time.monotonic() + window_s
+    while time.monotonic() < deadline:
+        time.sleep(0.005)
+        least = min(least, tracemalloc.get_traced_memory()[0])
+    return least
+
+
 def test_100k_updates_to_a_closed_port_stay_bounded_oldest_resolutions_dropped_first() -> None:
     limit = 1000
     sender = notifier(f"http://127.0.0.1:{free_tcp_port()}", queue_limit=limit)
@@ -336,10 +348,10 @@ def test_100k_updates_to_a_closed_port_stay_bounded_oldest_resolutions_dropped_f
         try:
             for n in range(20_000):  # the table now holds only objects made while tracing
                 sender.update(alarm(f"burst{n}"))
-            after_20k, _ = tracemalloc.get_traced_memory()
+            after_20k = retained_traced_memory()
             for n in range(20_000, 100_000):
                 sender.update(alarm(f"burst{n}"))
-            after_100k, _ = tracemalloc.get_traced_memory()
+            after_100k = retained_traced_memory()
         finally:
             tracemalloc.stop()
         wait_for(lambda: sender.health.failed_total >= 1, what="a failed delivery")
