@@ -470,7 +470,10 @@ def test_a_forgotten_arm_s_alerts_resolve_in_alertmanager(tmp_path: Path) -> Non
             ids = {error.id, offline.id, other.id}
             wait_for(lambda: manager.active_ids() >= ids, what="the three alerts in Alertmanager")
             wait_for(lambda: webhook.last_status(offline.id) == "firing", what="offline paged")
-            assert manager.stored(error.id)["annotations"]["held"] == "true"
+            wait_for(  # the held state reaches Alertmanager with the notifier's next batch
+                lambda: manager.stored(error.id)["annotations"].get("held") == "true",
+                what="the error held in Alertmanager",
+            )
 
             (reply,) = forget(session, "arm=gone1;by=oncall;reason=scrapped")
             assert reply.ok and {e.id for e in reply.cleared} == {error.id, offline.id}
