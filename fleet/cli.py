@@ -23,7 +23,7 @@ from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from datetime import datetime
 from pathlib import Path
-from typing import TYPE_CHECKING, NamedTuple
+from typing import TYPE_CHECKING, NamedTuple, TypeVar
 
 from armada import keys, payloads, zclient
 from fleet.errors import FleetError
@@ -315,6 +315,35 @@ def format_table(alarms: Sequence[payloads.AlarmEvent]) -> str:
     return "\n".join(lines)
 
 
+_Reply = TypeVar("_Reply")
+
+
+def _query(
+    command: str,
+    key: str,
+    parameters: dict[str, str],
+    decode: Callable[[bytes], list[_Reply]],
+    *,
+    connect: Sequence[str],
+    timeout_s: float,
+    config_file: Path | None,
+) -> list[_Reply] | int:
+    """Ask the fleet service's queryable ``key``: its answers decoded, or, once it said
+    why on stderr, the exit status (unreachable; refused, or an answer that does not
+    decode)."""
+    deadline = time.monotonic() + timeout_s
+    try:
+        with client_session(connect, deadline, config_file) as session:
+            answers = ask(session, key, parameters, deadline)
+        return [item for answer in answers for item in decode(answer)]
+    except UnreachableError as exc:
+        print(f"armada {command}: {exc}", file=sys.stderr)
+        return EXIT_UNREACHABLE
+    except (RefusedError, ValueError) as exc:  # ValueError: an answer that does not decode
+        print(f"armada {command}: {exc}", file=sys.stderr)
+        return EXIT_REFUSED
+
+
 def list_alarms(
     *,
     connect: Sequence[str],
@@ -333,17 +362,17 @@ def list_alarms(
         parameters["arm"] = arm
     if since is not None:
         parameters["since"] = f"{since:.3f}"
-    deadline = time.monotonic() + timeout_s
-    try:
-        with client_session(connect, deadline, config_file) as session:
-            answers = ask(session, keys.fleet_alarms_key(prefix), parameters, deadline)
-        events = [payloads.AlarmEvent.model_validate(e) for a in answers for e in json.loads(a)]
-    except UnreachableError as exc:
-        print(f"armada alarms: {exc}", file=sys.stderr)
-        return EXIT_UNREACHABLE
-    except (RefusedError, ValueError) as exc:  # ValueError: an answer that does not decode
-        print(f"armada alarms: {exc}", file=sys.stderr)
-        return EXIT_REFUSED
+    events = _query(
+        "alarms",
+        keys.fleet_alarms_key(prefix),
+        parameters,
+        lambda answer: [payloads.AlarmEvent.model_validate(e) for e in json.loads(answer)],
+        connect=connect,
+        timeout_s=timeout_s,
+        config_file=config_file,
+    )
+    if isinstance(events, int):
+        return events
     rows = _latest_per_alarm(events)
     if as_json:
         print(json.dumps([row.model_dump(mode="json", exclude_none=True) for row in rows]))
@@ -361,17 +390,17 @@ def acknowledge(
     timeout_s: float,
     config_file: Path | None = None,
 ) -> int:
-    deadline = time.monotonic() + timeout_s
-    try:
-        with client_session(connect, deadline, config_file) as session:
-            answers = ask(session, keys.fleet_ack_key(prefix), {"id": alarm_id, "by": by}, deadline)
-        replies = [payloads.AckReply.decode(answer) for answer in answers]
-    except UnreachableError as exc:
-        print(f"armada ack: {exc}", file=sys.stderr)
-        return EXIT_UNREACHABLE
-    except (RefusedError, ValueError) as exc:
-        print(f"armada ack: {exc}", file=sys.stderr)
-        return EXIT_REFUSED
+    replies = _query(
+        "ack",
+        keys.fleet_ack_key(prefix),
+        {"id": alarm_id, "by": by},
+        lambda answer: [payloads.AckReply.decode(answer)],
+        connect=connect,
+        timeout_s=timeout_s,
+        config_file=config_file,
+    )
+    if isinstance(replies, int):
+        return replies
     for reply in replies:
         if reply.ok and reply.alarm is not None:
             a = reply.alarm
@@ -395,17 +424,17 @@ def forget_arm(
     parameters = {"arm": arm, "by": by}
     if reason:
         parameters["reason"] = reason
-    deadline = time.monotonic() + timeout_s
-    try:
-        with client_session(connect, deadline, config_file) as session:
-            answers = ask(session, keys.fleet_forget_key(prefix), parameters, deadline)
-        replies = [payloads.ForgetReply.decode(answer) for answer in answers]
-    except UnreachableError as exc:
-        print(f"armada forget: {exc}", file=sys.stderr)
-        return EXIT_UNREACHABLE
-    except (RefusedError, ValueError) as exc:
-        print(f"armada forget: {exc}", file=sys.stderr)
-        return EXIT_REFUSED
+    replies = _query(
+        "forget",
+        keys.fleet_forget_key(prefix),
+        parameters,
+        lambda answer: [payloads.ForgetReply.decode(answer)],
+        connect=connect,
+        timeout_s=timeout_s,
+        config_file=config_file,
+    )
+    if isinstance(replies, int):
+        return replies
     done = [r for r in replies if r.ok]
     for reply in done:
         print(f"forgot {reply.arm} by {by}: {len(reply.cleared)} alarm(s) cleared")
