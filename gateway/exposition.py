@@ -115,16 +115,22 @@ class Renderer:
         #: formatted values (zero is not kept: -0.0 == 0.0 but prints differently)
         values: dict[float, str] = {1.0: "1.0"}
         for metric in families:
-            if not _plain(metric):
-                append(generate_latest(_Families([metric])).decode())
+            if metric.type not in _TYPES:
+                append(_library_text(metric))
                 continue
+            start = len(out)
             name = self._name(metric.name + _NAME_SUFFIX.get(metric.type, ""))
             append(
                 f"# HELP {name} {_escape_doc(metric.documentation)}\n"
                 f"# TYPE {name} {_TYPES[metric.type]}\n"
             )
+            moved = {metric.name + suffix for suffix in _OPENMETRICS_SUFFIXES}
             # The loop below is the whole cost of a scrape's text: lookups inlined.
-            for sample_name, labels, value, _, _, _ in metric.samples:
+            for sample_name, labels, value, timestamp, exemplar, _ in metric.samples:
+                if timestamp is not None or exemplar is not None or sample_name in moved:
+                    del out[start:]  # not one this formats: the library's text for it all
+                    append(_library_text(metric))
+                    break
                 sample_text = names.get(sample_name) or self._name(sample_name)
                 if labels:
                     key = id(labels)
@@ -162,15 +168,9 @@ class Renderer:
         return "{" + ",".join(parts) + "}"
 
 
-def _plain(metric: Metric) -> bool:
-    """The family holds only what ``render`` formats itself."""
-    if metric.type not in _TYPES:
-        return False
-    moved = {metric.name + suffix for suffix in _OPENMETRICS_SUFFIXES}
-    for sample in metric.samples:
-        if sample.timestamp is not None or sample.exemplar is not None or sample.name in moved:
-            return False
-    return True
+def _library_text(metric: Metric) -> str:
+    """``generate_latest``'s text of one family (one this module does not format)."""
+    return generate_latest(_Families([metric])).decode()
 
 
 class _Families(Collector):
