@@ -58,6 +58,7 @@ from harness import (
     markdown_table,
     parse_int_list,
     tcp_endpoint,
+    terminate,
     udp_queues,
 )
 from prometheus_client.parser import text_string_to_metric_families
@@ -251,13 +252,7 @@ class Case:
         if self.subscriber is not None:
             self.subscriber.stop()
         for process in reversed(self.processes):
-            if process.poll() is None:
-                process.terminate()
-            try:
-                process.wait(10)
-            except subprocess.TimeoutExpired:
-                process.kill()
-                process.wait(5)
+            terminate(process)
         if self.sim is not None:
             self.sim.stop()
 

@@ -183,6 +183,17 @@ class Lines:
             raise TimeoutError(f"no line within {timeout_s} s") from None
 
 
+def terminate(process: subprocess.Popen[Any], timeout_s: float = 10.0) -> None:
+    """SIGTERM a child still running, wait up to ``timeout_s``, then SIGKILL it."""
+    if process.poll() is None:
+        process.terminate()
+        try:
+            process.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            process.wait(5.0)
+
+
 class Child:
     """One role script in a process: requests on stdin, one JSON line back per request."""
 
@@ -248,13 +259,7 @@ class Child:
                 process.stdin.flush()
             with contextlib.suppress(subprocess.TimeoutExpired):
                 process.wait(3.0)
-        if process.poll() is None:
-            process.terminate()
-            try:
-                process.wait(timeout_s)
-            except subprocess.TimeoutExpired:
-                process.kill()
-                process.wait(5.0)
+        terminate(process, timeout_s)
         with contextlib.suppress(OSError, ValueError):
             if process.stdin is not None:
                 process.stdin.close()
