@@ -11,6 +11,7 @@ thread and its event loop are anyio's blocking portal, as for the simulator
 
 from __future__ import annotations
 
+import asyncio
 import concurrent.futures
 import contextlib
 import threading
@@ -37,14 +38,24 @@ STOP_TIMEOUT_S = 5.0
 class ServiceThread(Generic[S]):
     """``with ServiceThread(service) as service:`` runs it until the block ends."""
 
-    def __init__(self, service: S, *, name: str = "armada-service") -> None:
+    def __init__(
+        self,
+        service: S,
+        *,
+        name: str = "armada-service",
+        loop_factory: Callable[[], asyncio.AbstractEventLoop] | None = None,
+    ) -> None:
+        """``loop_factory``: the event loop to run on (None: asyncio's own)."""
         self.service = service
         self._name = name
+        self._backend_options = {} if loop_factory is None else {"loop_factory": loop_factory}
         self._stack = contextlib.ExitStack()
         self._future: concurrent.futures.Future[None] | None = None
 
     def __enter__(self) -> S:
-        portal = self._stack.enter_context(start_blocking_portal(name=self._name))
+        portal = self._stack.enter_context(
+            start_blocking_portal("asyncio", self._backend_options, name=self._name)
+        )
         run: Callable[[], Awaitable[None]] = self.service.run
         future = self._future = portal.start_task_soon(run)
         future.add_done_callback(lambda _: self.service.ready.set())  # a failed start too

@@ -1,7 +1,7 @@
 """Benchmark role: the gateway, on a config built from the arguments.
 
     .venv/bin/python benchmarks/gateway_run.py --listen tcp/127.0.0.1:P \
-        --tcp-ports 1,2 --udp-ports 3,4 [--express]
+        --tcp-ports 1,2 --udp-ports 3,4 [--express] [--event-loop auto|uvloop|asyncio]
 
 Runs ``gateway.app.Gateway`` on this process's event loop exactly as ``armada gateway``
 does (its Zenoh peer listening on ``--listen``, arms ``a1..aN`` on 127.0.0.1, metrics on a
@@ -16,12 +16,13 @@ import argparse
 import asyncio
 import signal
 import sys
-from typing import Any
+from typing import Any, get_args
 
 from harness import HOST, parse_int_list, print_json
 
 from gateway.app import Gateway
 from gateway.config import GatewayConfig, parse_config
+from gateway.eventloop import EventLoopChoice, loop_factory
 from gateway.runner import freeze_heap_when_ready
 
 READY_TIMEOUT_S = 60.0
@@ -36,7 +37,7 @@ def build_config(args: argparse.Namespace) -> GatewayConfig:
     ]
     return parse_config(
         {
-            "gateway": {"id": "bench"},
+            "gateway": {"id": "bench", "event_loop": args.event_loop},
             "zenoh": {"mode": "peer", "listen": [args.listen], "express": args.express},
             "metrics": {"listen": f"{HOST}:0"},
             "arms": arms,
@@ -76,8 +77,17 @@ def main() -> int:
     parser.add_argument("--tcp-ports", type=parse_int_list, required=True)
     parser.add_argument("--udp-ports", type=parse_int_list, required=True)
     parser.add_argument("--express", action="store_true", help="[zenoh] express = true")
+    parser.add_argument(
+        "--event-loop",
+        choices=get_args(EventLoopChoice),
+        default="auto",
+        help="[gateway] event_loop",
+    )
     args = parser.parse_args()
-    asyncio.run(serve(Gateway(build_config(args))))
+    config = build_config(args)
+    factory = loop_factory(config.gateway.event_loop)  # as armada gateway does (gateway.runner)
+    with asyncio.Runner(loop_factory=factory) as runner:
+        runner.run(serve(Gateway(config)))
     return 0
 
 

@@ -155,7 +155,14 @@ class Case:
         else:
             express = ["--express"] if self.target == "gateway-express" else []
             target = Child.role(
-                "gateway_run", "--listen", self.zenoh, *ports, *express, log=self._log("target")
+                "gateway_run",
+                "--listen",
+                self.zenoh,
+                *ports,
+                *express,
+                "--event-loop",
+                self.args.event_loop,
+                log=self._log("target"),
             )
         self.children.append(target)
         self.metrics_port = target.reply(STARTUP_TIMEOUT_S).get("metrics_port")
@@ -424,6 +431,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--before", type=Path, help="--json of an earlier sweep, to plot beside")
     parser.add_argument("--doc", type=Path, help="replace the sweep section of this page")
     parser.add_argument("--keep-logs", action="store_true")
+    parser.add_argument(
+        "--event-loop", default="auto", help="[gateway] event_loop of the gateway targets"
+    )
     args = parser.parse_args(argv)
     started = load_average()
     if args.from_json:

@@ -31,6 +31,7 @@ import zenoh
 
 from armada.bridge import ServiceThread
 from armada.rawlog import RawRecorder
+from gateway import eventloop
 from gateway.config import ArmConfig, GatewayConfig
 from gateway.errors import GatewayError
 from gateway.faults import FaultLatch
@@ -204,6 +205,10 @@ class Gateway:
                 _logger.info("gateway %s stopped before Zenoh opened", self.config.gateway.id)
                 return
             raise
+        _logger.info(
+            "event loop %s",
+            eventloop.describe(asyncio.get_running_loop(), self.config.gateway.event_loop),
+        )
         _logger.info("zenoh %s", describe_endpoints(self.config.zenoh))
         warn_if_exposed(self.config.zenoh, f"gateway {self.config.gateway.id}")
         try:
@@ -382,7 +387,11 @@ class GatewayThread(ServiceThread[Gateway]):
     """A Gateway on its own event loop in a background thread (tests, demo)."""
 
     def __init__(self, config: GatewayConfig, *, policy: PushPolicy | None = None) -> None:
-        super().__init__(Gateway(config, policy=policy), name="armada-gateway")
+        super().__init__(
+            Gateway(config, policy=policy),
+            name="armada-gateway",
+            loop_factory=eventloop.loop_factory(config.gateway.event_loop),
+        )
 
     @property
     def gateway(self) -> Gateway:

@@ -3,7 +3,7 @@
 Shape of the file (every section but ``[[arms]]`` is optional; all keys are documented in
 ``config/gateway.example.toml``)::
 
-    [gateway]   id, check_interval, connect_timeout, reply_timeout, workers
+    [gateway]   id, check_interval, connect_timeout, reply_timeout, workers, event_loop
     [zenoh]     mode, connect, listen, key_prefix, express, config_file
     [metrics]   listen = "127.0.0.1:9108", web_config (TLS and basic auth)
     [recording] dir, max_bytes, max_age, max_files (raw datagrams, rotated MCAP files)
@@ -44,6 +44,7 @@ from pydantic_core import ErrorDetails, PydanticCustomError
 from armada.protocol.units import PUSH_CYCLE_S
 from armada.protocol.wire import PushCustom
 from armada.validation import location
+from gateway import eventloop
 from gateway.errors import ConfigError, ConfigProblem
 from gateway.push import PushPolicy
 from gateway.webconfig import WebConfigError, load_web_config
@@ -314,6 +315,18 @@ class GatewaySection(_Section):
     #: Worker processes the arms are split over (arms ``i::workers`` each); above 1 the
     #: process started becomes their supervisor (gateway.supervisor).
     workers: int = Field(default=1, ge=WORKERS_RANGE[0], le=WORKERS_RANGE[1])
+    #: The event loop of the processes that receive datagrams (gateway.eventloop).
+    event_loop: eventloop.EventLoopChoice = "auto"
+
+    @field_validator("event_loop")
+    @classmethod
+    def _loop_installed(cls, value: eventloop.EventLoopChoice) -> eventloop.EventLoopChoice:
+        if value == "uvloop" and not eventloop.uvloop_available():
+            raise ValueError(
+                'uvloop is not installed here: install it (pip install uvloop), or set "auto"'
+                ' (uvloop where it is installed) or "asyncio"'
+            )
+        return value
 
 
 class ZenohConfig(_Section):

@@ -8,6 +8,7 @@ import logging
 import signal
 import time
 
+from gateway import eventloop
 from gateway.app import Gateway
 from gateway.config import GatewayConfig
 from gateway.errors import GatewayError
@@ -28,8 +29,10 @@ def run_until_signalled(config: GatewayConfig, *, debug: bool = False) -> int:
 
 def run_gateway(gateway: Gateway, *, debug: bool = False) -> int:
     """Run ``gateway`` (a worker's, gateway.worker) until a signal or ``gateway.stop()``."""
+    factory = eventloop.loop_factory(gateway.config.gateway.event_loop)
     try:
-        asyncio.run(_main(gateway, debug=debug))
+        with asyncio.Runner(loop_factory=factory) as runner:
+            runner.run(_main(gateway, debug=debug))
     except GatewayError as exc:
         _logger.error("%s", exc)
         return 1

@@ -21,11 +21,14 @@ from gateway.push import PushPolicy
 from simulator import ArmSpec, SimulatorThread
 
 
-def write_config(path: Path, *, arm_port: int, zenoh_port: int, extra: str = "") -> Path:
+def write_config(
+    path: Path, *, arm_port: int, zenoh_port: int, extra: str = "", gateway: str = ""
+) -> Path:
     path.write_text(
         f"""
 [gateway]
 id = "gw-cli"
+{gateway}
 [zenoh]
 mode = "peer"
 listen = ["tcp/127.0.0.1:{zenoh_port}"]
@@ -88,12 +91,21 @@ def test_a_missing_config_file_exits_2(tmp_path: Path) -> None:
     assert "nope.toml" in done.stderr
 
 
+@pytest.mark.parametrize(
+    ("loop", "said"), [("auto", "uvloop 0."), ("asyncio", "asyncio\n")], ids=["uvloop", "asyncio"]
+)
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
-def test_signal_stops_the_gateway_cleanly_within_2s(tmp_path: Path, sig: signal.Signals) -> None:
+def test_signal_stops_the_gateway_cleanly_within_2s(
+    tmp_path: Path, sig: signal.Signals, loop: str, said: str
+) -> None:
+    """On either event loop (``[gateway] event_loop``), which the log names."""
     zenoh_port = free_tcp_port()
     with SimulatorThread([ArmSpec(model="RM65-B")], host="127.0.0.1", base_port=0) as sim:
         config = write_config(
-            tmp_path / "gw.toml", arm_port=sim.arms[0].tcp_port, zenoh_port=zenoh_port
+            tmp_path / "gw.toml",
+            arm_port=sim.arms[0].tcp_port,
+            zenoh_port=zenoh_port,
+            gateway=f'event_loop = "{loop}"',
         )
         proc = subprocess.Popen(
             [*ARMADA, "gateway", "--config", str(config)],
@@ -123,6 +135,7 @@ def test_signal_stops_the_gateway_cleanly_within_2s(tmp_path: Path, sig: signal.
     assert "push connecting -> configuring" in stderr
     assert "-> streaming" in stderr
     assert "gateway gw-cli stopped" in stderr
+    assert f"event loop {said}" in stderr
 
 
 class LongLineController(FakeController):
