@@ -25,16 +25,37 @@ import re
 import shlex
 import subprocess
 import sys
-import tomllib
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
-from typing import Any
 from urllib.parse import urlsplit
 
 import pytest
 import yaml
 import zenoh
+from deploy_support import (
+    ALERTMANAGER_CONFIG,
+    COMPOSE,
+    COMPOSE_FILE,
+    CONFIG,
+    DASHBOARD_PROVIDERS,
+    DASHBOARD_VARIABLES,
+    DASHBOARDS,
+    DATASOURCES,
+    PROMETHEUS_CONFIG,
+    REPO,
+    RULES,
+    RULES_TEST,
+    SERVICES,
+    SYSTEMD_UNITS,
+    command,
+    dashboard,
+    dashboard_expressions,
+    panels,
+    rule_list,
+    service,
+    toml,
+)
 from gateway_support import require_tool
 from prometheus_client.core import GaugeMetricFamily, Metric
 from prometheus_client.registry import Collector
@@ -42,24 +63,6 @@ from prometheus_client.registry import Collector
 from armada.cli import build_parser
 from armada.router import build_router_config
 from gateway.metrics import serve_collector
-
-REPO = Path(__file__).resolve().parents[1]
-CONFIG = REPO / "config"
-COMPOSE_FILE = REPO / "docker-compose.yml"
-PROMETHEUS_CONFIG = CONFIG / "prometheus" / "prometheus.yml"
-RULES = CONFIG / "prometheus" / "rules.yml"
-RULES_TEST = CONFIG / "prometheus" / "rules_test.yml"
-ALERTMANAGER_CONFIG = CONFIG / "alertmanager" / "alertmanager.yml"
-DASHBOARDS = {
-    "fleet-overview": CONFIG / "grafana" / "dashboards" / "fleet-overview.json",
-    "arm-detail": CONFIG / "grafana" / "dashboards" / "arm-detail.json",
-}
-DATASOURCES = CONFIG / "grafana" / "provisioning" / "datasources" / "prometheus.yml"
-DASHBOARD_PROVIDERS = CONFIG / "grafana" / "provisioning" / "dashboards" / "armada.yml"
-SYSTEMD_UNITS = sorted((CONFIG / "systemd").glob("*.service"))
-SERVICES = {"zenoh", "gateway", "fleet", "sim", "prometheus", "alertmanager", "grafana"}
-#: Dashboard variables and what the tests put in their place.
-DASHBOARD_VARIABLES = {"$arm", "$__rate_interval"}
 
 
 def run_tool(*args: str, timeout_s: float = 30.0) -> subprocess.CompletedProcess[str]:
@@ -74,19 +77,6 @@ def run_tool(*args: str, timeout_s: float = 30.0) -> subprocess.CompletedProcess
 
 
 # --- the compose file ----------------------------------------------------------------------
-
-
-def load_compose() -> dict[str, Any]:
-    loaded: dict[str, Any] = yaml.safe_load(COMPOSE_FILE.read_text())
-    return loaded
-
-
-COMPOSE = load_compose()
-
-
-def service(name: str) -> dict[str, Any]:
-    found: dict[str, Any] = COMPOSE["services"][name]
-    return found
 
 
 @dataclass(frozen=True)
@@ -128,11 +118,6 @@ def host_path(name: str, container_path: str | PurePosixPath) -> Path:
     return mount.host_path.joinpath(*path.relative_to(mount.target).parts)
 
 
-def command(name: str) -> list[str]:
-    found = service(name).get("command", [])
-    return shlex.split(found) if isinstance(found, str) else [str(part) for part in found]
-
-
 def armada_services() -> list[str]:
     return sorted(name for name in COMPOSE["services"] if command(name)[:1] == ["armada"])
 
@@ -151,11 +136,6 @@ def armada_config(name: str) -> tuple[PurePosixPath, Path]:
     """The container path and the repo file of the config an armada service runs with."""
     container = PurePosixPath(flag(command(name), "--config"))
     return container, host_path(name, container)
-
-
-def toml(path: Path) -> dict[str, Any]:
-    with path.open("rb") as file:
-        return tomllib.load(file)
 
 
 def split_endpoint(endpoint: str) -> tuple[str, int]:
@@ -418,11 +398,6 @@ def test_promtool_runs_the_rules_unit_tests() -> None:
     assert "SUCCESS" in done.stdout
 
 
-def rule_list() -> list[dict[str, Any]]:
-    groups = yaml.safe_load(RULES.read_text())["groups"]
-    return [rule for group in groups for rule in group["rules"]]
-
-
 def test_the_unit_tests_fire_every_alert_rule_and_evaluate_every_recording_rule() -> None:
     tests = yaml.safe_load(RULES_TEST.read_text())["tests"]
     fired = [
@@ -491,33 +466,6 @@ def test_amtool_checks_the_alertmanager_config() -> None:
 
 
 # --- Grafana ---------------------------------------------------------------------------------
-
-
-def dashboard(name: str) -> dict[str, Any]:
-    loaded: dict[str, Any] = json.loads(DASHBOARDS[name].read_text())
-    return loaded
-
-
-def panels(board: dict[str, Any]) -> list[dict[str, Any]]:
-    """Every panel, those inside rows included."""
-    found = []
-    for panel in board["panels"]:
-        found.append(panel)
-        found.extend(panel.get("panels", []))
-    return found
-
-
-def dashboard_expressions(name: str) -> list[tuple[str, str]]:
-    """(panel title / refId, PromQL) of every target of a dashboard."""
-    return [
-        (f"{name}: {panel['title']} / {target['refId']}", target["expr"])
-        for panel in panels(dashboard(name))
-        for target in panel.get("targets", [])
-    ]
-
-
-def rule_expressions() -> list[tuple[str, str]]:
-    return [(rule.get("alert") or rule["record"], rule["expr"]) for rule in rule_list()]
 
 
 def test_dashboards_have_unique_panel_ids_and_a_promql_target_in_every_panel() -> None:

@@ -31,10 +31,7 @@ from typing import Any
 import pytest
 import yaml
 from alertmanager_support import WebhookReceiver, http_json
-from fleet_support import ArmadaProcess, RouterProcess
-from gateway_support import free_tcp_port, require_tool
-from prometheus_client.parser import text_string_to_metric_families
-from test_deploy_files import (
+from deploy_support import (
     ALERTMANAGER_CONFIG,
     CONFIG,
     PROMETHEUS_CONFIG,
@@ -44,6 +41,9 @@ from test_deploy_files import (
     rule_expressions,
     toml,
 )
+from fleet_support import ArmadaProcess, RouterProcess
+from gateway_support import free_tcp_port, require_tool
+from prometheus_client.parser import text_string_to_metric_families
 
 ARMS = ["arm1", "arm2", "arm3"]  # config/gateway.compose.toml, sim arms 0, 1, 2
 #: The arm the Arm detail dashboard is evaluated for: the one with a six-axis sensor.
