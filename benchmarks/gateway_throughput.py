@@ -53,12 +53,14 @@ from harness import (
     cpu_seconds,
     free_ports,
     load_average,
+    lost,
     machine_pct,
     machine_ticks,
     markdown_table,
     parse_int_list,
     percentile,
     rss_mb,
+    share,
     tcp_endpoint,
     udp_queues,
 )
@@ -97,16 +99,16 @@ class Result:
 
     @property
     def loss(self) -> float:
-        return 1 - self.received / self.sent if self.sent else float("nan")
+        return lost(self.received, self.sent)
 
     @property
     def sub_loss(self) -> float:
-        return 1 - self.sub_samples / self.sub_expected if self.sub_expected else float("nan")
+        return lost(self.sub_samples, self.sub_expected)
 
     @property
     def keep_up(self) -> float:
         """Datagrams processed / sent in the window (under 1: falling behind)."""
-        return self.window_datagrams / self.window_sent if self.window_sent else float("nan")
+        return share(self.window_datagrams, self.window_sent)
 
     def line(self) -> str:
         return (

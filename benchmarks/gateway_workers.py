@@ -53,10 +53,12 @@ from harness import (
     cpu_seconds,
     free_ports,
     load_average,
+    lost,
     machine_pct,
     machine_ticks,
     markdown_table,
     parse_int_list,
+    share,
     tcp_endpoint,
     terminate,
     udp_queues,
@@ -90,16 +92,16 @@ class Result:
 
     @property
     def loss(self) -> float:
-        return 1 - self.accepted / self.sent if self.sent else float("nan")
+        return lost(self.accepted, self.sent)
 
     @property
     def keep_up(self) -> float:
         """Datagrams accepted / sent in the window (under 1: falling behind)."""
-        return self.window_datagrams / self.window_sent if self.window_sent else float("nan")
+        return share(self.window_datagrams, self.window_sent)
 
     @property
     def sub_loss(self) -> float:
-        return 1 - self.sub_samples / self.sub_expected if self.sub_expected else float("nan")
+        return lost(self.sub_samples, self.sub_expected)
 
     def line(self) -> str:
         return (

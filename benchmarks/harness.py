@@ -148,6 +148,16 @@ def udp_queues(ports: set[int]) -> UdpQueues:
     return UdpQueues(rx, drops)
 
 
+def share(part: float, whole: float) -> float:
+    """``part / whole``; nan when there is no whole (nothing sent, nothing expected)."""
+    return part / whole if whole else float("nan")
+
+
+def lost(got: float, expected: float) -> float:
+    """The share of ``expected`` that did not arrive (loss); nan when nothing was expected."""
+    return 1 - share(got, expected)
+
+
 def percentile(sorted_values: Sequence[float], fraction: float) -> float:
     """Nearest-rank percentile of already sorted values (nan when there are none)."""
     if not sorted_values:
