@@ -29,6 +29,7 @@ from typing import TypeVar
 
 import zenoh
 
+from armada import native
 from armada.bridge import ServiceThread
 from armada.rawlog import RawRecorder
 from gateway import eventloop
@@ -208,6 +209,11 @@ class Gateway:
         _logger.info(
             "event loop %s",
             eventloop.describe(asyncio.get_running_loop(), self.config.gateway.event_loop),
+        )
+        hot_path = native.status()
+        stale = any(module.state == "stale" for module in hot_path)
+        _logger.log(
+            logging.WARNING if stale else logging.INFO, "hot path %s", native.describe(hot_path)
         )
         _logger.info("zenoh %s", describe_endpoints(self.config.zenoh))
         warn_if_exposed(self.config.zenoh, f"gateway {self.config.gateway.id}")

@@ -7,6 +7,15 @@ from collections.abc import Iterator
 import pytest
 from simulator_support import Receiver
 
+from armada import native
+
+
+def pytest_sessionstart(session: pytest.Session) -> None:
+    """Refuse to test an old build: Python imports a compiled module in place of its source."""
+    stale = [m for m in native.status() if m.state == "stale"]
+    if stale:
+        pytest.exit(f"the compiled hot path is stale: {native.describe(stale)}", returncode=2)
+
 
 @pytest.fixture
 def receiver() -> Iterator[Receiver]:

@@ -15,6 +15,7 @@ import pytest
 from controller_support import FakeController
 from gateway_support import ARMADA, Collector, free_tcp_port, gateway_config, wait_for, zenoh_client
 
+from armada import native
 from armada.protocol.framing import MAX_LINE_BYTES
 from gateway.app import GatewayThread
 from gateway.push import PushPolicy
@@ -136,6 +137,7 @@ def test_signal_stops_the_gateway_cleanly_within_2s(
     assert "-> streaming" in stderr
     assert "gateway gw-cli stopped" in stderr
     assert f"event loop {said}" in stderr
+    assert f"hot path {native.describe(native.status())}" in stderr  # compiled, in CI
 
 
 class LongLineController(FakeController):

@@ -28,6 +28,7 @@ from dataclasses import dataclass
 from typing import Any, Final, Generic, Literal, TypeVar, cast, overload
 
 import msgspec
+from mypy_extensions import mypyc_attr
 from pydantic import ValidationError
 
 from armada.protocol import units
@@ -152,7 +153,10 @@ class _lazy(Generic[_T]):  # noqa: N801 - used as a decorator, like cached_prope
 
     def __init__(self, compute: Callable[[Any], _T]) -> None:
         self._compute = compute
-        self._name = compute.__name__
+        self._name = ""
+
+    def __set_name__(self, owner: type, name: str) -> None:
+        self._name = name  # (a function compiled by mypyc has no __name__: armada.native)
 
     @overload
     def __get__(self, obj: None, owner: type) -> _lazy[_T]: ...
@@ -170,6 +174,7 @@ def _scaled(values: list[int], divisor: float) -> list[float]:
     return [v / divisor for v in values]
 
 
+@mypyc_attr(native_class=False)  # compiled (armada.native): _lazy needs its __dict__
 class ArmState:
     """One decoded datagram. Cheap to build; each section is scaled when first read."""
 
@@ -411,9 +416,15 @@ def _validated_by_pydantic(data: bytes) -> DatagramWire:
     try:
         return DATAGRAM_ADAPTER.validate_json(data)
     except ValidationError as exc:
-        raise _decode_error(exc) from exc
+        raise _caused_by(_decode_error(exc), exc) from exc
     except (ValueError, RecursionError) as exc:  # pydantic-core's own parser limits
-        raise DecodeError("not_json", str(exc)) from exc
+        raise _caused_by(DecodeError("not_json", str(exc)), exc) from exc
+
+
+def _caused_by(error: DecodeError, cause: Exception) -> DecodeError:
+    """``error`` chained to ``cause`` (compiled by mypyc, ``raise .. from`` does not chain)."""
+    error.__cause__ = cause
+    return error
 
 
 def _checked(raw: DatagramWire) -> ArmState:
