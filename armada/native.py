@@ -5,11 +5,11 @@
 
 mypyc (part of mypy) compiles these modules, type annotations and all, to C extensions
 that Python imports in place of the ``.py`` files beside them; the source stays the one
-truth and nothing else changes. At 50 arms with every key subscribed the gateway takes
-about a quarter less CPU per datagram compiled (docs/benchmarks.md, "The compiled hot
-path"). Building needs a C compiler and Python's headers; without them, or from a wheel
-(which ships the ``.py`` files only), the same modules run interpreted, and the gateway
-says which at start.
+truth and nothing else changes. At 50 arms the gateway takes about a sixth less CPU per
+datagram compiled with every key subscribed, a tenth with joints only (docs/benchmarks.md,
+"The compiled hot path"). Building needs a C compiler and Python's headers; without
+them, or from a wheel (which ships the ``.py`` files only), the same modules run
+interpreted, and the gateway says which at start.
 
 A compiled module is built from one version of its source: ``build/native.json`` keeps
 the SHA-256 of each source that was compiled. A module whose source changed since is
