@@ -55,10 +55,12 @@ def source_of(name: str) -> Path:
 def extensions_of(name: str) -> list[Path]:
     """The compiled files of ``name`` in place (the module and mypyc's runtime beside it)."""
     source = source_of(name)
-    found: list[Path] = []
-    for suffix in importlib.machinery.EXTENSION_SUFFIXES:
-        found += [p for p in source.parent.glob(f"{source.stem}*{suffix}") if p.is_file()]
-    return sorted(set(found))
+    found = {
+        source.with_name(f"{source.stem}{runtime}{suffix}")
+        for runtime in ("", "__mypyc")
+        for suffix in importlib.machinery.EXTENSION_SUFFIXES
+    }
+    return sorted(path for path in found if path.is_file())
 
 
 def digest(path: Path) -> str:
@@ -105,6 +107,11 @@ def describe(found: list[ModuleStatus]) -> str:
 def build(manifest: Path = MANIFEST, *, force: bool = False) -> int:
     """Compile every module that is not compiled from its current source; 0 when all are."""
     recorded = _manifest(manifest)
+    for name in [n for n in recorded if n not in COMPILED_MODULES]:  # compiled no more
+        for old in extensions_of(name):
+            old.unlink()
+        del recorded[name]
+        _write(manifest, recorded)
     failed = 0
     for name in COMPILED_MODULES:
         if not force and module_status(name, manifest).state == "compiled":
@@ -134,9 +141,13 @@ def build(manifest: Path = MANIFEST, *, force: bool = False) -> int:
                 partial.unlink()
             continue
         recorded[name] = wanted
-        manifest.parent.mkdir(parents=True, exist_ok=True)
-        manifest.write_text(json.dumps(recorded, indent=1, sort_keys=True), encoding="utf-8")
+        _write(manifest, recorded)
     return 1 if failed else 0
+
+
+def _write(manifest: Path, recorded: dict[str, str]) -> None:
+    manifest.parent.mkdir(parents=True, exist_ok=True)
+    manifest.write_text(json.dumps(recorded, indent=1, sort_keys=True), encoding="utf-8")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -7,6 +7,7 @@ decoder, and every payload byte, on the fixture datagrams and on generated ones.
 
 from __future__ import annotations
 
+import importlib.machinery
 import importlib.util
 import json
 import os
@@ -63,6 +64,26 @@ def test_a_build_is_stale_when_its_source_is_not_the_one_recorded(tmp_path: Path
     stale = native.module_status(name, manifest)
     assert stale.state == "stale" and "source changed" in stale.detail
     assert native.module_status(name, tmp_path / "none.json").state == "stale"
+
+
+def test_a_module_compiled_no_more_loses_its_build(tmp_path: Path) -> None:
+    """Python would import a leftover extension in place of the source beside it."""
+    if any(m.state != "compiled" for m in native.status()):
+        pytest.skip("needs the compiled build (see the first test)")
+    ghost = "gateway.compiled_no_more"
+    source = native.source_of(ghost)
+    leftover = source.with_name(source.stem + importlib.machinery.EXTENSION_SUFFIXES[0])
+    leftover.write_bytes(b"")  # gitignored, removed below whatever happens
+    try:
+        recorded = {n: native.digest(native.source_of(n)) for n in native.COMPILED_MODULES}
+        manifest = tmp_path / "native.json"
+        manifest.write_text(json.dumps({**recorded, ghost: "0" * 64}))
+        assert native.extensions_of(ghost) == [leftover]
+        assert native.build(manifest) == 0  # the others are current: nothing compiled
+        assert not leftover.exists()
+        assert json.loads(manifest.read_text()) == recorded
+    finally:
+        leftover.unlink(missing_ok=True)
 
 
 def outcome(module: types.ModuleType, data: bytes) -> tuple[str, Any]:
