@@ -539,7 +539,10 @@ def test_raw_files_rotate_by_size_and_age_and_the_oldest_go(tmp_path: Path) -> N
     files = _raw_files(directory)
     assert recorder.stats.files >= 6 and len(files) == 3  # the newest three kept
     assert all(len(_raw_messages(f)) > 0 for f in files)
-    assert all(f.stat().st_size < 2 * rawlog.MIN_FILE_BYTES for f in files)
+    # A file ends with the chunk that took it to max_bytes: at most max_bytes (what came
+    # before, in chunks flushed by age) + one chunk + its index (docs/recording.md).
+    bound = rawlog.MIN_FILE_BYTES + rawlog.CHUNK_BYTES + 128 * 1024
+    assert all(f.stat().st_size < bound for f in files), [f.stat().st_size for f in files]
 
     aged = rawlog.RawRecorder.open(tmp_path / "aged", rawlog.MIN_FILE_BYTES, rawlog.MIN_AGE_S)
     first = aged.current_file
