@@ -20,9 +20,9 @@ from typing import Any, get_args
 
 from harness import HOST, parse_int_list, print_json
 
+from gateway import eventloop
 from gateway.app import Gateway
 from gateway.config import GatewayConfig, parse_config
-from gateway.eventloop import EventLoopChoice, loop_factory
 from gateway.runner import freeze_heap_when_ready
 
 READY_TIMEOUT_S = 60.0
@@ -79,15 +79,13 @@ def main() -> int:
     parser.add_argument("--express", action="store_true", help="[zenoh] express = true")
     parser.add_argument(
         "--event-loop",
-        choices=get_args(EventLoopChoice),
+        choices=get_args(eventloop.EventLoopChoice),
         default="auto",
         help="[gateway] event_loop",
     )
     args = parser.parse_args()
     config = build_config(args)
-    factory = loop_factory(config.gateway.event_loop)  # as armada gateway does (gateway.runner)
-    with asyncio.Runner(loop_factory=factory) as runner:
-        runner.run(serve(Gateway(config)))
+    eventloop.run(serve(Gateway(config)), config.gateway.event_loop)  # as armada gateway does
     return 0
 
 

@@ -43,6 +43,7 @@ import urllib.request
 from collections.abc import Iterator, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import get_args
 
 from harness import (
     FLOOR_DEFINITION,
@@ -64,6 +65,8 @@ from harness import (
     tcp_endpoint,
     udp_queues,
 )
+
+from gateway.eventloop import EventLoopChoice
 
 __all__ = ["Sim", "cpu_seconds", "free_ports", "machine_ticks", "percentile", "rss_mb"]
 
@@ -434,7 +437,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--doc", type=Path, help="replace the sweep section of this page")
     parser.add_argument("--keep-logs", action="store_true")
     parser.add_argument(
-        "--event-loop", default="auto", help="[gateway] event_loop of the gateway targets"
+        "--event-loop",
+        choices=get_args(EventLoopChoice),
+        default="auto",
+        help="[gateway] event_loop of the gateway targets",
     )
     args = parser.parse_args(argv)
     started = load_average()

@@ -20,8 +20,8 @@ from __future__ import annotations
 import asyncio
 import importlib.metadata
 import importlib.util
-from collections.abc import Callable
-from typing import Literal
+from collections.abc import Callable, Coroutine
+from typing import Any, Literal
 
 EventLoopChoice = Literal["auto", "uvloop", "asyncio"]
 EventLoopName = Literal["uvloop", "asyncio"]
@@ -46,6 +46,12 @@ def loop_factory(choice: EventLoopChoice) -> LoopFactory | None:
 
         return uvloop.new_event_loop
     return None
+
+
+def run(main: Coroutine[Any, Any, None], choice: EventLoopChoice) -> None:
+    """``asyncio.run(main)`` on the loop ``choice`` names (``armada gateway``, benchmarks)."""
+    with asyncio.Runner(loop_factory=loop_factory(choice)) as runner:
+        runner.run(main)
 
 
 def describe(loop: asyncio.AbstractEventLoop, choice: EventLoopChoice) -> str:

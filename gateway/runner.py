@@ -29,10 +29,8 @@ def run_until_signalled(config: GatewayConfig, *, debug: bool = False) -> int:
 
 def run_gateway(gateway: Gateway, *, debug: bool = False) -> int:
     """Run ``gateway`` (a worker's, gateway.worker) until a signal or ``gateway.stop()``."""
-    factory = eventloop.loop_factory(gateway.config.gateway.event_loop)
     try:
-        with asyncio.Runner(loop_factory=factory) as runner:
-            runner.run(_main(gateway, debug=debug))
+        eventloop.run(_main(gateway, debug=debug), gateway.config.gateway.event_loop)
     except GatewayError as exc:
         _logger.error("%s", exc)
         return 1
