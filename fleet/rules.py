@@ -208,7 +208,8 @@ class AlarmEngine:
         """Drop a decommissioned arm: clear every alarm of it, forget its state.
 
         The clears are queued for :meth:`drain` like any (``detail.cleared_because`` says
-        who forgot the arm and why) and returned, oldest alarm first.
+        who forgot the arm and why; ``detail.forgotten_by``, who, marks a forget's clear for
+        consumers such as ``armada watch``) and returned, oldest alarm first.
         ``UnknownArmError`` when no arm has this id. ``by`` and ``reason`` are stripped and
         cut as an acknowledgement's ``by`` is (``MAX_ACKED_BY_CHARS``,
         ``MAX_FORGET_REASON_CHARS``).
@@ -222,7 +223,7 @@ class AlarmEngine:
         first = len(self._pending)
         alarms = sorted(arm.alarms.items(), key=lambda item: item[1].event.raised_at)
         for key, alarm in alarms:
-            self._clear(arm, key, alarm, reason=because)
+            self._clear(arm, key, alarm, reason=because, forgotten_by=by)
         del self._arms[arm_id]
         return self._pending[first:]
 
@@ -427,10 +428,14 @@ class AlarmEngine:
         self._by_id[event.id] = (arm.id, spec.key)
         self._pending.append(self._view(arm, alarm))
 
-    def _clear(self, arm: _Arm, key: Key, alarm: _Alarm, *, reason: str | None = None) -> None:
+    def _clear(
+        self, arm: _Arm, key: Key, alarm: _Alarm, *, reason: str | None = None, **facts: Any
+    ) -> None:
+        """``reason`` (and ``facts``) go into ``detail``: why it cleared, if not by itself."""
         changes: dict[str, Any] = {"state": "cleared", "cleared_at": self._clock()}
         if reason is not None:
-            changes["detail"] = {**(alarm.event.detail or {}), "cleared_because": reason}
+            detail = {**(alarm.event.detail or {}), "cleared_because": reason, **facts}
+            changes["detail"] = detail
         self._transition(arm, alarm, **changes)
         del arm.alarms[key]
         del self._by_id[alarm.event.id]

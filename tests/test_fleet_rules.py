@@ -672,6 +672,7 @@ def test_forget_clears_every_alarm_of_the_arm_with_who_and_why_and_drops_it() ->
     for event in cleared:
         assert (event.state, event.cleared_at, event.held) == ("cleared", site.clock.now, False)
         assert (event.detail or {})["cleared_because"] == "arm forgotten by alice: decommissioned"
+        assert (event.detail or {})["forgotten_by"] == "alice"  # marks a forget's clear
     (acked,) = [e for e in cleared if e.id == mine[0].id]
     assert acked.acked_by == "bob"  # what it was stays
     assert [a.arm for a in site.engine.arms()] == ["arm2"]
