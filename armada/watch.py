@@ -7,6 +7,22 @@
 
 At start the view asks the gateways' and the fleet service's queryables for the current
 state, so it is complete at once instead of after the first periodic round.
+
+Which arms have a row (``docs/fleet.md``, "armada watch"):
+
+- a row appears with the first gateway sample of the arm, or with an active alarm of it
+  (an arm the fleet service alarms on that no gateway serves any more: ``no data``);
+- a gateway publishes ``link`` once a second for every arm it serves, streaming or not, so
+  a row with no sample for ``SILENT_AFTER_S`` is shown ``silent`` (the gateway dropped the
+  arm, or is gone), whatever its last push state said;
+- a row goes when the fleet service forgets the arm (a clear with
+  ``detail.forgotten_by``: the row and the arm's alarms at once), or once it has had no
+  sample for ``DROP_AFTER_S`` and has no active alarm. An active alarm (``arm_offline``
+  for an arm gone silent) keeps the row until the alarm clears or the arm is forgotten.
+  Data of the arm again makes it a row again.
+
+Bounds on what the bus can make the view hold: ``MAX_ARMS`` rows, ``MAX_ALARMS`` active
+alarms, ``INBOX_LIMIT`` samples waiting, ``FEED_LIMIT`` transitions in the feed.
 """
 
 from __future__ import annotations
@@ -38,12 +54,26 @@ INBOX_LIMIT = 10_000
 FEED_LIMIT = 12
 #: Arms the view tracks at most (a bound on what the bus can make it hold).
 MAX_ARMS = 1000
+#: Active alarms the view tracks at most (the fleet service has at most 1000 arms of at most
+#: 259 alarms, but anyone on the bus can publish on fleet/alarms); further ones are refused.
+MAX_ALARMS = 10_000
+#: A row with no sample of its arm for this long is shown silent (gateways publish ``link``
+#: once a second for every arm they serve).
+SILENT_AFTER_S = 3.0
+#: A row with no sample for this long and no active alarm is dropped.
+DROP_AFTER_S = 60.0
 REFRESH_S = 0.25
 #: Plain mode: one summary line per arm this often (alarm transitions print at once).
 PLAIN_SUMMARY_S = 5.0
 OPEN_ATTEMPTS = 50
 OPEN_RETRY_S = 0.2
 _EVENT_NAMES: tuple[keys.EventKey, ...] = ("link", "status", "errors", "thermal")
+_MODELS: dict[str, type[payloads.Sample]] = {
+    "link": payloads.Link,
+    "status": payloads.Status,
+    "errors": payloads.Errors,
+    "thermal": payloads.Thermal,
+}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -62,23 +92,46 @@ class ArmRow:
     """What the view knows of one arm."""
 
     arm: str
+    #: when the row was made (the board's clock)
+    created: float = 0.0
+    #: when the last gateway sample of the arm came (the board's clock); None: none yet
+    last_data: float | None = None
     link: payloads.Link | None = None
     status: str | None = None
     errors: list[payloads.ErrorEntry] = field(default_factory=list)
     thermal: payloads.Thermal | None = None
 
+    def quiet_s(self, now: float) -> float:
+        """Seconds without a gateway sample of the arm (since the row was made if none)."""
+        return now - (self.last_data if self.last_data is not None else self.created)
+
+    def push_text(self, now: float) -> str:
+        """The push state, unless the gateways say nothing of the arm (``silent``)."""
+        if self.last_data is None:
+            return "no data"
+        quiet = self.quiet_s(now)
+        if quiet >= SILENT_AFTER_S:
+            return f"silent {quiet:.0f}s"
+        return self.link.push_state if self.link else "?"
+
 
 @dataclass
 class Board:
-    """The latest of every arm and the alarm feed; fed from decoded samples."""
+    """The latest of every arm and the alarm feed; fed from decoded samples.
+
+    ``clock`` (monotonic seconds) times the samples for ``silent`` and :meth:`expire`.
+    """
 
     prefix: str = ""
+    clock: Callable[[], float] = time.monotonic
     arms: dict[str, ArmRow] = field(default_factory=dict)
     active: dict[str, payloads.AlarmEvent] = field(default_factory=dict)
     feed: collections.deque[payloads.AlarmEvent] = field(
         default_factory=lambda: collections.deque(maxlen=FEED_LIMIT)
     )
     bad_samples: int = 0
+    #: samples of arms and alarms beyond MAX_ARMS / MAX_ALARMS
+    refused: int = 0
 
     def feed_sample(self, key: str, data: bytes) -> payloads.AlarmEvent | None:
         """Take one sample; returns it when it is an alarm transition (for plain mode)."""
@@ -97,28 +150,72 @@ class Board:
     def take_alarm(self, event: payloads.AlarmEvent, *, announce: bool = True) -> None:
         if event.state == "cleared":
             self.active.pop(event.id, None)
+            if (event.detail or {}).get("forgotten_by") is not None:
+                self.forget(event.arm)  # the fleet service forgot the arm: it is gone
+        elif event.id in self.active or len(self.active) < MAX_ALARMS:
+            if self._row(event.arm) is None:
+                return
+            self.active[event.id] = event  # keeps (or makes) the arm's row
         else:
-            self.active[event.id] = event
+            self.refused += 1
+            return
         if announce:
             self.feed.append(event)
 
-    def _take_arm(self, arm: str, name: str, data: bytes) -> None:
+    def forget(self, arm: str) -> None:
+        """Drop the arm's row and its active alarms."""
+        self.arms.pop(arm, None)
+        for alarm_id in [i for i, a in self.active.items() if a.arm == arm]:
+            del self.active[alarm_id]
+
+    def expire(self) -> list[str]:
+        """Drop the rows with no sample for ``DROP_AFTER_S`` and no active alarm; their arms."""
+        now = self.clock()
+        alarmed = {a.arm for a in self.active.values()}
+        gone = [
+            arm
+            for arm, row in self.arms.items()
+            if arm not in alarmed and row.quiet_s(now) >= DROP_AFTER_S
+        ]
+        for arm in gone:
+            del self.arms[arm]
+        return gone
+
+    def _row(self, arm: str) -> ArmRow | None:
         row = self.arms.get(arm)
         if row is None:
             if len(self.arms) >= MAX_ARMS:
-                return
-            row = self.arms[arm] = ArmRow(arm)
-        if name == "link":
-            row.link = payloads.Link.decode(data)
-        elif name == "status":
-            row.status = payloads.Status.decode(data).status
-        elif name == "errors":
-            row.errors = payloads.Errors.decode(data).errors
-        elif name == "thermal":
-            row.thermal = payloads.Thermal.decode(data)
+                self.refused += 1
+                return None
+            row = self.arms[arm] = ArmRow(arm, created=self.clock())
+        return row
+
+    def _take_arm(self, arm: str, name: str, data: bytes) -> None:
+        model = _MODELS.get(name)
+        if model is None:
+            return
+        message = model.decode(data)  # a sample that does not decode is not a sign of life
+        row = self._row(arm)
+        if row is None:
+            return
+        row.last_data = self.clock()
+        if isinstance(message, payloads.Link):
+            row.link = message
+        elif isinstance(message, payloads.Status):
+            row.status = message.status
+        elif isinstance(message, payloads.Errors):
+            row.errors = message.errors
+        elif isinstance(message, payloads.Thermal):
+            row.thermal = message
 
     def alarms_of(self, arm: str) -> list[payloads.AlarmEvent]:
         return [a for a in self.active.values() if a.arm == arm]
+
+    def alarms_by_arm(self) -> dict[str, list[payloads.AlarmEvent]]:
+        found: dict[str, list[payloads.AlarmEvent]] = {}
+        for alarm in self.active.values():
+            found.setdefault(alarm.arm, []).append(alarm)
+        return found
 
 
 # --- what a row says -----------------------------------------------------------------------
@@ -152,14 +249,30 @@ def event_line(event: payloads.AlarmEvent) -> str:
     who = f" by {event.acked_by}" if event.state == "acknowledged" and event.acked_by else ""
     return (
         f"{_clock(at)} {event.state.upper():12} {event.arm} {event.kind}{joint}{code} "
-        f"[{event.severity}] {event.text}{who}"
+        f"[{event.severity}] {event_text(event)}{who}"
     )
 
 
-def summary_line(row: ArmRow, alarms: list[payloads.AlarmEvent]) -> str:
-    link = row.link
-    push = link.push_state if link else "?"
-    rate = f"{link.rate_hz:.0f}Hz" if link else "-"
+def event_text(event: payloads.AlarmEvent) -> str:
+    """The alarm's text, and why it cleared when not by its condition (e.g. a forget)."""
+    because = (event.detail or {}).get("cleared_because") if event.state == "cleared" else None
+    return f"{event.text} ({because})" if because else event.text
+
+
+def rate_text(row: ArmRow, now: float, unit: str = "/s") -> str:
+    """The push rate, while the gateways still say something of the arm."""
+    if row.link is None or row.quiet_s(now) >= SILENT_AFTER_S:
+        return "-"
+    return f"{row.link.rate_hz:.0f}{unit}"
+
+
+def summary_line(
+    row: ArmRow, alarms: list[payloads.AlarmEvent], *, now: float | None = None
+) -> str:
+    """One plain line of a row; ``now`` on the board's clock (default: monotonic now)."""
+    now = time.monotonic() if now is None else now
+    push = row.push_text(now)
+    rate = rate_text(row, now, "Hz")
     return (
         f"{row.arm}: status {row.status or '-'}, push {push} {rate}, hottest "
         f"{hottest_text(row)}, errors {errors_text(row)}, alarms {alarms_text(alarms)}"
@@ -189,16 +302,17 @@ def render(board: Board) -> Any:
     arms = Table(title="Arms", expand=True)
     for column in ("arm", "status", "push", "rate", "hottest", "errors", "alarms"):
         arms.add_column(column)
+    now = board.clock()
+    alarmed = board.alarms_by_arm()
     for arm, row in sorted(board.arms.items()):
-        link = row.link
-        push = link.push_state if link else "?"
+        push = row.push_text(now)
         style = "green" if push == "streaming" else "yellow" if push == "configuring" else "red"
-        alarms = board.alarms_of(arm)
+        alarms = alarmed.get(arm, [])
         arms.add_row(
             arm,
             row.status or "-",
             f"[{style}]{push}[/]",
-            f"{link.rate_hz:.0f}/s" if link else "-",
+            rate_text(row, now),
             hottest_text(row),
             errors_text(row),
             f"[red]{alarms_text(alarms)}[/]" if alarms else "none",
@@ -215,7 +329,7 @@ def render(board: Board) -> Any:
             event.arm,
             event.kind + joint,
             event.severity,
-            event.text,
+            event_text(event),
         )
     return Group(arms, feed)
 
@@ -313,6 +427,7 @@ def view_loop(
             time.sleep(REFRESH_S)
             for key, data in inbox.drain():
                 board.feed_sample(key, data)
+            board.expire()
             live.update(render(board))
 
 
@@ -323,11 +438,19 @@ def _plain_loop(board: Board, inbox: Inbox, *, out: TextIO, until: Callable[[], 
             event = board.feed_sample(key, data)
             if event is not None:
                 print(event_line(event), file=out, flush=True)
+        for arm in board.expire():
+            print(
+                f"{arm}: removed (no data for {DROP_AFTER_S:.0f} s, no active alarm)",
+                file=out,
+                flush=True,
+            )
         now = time.monotonic()
         if now >= next_summary:
             next_summary = now + PLAIN_SUMMARY_S
+            alarmed = board.alarms_by_arm()
+            at = board.clock()
             for arm, row in sorted(board.arms.items()):
-                print(summary_line(row, board.alarms_of(arm)), file=out, flush=True)
+                print(summary_line(row, alarmed.get(arm, []), now=at), file=out, flush=True)
         time.sleep(REFRESH_S)
 
 

@@ -2,14 +2,21 @@
 
 from __future__ import annotations
 
+import json
 import subprocess
 import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
+import pytest
+import zenoh
+from fleet_support import SyntheticArms, fleet_config, forget, wait_until
 from gateway_support import ARMADA, free_tcp_port, gateway_config, wait_for, zenoh_client
 
-from armada import keys, payloads
-from armada.watch import Board, event_line, render, summary_line
+from armada import keys, payloads, watch
+from armada.watch import Board, Inbox, event_line, render, summary_line, watching
+from fleet.service import FleetThread
 from gateway.app import GatewayThread
 from simulator import ArmSpec, SimulatorThread
 
@@ -95,3 +102,179 @@ def test_the_terminal_view_renders_every_column() -> None:
     text = console.export_text()
     assert "streaming" in text and "J2 61.5°C" in text and "collision detected" in text
     assert "J2 61.5°C" in summary_line(board.arms["a1"], board.alarms_of("a1"))
+
+
+# --- which arms have a row ------------------------------------------------------------------
+
+
+class Clock:
+    def __init__(self) -> None:
+        self.now = 1000.0
+
+    def __call__(self) -> float:
+        return self.now
+
+
+def link(arm: str, push_state: payloads.PushState = "streaming") -> bytes:
+    return payloads.Link(
+        arm=arm,
+        ts=1.0,
+        seq=5,
+        push_state=push_state,
+        controller_connected=True,
+        push_target="127.0.0.1:1",
+        last_datagram_ts=1.0,
+        rate_hz=200.0,
+        datagrams=5,
+        decode_errors=0,
+        decode_errors_by_reason={},
+        rejected=0,
+        reassertions=0,
+        reassertions_by_reason={},
+        takeovers=0,
+    ).encode()
+
+
+def text_of(board: Board) -> str:
+    from rich.console import Console
+
+    console = Console(record=True, width=200)
+    console.print(render(board))
+    return console.export_text()
+
+
+def test_a_silent_arm_is_shown_silent_and_kept_while_it_has_an_active_alarm() -> None:
+    clock = Clock()
+    board = Board(clock=clock)
+    board.feed_sample(keys.arm_key("a1", "link"), link("a1"))
+    row = board.arms["a1"]
+    assert row.push_text(clock.now) == "streaming"
+    clock.now += watch.SILENT_AFTER_S + 2  # the gateway says nothing of the arm any more
+    assert row.push_text(clock.now) == "silent 5s"
+    assert "push silent 5s -," in summary_line(row, [], now=clock.now)  # and no stale rate
+    assert "silent 5s" in text_of(board) and "200/s" not in text_of(board)
+    offline = alarm(id="a1-off", kind="arm_offline", code=None, hex=None, text="no data")
+    board.feed_sample(keys.fleet_alarm_key("a1", "arm_offline"), offline.encode())
+    clock.now += watch.DROP_AFTER_S * 10
+    assert board.expire() == [] and "a1" in board.arms  # an operator still needs it
+    cleared = alarm("cleared", id="a1-off", kind="arm_offline", code=None, hex=None, text="x")
+    board.feed_sample(keys.fleet_alarm_key("a1", "arm_offline"), cleared.encode())
+    assert "a1" in board.arms  # a clear by its condition is not a forget
+    assert board.expire() == ["a1"] and board.arms == {}  # silent, nothing active: gone
+    board.feed_sample(keys.arm_key("a1", "link"), link("a1"))  # data again: a row again
+    assert board.arms["a1"].push_text(clock.now) == "streaming"
+
+
+def test_a_silent_arm_without_alarms_goes_after_drop_after_and_a_live_one_stays() -> None:
+    clock = Clock()
+    board = Board(clock=clock)
+    board.feed_sample(keys.arm_key("a1", "link"), link("a1", "down"))
+    board.feed_sample(keys.arm_key("a2", "link"), link("a2"))
+    clock.now += watch.DROP_AFTER_S - 1
+    board.feed_sample(keys.arm_key("a1", "link"), link("a1", "down"))  # served, though down
+    assert board.expire() == []
+    clock.now += 1
+    assert board.expire() == ["a2"] and list(board.arms) == ["a1"]
+    assert board.arms["a1"].push_text(clock.now) == "down"
+    board.feed_sample(keys.arm_key("a3", "status"), b"{not json")  # no sign of life
+    assert "a3" not in board.arms and board.bad_samples == 1
+
+
+def test_a_forgotten_arm_goes_at_once_with_its_alarms() -> None:
+    clock = Clock()
+    board = Board(clock=clock)
+    for arm in ("a1", "a2"):
+        board.feed_sample(keys.arm_key(arm, "link"), link(arm))
+    for arm, kind in (("a1", "arm_error"), ("a1", "arm_offline"), ("a2", "arm_error")):
+        event = alarm(id=f"{arm}-{kind}", arm=arm, kind=kind)
+        board.feed_sample(keys.fleet_alarm_key(arm, kind), event.encode())
+    because = {"cleared_because": "arm forgotten by alice: retired", "forgotten_by": "alice"}
+    first = alarm("cleared", id="a1-arm_error", cleared_at=1_800_000_009.0, detail=because)
+    board.feed_sample(keys.fleet_alarm_key("a1", "arm_error"), first.encode())
+    assert list(board.arms) == ["a2"] and list(board.active) == ["a2-arm_error"]
+    again = alarm("cleared", id="a1-arm_offline", kind="arm_offline", detail=because)
+    board.feed_sample(keys.fleet_alarm_key("a1", "arm_offline"), again.encode())
+    assert list(board.arms) == ["a2"]  # the forget's other clears make nothing
+    assert event_line(first).endswith("collision detected (arm forgotten by alice: retired)")
+    assert "arm forgotten by alice" in text_of(board)
+
+
+def test_an_alarm_of_an_arm_no_gateway_serves_has_a_row() -> None:
+    board = Board(clock=Clock())
+    board.take_alarm(alarm(arm="g1", kind="arm_offline"), announce=False)  # from fleet/alarms
+    assert board.arms["g1"].push_text(board.clock()) == "no data"
+    assert "g1" in text_of(board) and "no data" in text_of(board)
+
+
+def test_rows_and_alarms_are_bounded(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(watch, "MAX_ARMS", 2)
+    monkeypatch.setattr(watch, "MAX_ALARMS", 3)
+    board = Board(clock=Clock())
+    for arm in ("a1", "a2", "a3"):
+        board.feed_sample(keys.arm_key(arm, "link"), link(arm))
+    assert list(board.arms) == ["a1", "a2"]
+    board.take_alarm(alarm(arm="a3", id="x"))  # no row for it: not tracked
+    for n in range(5):
+        board.take_alarm(alarm(arm="a1", id=f"a1-{n}"))
+    assert list(board.active) == ["a1-0", "a1-1", "a1-2"]
+    board.take_alarm(alarm("acknowledged", arm="a1", id="a1-2"))  # a known one still updates
+    assert board.active["a1-2"].state == "acknowledged"
+    assert board.refused == 4
+
+
+# --- end to end: an arm dropped by its gateway, then forgotten by the fleet service ----------
+
+
+def peer_conf(*, listen: list[str] = [], connect: list[str] = []) -> zenoh.Config:  # noqa: B006
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("listen/endpoints", json.dumps(listen))
+    conf.insert_json5("connect/endpoints", json.dumps(connect))
+    return conf
+
+
+@contextmanager
+def peer(**endpoints: list[str]) -> Iterator[zenoh.Session]:
+    session = zenoh.open(peer_conf(**endpoints))
+    try:
+        yield session
+    finally:
+        session.close()
+
+
+def test_the_board_drops_an_arm_once_the_fleet_service_forgets_it(tmp_path: Path) -> None:
+    bus = f"tcp/127.0.0.1:{free_tcp_port()}"
+    fleet_at = f"tcp/127.0.0.1:{free_tcp_port()}"
+    config = fleet_config(
+        tmp_path / "journal.sqlite3", mode="peer", listen=[fleet_at], connect=[bus]
+    )
+    board = Board()
+    inbox = Inbox()
+
+    def board_has(predicate: Callable[[], object]) -> bool:
+        for key, data in inbox.drain():
+            board.feed_sample(key, data)
+        return bool(predicate())
+
+    with (
+        peer(listen=[bus]) as gateway_side,
+        SyntheticArms(gateway_side, ["w2"], period_s=0.5),
+        FleetThread(config),
+        peer(connect=[bus, fleet_at]) as viewer,
+        watching(viewer, board, inbox),
+    ):
+        with SyntheticArms(gateway_side, ["w1"], period_s=0.5):
+            wait_until(lambda: board_has(lambda: {"w1", "w2"} <= set(board.arms)))
+        # w1's gateway no longer serves it: its stream stops, its token goes, and the
+        # fleet service raises arm_offline; the board keeps the row for that alarm
+        wait_until(
+            lambda: board_has(lambda: board.alarms_of("w1")), what="w1's arm_offline on the board"
+        )
+        assert [a.kind for a in board.alarms_of("w1")] == ["arm_offline"]
+        assert "w1" in board.arms
+        (reply,) = forget(viewer, "arm=w1;by=alice;reason=retired")
+        assert reply.ok and [e.kind for e in reply.cleared] == ["arm_offline"]
+        wait_until(lambda: board_has(lambda: "w1" not in board.arms), what="w1's row to go")
+        assert board.alarms_of("w1") == []
+        assert board.arms["w2"].push_text(board.clock()) == "streaming"
