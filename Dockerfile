@@ -5,18 +5,29 @@
 #   docker build -t armada-telemetry .
 #   docker run --rm armada-telemetry armada --help
 
-# --- build: the wheel of this package and of its dependencies ---------------------------
+# --- build: the wheels of this package (its hot path compiled) and of its dependencies ---
 FROM python:3.11-slim-bookworm AS build
 ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1
+# A C compiler and mypy's mypyc compile the hot path into the wheel (setup.py,
+# armada/native.py); they stay in this stage.
+RUN apt-get update \
+    && apt-get install -y --no-install-recommends gcc libc6-dev \
+    && rm -rf /var/lib/apt/lists/*
+RUN pip install "setuptools>=70.1" "mypy==2.4.1"
 WORKDIR /src
-COPY pyproject.toml README.md ./
+COPY pyproject.toml README.md setup.py ./
 COPY armada ./armada
 COPY gateway ./gateway
 COPY fleet ./fleet
 COPY simulator ./simulator
 # config/ ships in the wheel as armada.config (pyproject.toml [tool.setuptools])
 COPY config ./config
-RUN pip wheel --wheel-dir /wheels .
+# The dependencies' wheels, installed here too: mypyc type-checks the modules it compiles
+# against them. Then this package's wheel again, compiled (a failed compile fails the build).
+RUN pip wheel --wheel-dir /wheels . \
+    && pip install --no-index --find-links=/wheels armada-telemetry \
+    && rm /wheels/armada_telemetry-*.whl \
+    && ARMADA_COMPILE=1 pip wheel --no-deps --no-build-isolation --wheel-dir /wheels .
 
 # --- run: the wheels installed, no build tools, an unprivileged user ---------------------
 FROM python:3.11-slim-bookworm

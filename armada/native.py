@@ -8,13 +8,18 @@ that Python imports in place of the ``.py`` files beside them; the source stays 
 truth and nothing else changes. At 50 arms the gateway takes about a sixth less CPU per
 datagram compiled with every key subscribed, a tenth with joints only (docs/benchmarks.md,
 "The compiled hot path"). Building needs a C compiler and Python's headers; without
-them, or from a wheel (which ships the ``.py`` files only), the same modules run
-interpreted, and the gateway says which at start.
+them, and from a plain wheel (``.py`` files only), the same modules run interpreted, and
+the gateway says which at start.
 
 A compiled module is built from one version of its source: ``build/native.json`` keeps
 the SHA-256 of each source that was compiled. A module whose source changed since is
 *stale* (Python would still import the old extension): ``status`` says so, the gateway
 warns, the test suite refuses to run, and ``build`` compiles it again.
+
+A wheel carries the same modules compiled when it is built with ``ARMADA_COMPILE=1``
+(``setup.py``; the Docker image is built so), with its own record beside this file
+(``native-build.json``, written by ``write_packaged_manifest``); ``status`` reads that
+record in an installed package and ``build`` leaves an installed package alone.
 """
 
 from __future__ import annotations
@@ -35,6 +40,8 @@ COMPILED_MODULES = ("armada.protocol.decode", "gateway.payloads")
 #: The project root (the directory of the ``armada`` package): sources are found from it.
 ROOT = Path(__file__).resolve().parents[1]
 MANIFEST = ROOT / "build" / "native.json"
+#: The record of a wheel built compiled (setup.py), inside the installed package.
+PACKAGED_MANIFEST = Path(__file__).with_name("native-build.json")
 #: A compile of one module takes about 10 s; this bounds a stuck compiler.
 BUILD_TIMEOUT_S = 600.0
 
@@ -77,8 +84,14 @@ def _manifest(path: Path) -> dict[str, str]:
     return {str(k): str(v) for k, v in loaded.items()}
 
 
-def module_status(name: str, manifest: Path = MANIFEST) -> ModuleStatus:
+def manifest_path() -> Path:
+    """Where this package's build is recorded: a compiled wheel's record, else the tree's."""
+    return PACKAGED_MANIFEST if PACKAGED_MANIFEST.is_file() else MANIFEST
+
+
+def module_status(name: str, manifest: Path | None = None) -> ModuleStatus:
     """What ``import name`` loads: the compiled extension, the source, or a stale build."""
+    manifest = manifest_path() if manifest is None else manifest
     spec = importlib.util.find_spec(name)
     origin = spec.origin if spec is not None else None
     if origin is None or not origin.endswith(tuple(importlib.machinery.EXTENSION_SUFFIXES)):
@@ -92,7 +105,7 @@ def module_status(name: str, manifest: Path = MANIFEST) -> ModuleStatus:
     return ModuleStatus(name, "compiled", "mypyc")
 
 
-def status(manifest: Path = MANIFEST) -> list[ModuleStatus]:
+def status(manifest: Path | None = None) -> list[ModuleStatus]:
     return [module_status(name, manifest) for name in COMPILED_MODULES]
 
 
@@ -105,7 +118,17 @@ def describe(found: list[ModuleStatus]) -> str:
 
 
 def build(manifest: Path = MANIFEST, *, force: bool = False) -> int:
-    """Compile every module that is not compiled from its current source; 0 when all are."""
+    """Compile every module that is not compiled from its current source; 0 when all are.
+
+    In place, in a source tree only: an installed wheel says what it carries (``status``).
+    """
+    if PACKAGED_MANIFEST.is_file():
+        print(
+            "armada.native: an installed wheel, compiled when it was built; not rebuilt "
+            "in place (build a wheel with ARMADA_COMPILE=1 instead)",
+            file=sys.stderr,
+        )
+        return 0 if all(m.state == "compiled" for m in status()) else 1
     recorded = _manifest(manifest)
     for name in [n for n in recorded if n not in COMPILED_MODULES]:  # compiled no more
         for old in extensions_of(name):
@@ -143,6 +166,14 @@ def build(manifest: Path = MANIFEST, *, force: bool = False) -> int:
         recorded[name] = wanted
         _write(manifest, recorded)
     return 1 if failed else 0
+
+
+def write_packaged_manifest(build_lib: Path) -> Path:
+    """Record, in a wheel's build directory, the sources its compiled modules come from."""
+    recorded = {name: digest(source_of(name)) for name in COMPILED_MODULES}
+    target = build_lib / "armada" / PACKAGED_MANIFEST.name
+    _write(target, recorded)
+    return target
 
 
 def _write(manifest: Path, recorded: dict[str, str]) -> None:

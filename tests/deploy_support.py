@@ -7,6 +7,7 @@ tests/test_stack_topology.py (the same topology run as processes).
 from __future__ import annotations
 
 import json
+import re
 import shlex
 import tomllib
 from pathlib import Path
@@ -86,3 +87,36 @@ def dashboard_expressions(name: str) -> list[tuple[str, str]]:
 
 def rule_expressions() -> list[tuple[str, str]]:
     return [(rule.get("alert") or rule["record"], rule["expr"]) for rule in rule_list()]
+
+
+def dockerfile_instructions() -> list[tuple[str, str]]:
+    """(INSTRUCTION, arguments) of every line of the Dockerfile, every stage in order."""
+    text = (REPO / "Dockerfile").read_text()
+    logical = re.sub(r"\\\n", " ", text)
+    found = []
+    for raw in logical.splitlines():
+        line = raw.strip()
+        if line and not line.startswith("#"):
+            instruction, _, rest = line.partition(" ")
+            found.append((instruction.upper(), rest.strip()))
+    return found
+
+
+def dockerfile_stages() -> list[list[tuple[str, str]]]:
+    """The Dockerfile's instructions by stage, each from its FROM."""
+    stages: list[list[tuple[str, str]]] = []
+    for instruction in dockerfile_instructions():
+        if instruction[0] == "FROM" or not stages:
+            stages.append([])
+        stages[-1].append(instruction)
+    return stages
+
+
+def build_stage_sources() -> list[str]:
+    """What the build stage copies from the context: the package build's inputs."""
+    copied: list[str] = []
+    for name, rest in dockerfile_stages()[0]:
+        if name == "COPY" and "--from" not in rest:
+            *sources, _ = shlex.split(rest)
+            copied.extend(sources)
+    return copied

@@ -48,9 +48,12 @@ from deploy_support import (
     RULES_TEST,
     SERVICES,
     SYSTEMD_UNITS,
+    build_stage_sources,
     command,
     dashboard,
     dashboard_expressions,
+    dockerfile_instructions,
+    dockerfile_stages,
     panels,
     rule_list,
     service,
@@ -279,23 +282,8 @@ def test_services_name_each_others_hosts_and_ports() -> None:
 # --- the image -------------------------------------------------------------------------------
 
 
-def dockerfile_instructions() -> list[tuple[str, str]]:
-    """(INSTRUCTION, arguments) of the Dockerfile's last stage and the stages before."""
-    text = (REPO / "Dockerfile").read_text()
-    logical = re.sub(r"\\\n", " ", text)
-    found = []
-    for raw in logical.splitlines():
-        line = raw.strip()
-        if line and not line.startswith("#"):
-            instruction, _, rest = line.partition(" ")
-            found.append((instruction.upper(), rest.strip()))
-    return found
-
-
 def final_stage() -> list[tuple[str, str]]:
-    instructions = dockerfile_instructions()
-    last_from = max(i for i, (name, _) in enumerate(instructions) if name == "FROM")
-    return instructions[last_from:]
+    return dockerfile_stages()[-1]
 
 
 def dockerfile_env() -> dict[str, str]:
@@ -339,22 +327,37 @@ def dockerignore_allows(path: str) -> bool:
 
 
 def test_the_image_copies_everything_the_package_build_needs() -> None:
-    copied = set()
-    for name, rest in dockerfile_instructions():
-        if name == "COPY" and "--from" not in rest:
-            *sources, _ = shlex.split(rest)
-            copied.update(sources)
+    copied = set(build_stage_sources())
     for source in copied:
         assert (REPO / source).exists(), source
         assert dockerignore_allows(source), f"{source} is not in the build context"
     project = toml(REPO / "pyproject.toml")
     setuptools = project["tool"]["setuptools"]
     package_dirs = setuptools.get("package-dir", {})
-    needed = {project["project"]["readme"], "pyproject.toml"}
+    needed = {project["project"]["readme"], "pyproject.toml", "setup.py"}
     for package in setuptools["packages"]:
         top = package.split(".")[0]
         needed.add(package_dirs.get(package, top).split("/")[0])
     assert needed <= copied, f"not copied into the build stage: {needed - copied}"
+
+
+def test_the_image_runs_the_hot_path_compiled_and_keeps_no_compiler() -> None:
+    """The build stage compiles the wheel (setup.py, ARMADA_COMPILE=1; what that wheel
+    holds is tests/test_native.py), the image installs it, and the compiler stays behind."""
+    build, *_, final = dockerfile_stages()
+    build_runs = " ".join(rest for name, rest in build if name == "RUN")
+    assert re.search(r"apt-get install [^&]*\bgcc\b", build_runs), build_runs
+    assert re.search(r"pip install [^&]*\bmypy==", build_runs), "mypyc, pinned"
+    compiled = re.search(r"ARMADA_COMPILE=1 pip wheel ([^&]*)", build_runs)
+    assert compiled, build_runs
+    assert "--no-build-isolation" in compiled.group(1).split()
+    assert build_runs.index("rm /wheels/armada_telemetry-") < compiled.start()
+    final_runs = " ".join(rest for name, rest in final if name == "RUN")
+    assert "gcc" not in final_runs and "mypy" not in final_runs
+    assert "pip install --no-index --find-links=/wheels armada-telemetry" in final_runs
+    assert dockerignore_allows("setup.py")
+    ignored = (REPO / ".dockerignore").read_text().splitlines()
+    assert "**/*.so" in ignored, "a tree's own compiled modules stay out of the image"
 
 
 class _OneGauge(Collector):

@@ -3,6 +3,10 @@
 The differential tests compare each compiled module with its own source run interpreted
 (loaded under another name from the same ``.py`` file): every decision and reason of the
 decoder, and every payload byte, on the fixture datagrams and on generated ones.
+
+The wheel tests build this package's wheel the way the Docker image's build stage does
+(from what it copies, ``setup.py`` with ``ARMADA_COMPILE=1``), install it apart from the
+source tree, and ask it what it runs.
 """
 
 from __future__ import annotations
@@ -11,6 +15,8 @@ import importlib.machinery
 import importlib.util
 import json
 import os
+import shutil
+import subprocess
 import sys
 import types
 from pathlib import Path
@@ -19,6 +25,7 @@ from typing import Any
 import pytest
 from datagram_strategies import any_datagram, encode
 from datagram_support import DATA
+from deploy_support import REPO, build_stage_sources
 from hypothesis import HealthCheck, given, settings
 
 from armada import keys, native
@@ -118,3 +125,127 @@ def test_compiled_and_interpreted_agree_on_the_fixtures(path: Path) -> None:
 @given(doc=any_datagram)
 def test_compiled_and_interpreted_agree_on_generated_datagrams(doc: object) -> None:
     assert_same(encode(doc))
+
+
+# --- the wheel ---------------------------------------------------------------------------
+
+PIP = (sys.executable, "-m", "pip")
+#: As the image's build stage builds this package: with what is installed, offline.
+WHEEL_OPTIONS = ("--no-deps", "--no-build-isolation", "--no-index")
+#: What the installed package is asked, run apart from the source tree.
+_ASK_INSTALLED = """
+import json, sys
+from pathlib import Path
+from armada import keys, native
+from armada.protocol import decode
+from gateway import payloads
+state = decode.decode_datagram(Path(sys.argv[1]).read_bytes())
+built = payloads.DatagramPayloads("a1", state, 1.5, 7, b'"dof":7', b'{"ok":true,"errors":[]}')
+print(json.dumps({
+    "status": [[m.name, m.state] for m in native.status()],
+    "describe": native.describe(native.status()),
+    "decode": decode.__file__,
+    "payloads": {key: (built.payload(key) or b"").decode() for key in keys.TELEMETRY_KEYS},
+}))
+"""
+
+
+def build_wheel(tmp_path: Path, *, compiled: bool) -> Path:
+    """The wheel built from a copy of the image's build inputs (no leftover extension)."""
+    source = tmp_path / "src"
+    for name in build_stage_sources():
+        if (REPO / name).is_dir():
+            ignore = shutil.ignore_patterns("*.so", "__pycache__", "*.sqlite3*")
+            shutil.copytree(REPO / name, source / name, ignore=ignore)
+        else:
+            source.mkdir(exist_ok=True)
+            shutil.copy2(REPO / name, source / name)
+    env = {k: v for k, v in os.environ.items() if k != "ARMADA_COMPILE"}
+    if compiled:
+        env["ARMADA_COMPILE"] = "1"
+    out = tmp_path / "wheels"
+    done = subprocess.run(
+        [*PIP, "wheel", *WHEEL_OPTIONS, "--wheel-dir", str(out), str(source)],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+        check=False,
+    )
+    assert done.returncode == 0, (done.stdout + done.stderr)[-3000:]
+    (wheel,) = out.glob("armada_telemetry-*.whl")
+    return wheel
+
+
+def ask_installed(wheel: Path, tmp_path: Path) -> dict[str, Any]:
+    site = tmp_path / "site"
+    subprocess.run(
+        [*PIP, "install", "--no-deps", "--no-index", "--target", str(site), str(wheel)],
+        capture_output=True,
+        timeout=300,
+        check=True,
+    )
+    done = subprocess.run(
+        [sys.executable, "-c", _ASK_INSTALLED, str(DATA / "current-7dof-plus.json")],
+        env={**os.environ, "PYTHONPATH": str(site)},
+        cwd=tmp_path,  # not the source tree
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=False,
+    )
+    assert done.returncode == 0, done.stderr[-3000:]
+    answer: dict[str, Any] = json.loads(done.stdout)
+    assert Path(answer["decode"]).is_relative_to(site), "imported from the source tree"
+    return answer
+
+
+def expected_payloads() -> dict[str, str]:
+    state = decode.decode_datagram((DATA / "current-7dof-plus.json").read_bytes())
+    built = payloads.DatagramPayloads("a1", state, 1.5, 7, b'"dof":7', b'{"ok":true,"errors":[]}')
+    return {key: (built.payload(key) or b"").decode() for key in keys.TELEMETRY_KEYS}
+
+
+def require_compiler() -> None:
+    if shutil.which("cc") or shutil.which("gcc"):
+        return
+    if CI:
+        pytest.fail("no C compiler: ./dev setup needs one to compile the hot path")
+    pytest.skip("no C compiler")
+
+
+@pytest.mark.timeout(900)
+def test_a_wheel_built_with_armada_compile_runs_the_hot_path_compiled(tmp_path: Path) -> None:
+    require_compiler()
+    wheel = build_wheel(tmp_path, compiled=True)
+    assert not wheel.name.endswith("-none-any.whl"), wheel.name  # a platform wheel
+    answer = ask_installed(wheel, tmp_path)
+    assert answer["status"] == [[name, "compiled"] for name in native.COMPILED_MODULES]
+    assert answer["describe"].startswith("compiled (mypyc): ")
+    assert answer["decode"].endswith(tuple(importlib.machinery.EXTENSION_SUFFIXES))
+    assert answer["payloads"] == expected_payloads()
+
+
+@pytest.mark.timeout(600)
+def test_a_plain_wheel_runs_the_same_modules_interpreted(tmp_path: Path) -> None:
+    wheel = build_wheel(tmp_path, compiled=False)
+    assert wheel.name.endswith("-py3-none-any.whl"), wheel.name
+    answer = ask_installed(wheel, tmp_path)
+    assert answer["status"] == [[name, "interpreted"] for name in native.COMPILED_MODULES]
+    assert answer["decode"].endswith(".py")
+    assert answer["payloads"] == expected_payloads()
+
+
+def test_armada_compile_takes_1_or_0_and_refuses_anything_else() -> None:
+    env = {**os.environ, "ARMADA_COMPILE": "yes"}
+    done = subprocess.run(
+        [sys.executable, "setup.py", "--name"],
+        cwd=REPO,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+    )
+    assert done.returncode != 0
+    assert "ARMADA_COMPILE='yes': expected 1" in done.stderr
