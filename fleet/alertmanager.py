@@ -109,8 +109,13 @@ class _Item:
     held: bool
 
 
-def alert_labels(event: AlarmEvent, fleet_id: str) -> dict[str, str]:
-    """The alert's identity: the same for every transition of one alarm."""
+def alert_labels(event: AlarmEvent, fleet_id: str, key_prefix: str = "") -> dict[str, str]:
+    """The alert's identity: the same for every transition of one alarm.
+
+    ``key_prefix`` (the service's ``[zenoh] key_prefix``, left out when empty) with ``arm``
+    names the arm across sites: the shipped inhibit rules match on both, so one site's
+    offline arm does not silence another site's arm of the same id.
+    """
     labels = {
         "alertname": ALERT_NAMES[event.kind],
         "arm": event.arm,
@@ -119,6 +124,8 @@ def alert_labels(event: AlarmEvent, fleet_id: str) -> dict[str, str]:
         "fleet": fleet_id,
         "alarm_id": event.id,
     }
+    if key_prefix:
+        labels["key_prefix"] = key_prefix
     if event.code is not None:
         labels["code"] = str(event.code)
     if event.joint is not None:
@@ -180,6 +187,7 @@ class AlertmanagerNotifier:
         *,
         url: str,
         fleet_id: str,
+        key_prefix: str = "",
         resend_interval_s: float = 60.0,
         timeout_s: float = 5.0,
         queue_limit: int = 10000,
@@ -198,6 +206,7 @@ class AlertmanagerNotifier:
         self._alerts_url = base + ALERTS_PATH
         self._status_url = base + STATUS_PATH
         self._fleet_id = fleet_id
+        self._key_prefix = key_prefix
         self._resend_interval_s = resend_interval_s
         self._timeout_s = timeout_s
         self._queue_limit = queue_limit
@@ -298,7 +307,7 @@ class AlertmanagerNotifier:
             self._counts["ignored"] += 1
             return False
         entry = self._firing.pop(alarm_id, None) or self._resolving.pop(alarm_id, None)
-        labels = alert_labels(event, self._fleet_id)
+        labels = alert_labels(event, self._fleet_id, self._key_prefix)
         if entry is None:
             entry = _Entry(event=event, labels=labels)
         else:

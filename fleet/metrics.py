@@ -12,6 +12,7 @@ Metrics (all documented in docs/fleet.md, section Metrics):
     armada_fleet_arms                                arms the service knows
     armada_fleet_arms_online                         of them, online
     armada_fleet_arm_watched{arm}                    1 per arm it knows and can alarm on
+    armada_fleet_arm_online{arm}                     per arm it knows: 1 online, 0 offline
     armada_fleet_alarm_transitions_total{kind,state} transitions since start
     armada_fleet_bad_payloads_total{key}             payloads that did not decode
     armada_fleet_journal_up                          1 while the journal takes writes
@@ -19,6 +20,10 @@ Metrics (all documented in docs/fleet.md, section Metrics):
     armada_fleet_publish_errors_total                failed Zenoh publications
     armada_fleet_refused_total{what}                 what the engine's bounds refused
     armada_fleet_alertmanager_*                      the notifier's health (when configured)
+
+With a ``[zenoh] key_prefix``, every per-arm family also carries ``key_prefix`` (the site
+the arm's id is unique in, as on the fleet service's Alertmanager alerts); without one the
+label is left out, so a single site's series are as before.
 """
 
 from __future__ import annotations
@@ -55,6 +60,8 @@ class FleetSnapshot:
     #: what the engine's bounds refused: "arm" (messages of an untracked arm), "alarm"
     refused: Mapping[str, int] = field(default_factory=dict)
     alertmanager: AlertmanagerHealth | None = None
+    #: the service's ``[zenoh] key_prefix``: a label of every per-arm family when not empty
+    key_prefix: str = ""
 
 
 class FleetCollector(Collector):
@@ -77,15 +84,17 @@ class FleetCollector(Collector):
 
 
 def _families(s: FleetSnapshot) -> Iterator[Metric]:
+    # (key_prefix, arm) is an arm's identity across sites; no label for the empty prefix
+    site_labels, site = (["key_prefix"], [s.key_prefix]) if s.key_prefix else ([], [])
     active = GaugeMetricFamily(
         "armada_fleet_alarms_active",
         "Active (raised or acknowledged, not cleared) alarms",
-        labels=["arm", "kind", "severity"],
+        labels=[*site_labels, "arm", "kind", "severity"],
     )
     for (arm, kind, severity), count in sorted(
         Counter((a.arm, a.kind, a.severity) for a in s.active).items()
     ):
-        active.add_metric([arm, kind, severity], count)
+        active.add_metric([*site, arm, kind, severity], count)
     yield active
     arms = GaugeMetricFamily("armada_fleet_arms", "Arms the fleet service knows")
     arms.add_metric([], len(s.arms))
@@ -96,11 +105,19 @@ def _families(s: FleetSnapshot) -> Iterator[Metric]:
     watched = GaugeMetricFamily(
         "armada_fleet_arm_watched",
         "1 for every arm the fleet service knows and alarms on (gone once the arm is forgotten)",
-        labels=["arm"],
+        labels=[*site_labels, "arm"],
     )
     for summary in s.arms:
-        watched.add_metric([summary.arm], 1.0)
+        watched.add_metric([*site, summary.arm], 1.0)
     yield watched
+    arm_online = GaugeMetricFamily(
+        "armada_fleet_arm_online",
+        "Per arm the fleet service knows: 1 while it sees the arm online, 0 while offline",
+        labels=[*site_labels, "arm"],
+    )
+    for summary in s.arms:
+        arm_online.add_metric([*site, summary.arm], 1.0 if summary.online else 0.0)
+    yield arm_online
     transitions = CounterMetricFamily(
         "armada_fleet_alarm_transitions",
         "Alarm transitions committed and published since the service started",

@@ -239,6 +239,7 @@ class FleetService:
                 self._notifier = AlertmanagerNotifier(
                     url=cfg.alertmanager.url,
                     fleet_id=cfg.fleet.id,
+                    key_prefix=self._prefix,
                     resend_interval_s=cfg.alertmanager.resend_interval_s,
                     timeout_s=cfg.alertmanager.timeout_s,
                     queue_limit=cfg.alertmanager.queue_limit,
@@ -633,6 +634,7 @@ class FleetService:
             publish_errors=h.publish_errors,
             refused={"arm": engine.stats.arms_refused, "alarm": engine.stats.alarms_refused},
             alertmanager=None if self._notifier is None else self._notifier.health,
+            key_prefix=self._prefix,
         )
 
 

@@ -285,6 +285,7 @@ def test_metrics_show_active_alarms_arms_and_transitions(stack: Stack) -> None:
     watched = {dict(labels)["arm"] for name, labels in during if name == "armada_fleet_arm_watched"}
     assert watched >= set(ARMS) - {"g1"}  # one series per arm known (g1 may be forgotten)
     assert during[("armada_fleet_arm_watched", (("arm", "m1"),))] == 1
+    assert during[("armada_fleet_arm_online", (("arm", "m1"),))] == 1  # it streams
     stack.inject("m1", {"fault": "clear"})
     stack.watcher.wait_for("m1", "arm_error", "cleared")
     assert ("armada_fleet_alarms_active", active) not in scrape(stack.fleet)
@@ -637,8 +638,11 @@ def test_a_forgotten_arm_stays_forgotten_after_a_restart_until_its_data_comes_ag
     )
     config = write_toml(tmp_path / "fleet.toml", raw)
     session = stack.session
-    watched_f1 = ("armada_fleet_arm_watched", (("arm", "f1"),))
-    watched_f2 = ("armada_fleet_arm_watched", (("arm", "f2"),))
+    # a site's per-arm series carry its key prefix: (key_prefix, arm) is the arm
+    watched_f1 = ("armada_fleet_arm_watched", (("arm", "f1"), ("key_prefix", site)))
+    watched_f2 = ("armada_fleet_arm_watched", (("arm", "f2"), ("key_prefix", site)))
+    online_f1 = ("armada_fleet_arm_online", (("arm", "f1"), ("key_prefix", site)))
+    online_f2 = ("armada_fleet_arm_online", (("arm", "f2"), ("key_prefix", site)))
 
     def metrics() -> dict[tuple[str, tuple[tuple[str, str], ...]], float]:
         body = httpx.get(f"http://127.0.0.1:{metrics_port}/metrics", timeout=5).text
@@ -664,6 +668,7 @@ def test_a_forgotten_arm_stays_forgotten_after_a_restart_until_its_data_comes_ag
             before = metrics()
             assert before[("armada_fleet_arms", ())] == 2
             assert before[watched_f1] == 1  # offline, and still watched: it pages ArmadaArmOffline
+            assert before[online_f1] == 0 and before[online_f2] == 1  # seen offline / online
 
             (reply,) = forget(session, "arm=f1;by=alice;reason=decommissioned", site)
             assert reply.ok and reply.arm == "f1" and reply.warning is None
@@ -676,6 +681,7 @@ def test_a_forgotten_arm_stays_forgotten_after_a_restart_until_its_data_comes_ag
             assert known_arms(session, site) == ["f2"]
             after = metrics()
             assert watched_f1 not in after and after[watched_f2] == 1
+            assert online_f1 not in after and after[online_f2] == 1
             assert after[("armada_fleet_arms", ())] == 1
             assert not [k for k in after if k[0] == "armada_fleet_alarms_active"]
             (again,) = forget(session, "arm=f1;by=alice", site)
