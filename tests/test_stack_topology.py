@@ -39,6 +39,7 @@ from deploy_support import (
     command,
     dashboard_expressions,
     rule_expressions,
+    rule_list,
     toml,
 )
 from fleet_support import ArmadaProcess, RouterProcess
@@ -482,6 +483,14 @@ def test_a_fault_fires_in_alertmanager_and_prometheus_and_resolves(stack: Stack)
     # the fleet service pages: Prometheus' backstop for the same fault stays silent
     assert stack.query("armada_fleet:paging")
     assert not stack.query('ALERTS{alertname="ArmadaArmErrorsActive"}')
+    # and it sees every arm the gateway streams: the per-arm arms_not_seen set is empty
+    (not_seen,) = [
+        rule["expr"]
+        for rule in rule_list()
+        if rule.get("labels", {}).get("problem") == "arms_not_seen"
+    ]
+    assert len(stack.query('armada_fleet_arm_online{job="armada-fleet"} == 1')) == len(ARMS)
+    assert stack.query(not_seen) == []
     # the shipped route notifies the receiver (group_wait 5 s for critical alerts)
     wait_until(
         "the webhook notified",

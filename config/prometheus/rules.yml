@@ -12,8 +12,15 @@
 # so one fault pages once. One arm the fleet service cannot see un-suppresses that arm's
 # backstops only, not every arm's.
 #
-# Labels: `arm` on every per-arm alert (Alertmanager groups and inhibits by it) and
-# `severity` (`critical` or `warning`, routed as the fleet service's alerts are).
+# An arm is (key_prefix, arm): its id is unique only within its site's [zenoh] key_prefix
+# (docs/scale-out.md), so every join between a gateway's arm and the fleet service's is
+# `on (key_prefix, arm)`. The fleet service exports `key_prefix` on its per-arm series
+# itself; a gateway's series get it from the target label of its scrape config
+# (config/prometheus/prometheus.yml). Without a prefix the label is absent on both sides.
+#
+# Labels: `arm` on every per-arm alert, with `key_prefix` where the site has one
+# (Alertmanager groups and inhibits by both), and `severity` (`critical` or `warning`,
+# routed as the fleet service's alerts are).
 # Jobs: `armada-gateway` for the gateways, `armada-fleet` for the fleet service
 # (config/prometheus/prometheus.yml). Checked by `promtool check rules` and exercised by
 # `promtool test rules config/prometheus/rules_test.yml`.
@@ -21,25 +28,28 @@
 groups:
   - name: armada-backstop
     rules:
-      # Per arm: 1 while a fleet service that is up and reaches Alertmanager watches the
-      # arm (armada_fleet_arm_watched, docs/fleet.md "Metrics": the arm is known to it and
-      # it alarms on it, ArmadaArmOffline included); no value for any other arm. An arm's
-      # backstops below fire only while it has no value for that arm.
+      # Per arm (key_prefix, arm): 1 while a fleet service that is up and reaches
+      # Alertmanager watches the arm (armada_fleet_arm_watched, docs/fleet.md "Metrics": the
+      # arm is known to it and it alarms on it, ArmadaArmOffline included); no value for any
+      # other arm. An arm's backstops below fire only while it has no value for that arm.
       - record: armada_fleet:paging
         expr: >-
-          max by (arm) (
+          max by (key_prefix, arm) (
             armada_fleet_arm_watched{job="armada-fleet"} == 1
             and on (instance) (armada_fleet_up{job="armada-fleet"} == 1)
             and on (instance) (armada_fleet_alertmanager_up{job="armada-fleet"} == 1)
           )
 
       # One alert per arm of a gateway Prometheus cannot scrape (the arms it served in the
-      # last 6 h), so that Alertmanager inhibits that arm's fleet alerts; a gateway with no
-      # arm known in that window gets one alert without `arm`.
+      # last 6 h), with the arm's `key_prefix`, so that Alertmanager inhibits that arm's
+      # fleet alerts (and no other site's arm of the same id); a gateway with no arm known
+      # in that window gets one alert without `arm`.
       - alert: ArmadaGatewayDown
         expr: >-
           (
-            max by (job, instance, arm) (last_over_time(armada_arm_info{job="armada-gateway"}[6h]))
+            max by (job, instance, key_prefix, arm) (
+              last_over_time(armada_arm_info{job="armada-gateway"}[6h])
+            )
             unless on (instance) (up{job="armada-gateway"} == 1)
           )
           or on (instance)
@@ -100,27 +110,36 @@ groups:
             Alarm transitions are still published and paged, but not recorded: they are
             lost for `armada alarms` and after a restart.
 
+      # Per arm a gateway streams (armada_arm_up == 1) that no fleet service sees online
+      # (armada_fleet_arm_online == 1 for the same key_prefix and arm), while a fleet
+      # service runs (when none does, ArmadaFleetDown says so). Sets, not counts: an arm
+      # seen that no gateway streams (another prefix, a stale one) hides no other.
       - alert: ArmadaFleetDegraded
         expr: >-
-          sum(armada_fleet_arms_online{job="armada-fleet"})
-          < count(armada_arm_up{job="armada-gateway"} == 1)
+          (
+            armada_arm_up{job="armada-gateway"} == 1
+            unless on (key_prefix, arm) (armada_fleet_arm_online{job="armada-fleet"} == 1)
+          )
+          and on () (armada_fleet_up{job="armada-fleet"} == 1)
         for: 2m
         labels:
           severity: warning
           problem: arms_not_seen
         annotations:
           summary: >-
-            the fleet service sees {{ $value }} arms online, fewer than the gateways stream
+            the fleet service does not see arm {{ $labels.arm }}{{ with $labels.key_prefix }}
+            (key prefix {{ . }}){{ end }}, which gateway {{ $labels.instance }} streams
           description: >-
-            The fleet service does not receive some arms' streams (Zenoh routing, or a
-            [zenoh] key_prefix that differs from the gateway's). The arms it does not
-            watch page through Prometheus' per-arm backstops; those it watches but sees
-            offline page as ArmadaArmOffline.
+            The fleet service does not receive this arm's stream, or sees it offline (Zenoh
+            routing, a [zenoh] key_prefix that differs from the gateway's, or a gateway
+            target in Prometheus without the site's key_prefix label). If it does not watch
+            the arm, the arm pages through Prometheus' per-arm backstops; if it watches it
+            and sees it offline, it pages ArmadaArmOffline.
 
       - alert: ArmadaArmTelemetryStale
         expr: >-
           armada_arm_up{job="armada-gateway"} == 0
-          unless on (arm) armada_fleet:paging
+          unless on (key_prefix, arm) armada_fleet:paging
         for: 1m
         labels:
           severity: critical
@@ -134,7 +153,7 @@ groups:
       - alert: ArmadaArmErrorsActive
         expr: >-
           armada_arm_error_active{job="armada-gateway"} == 1
-          unless on (arm) armada_fleet:paging
+          unless on (key_prefix, arm) armada_fleet:paging
         for: 15s
         labels:
           severity: critical
@@ -151,7 +170,7 @@ groups:
       - alert: ArmadaJointHot
         expr: >-
           armada_joint_temperature_celsius{job="armada-gateway"} >= 70
-          unless on (arm) armada_fleet:paging
+          unless on (key_prefix, arm) armada_fleet:paging
         for: 30s
         keep_firing_for: 1m
         labels:
@@ -165,7 +184,7 @@ groups:
       - alert: ArmadaJointHot
         expr: >-
           armada_joint_temperature_celsius{job="armada-gateway"} >= 60 < 70
-          unless on (arm) armada_fleet:paging
+          unless on (key_prefix, arm) armada_fleet:paging
         for: 30s
         keep_firing_for: 1m
         labels:

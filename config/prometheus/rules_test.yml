@@ -155,13 +155,17 @@ tests:
         values: '1 1 0x18'
       - series: 'armada_fleet_journal_up{job="armada-fleet", instance="fleet:9109"}'
         values: '1 1 0x18'
-      # the gateway streams two arms; the fleet service sees one
+      # the gateway streams two arms; the fleet service sees one online from 30s
       - series: 'armada_fleet_arms_online{job="armada-fleet", instance="fleet:9109"}'
         values: '2 2 1x18'
       - series: 'armada_fleet_arm_watched{job="armada-fleet", instance="fleet:9109", arm="arm1"}'
         values: '1x20'
       - series: 'armada_fleet_arm_watched{job="armada-fleet", instance="fleet:9109", arm="arm2"}'
         values: '1x20'
+      - series: 'armada_fleet_arm_online{job="armada-fleet", instance="fleet:9109", arm="arm1"}'
+        values: '1x20'
+      - series: 'armada_fleet_arm_online{job="armada-fleet", instance="fleet:9109", arm="arm2"}'
+        values: '1 1 0x18'
       - series: 'armada_arm_up{job="armada-gateway", instance="gateway:9108", arm="arm1"}'
         values: '1x20'
       - series: 'armada_arm_up{job="armada-gateway", instance="gateway:9108", arm="arm2"}'
@@ -194,15 +198,19 @@ tests:
                 Alarm transitions are still published and paged, but not recorded: they
                 are lost for `armada alarms` and after a restart.
           - exp_labels:
+              job: armada-gateway
+              instance: gateway:9108
+              arm: arm2
               severity: warning
               problem: arms_not_seen
             exp_annotations:
-              summary: "the fleet service sees 1 arms online, fewer than the gateways stream"
+              summary: "the fleet service does not see arm arm2, which gateway gateway:9108 streams"
               description: >-
-                The fleet service does not receive some arms' streams (Zenoh routing, or a
-                [zenoh] key_prefix that differs from the gateway's). The arms it does not
-                watch page through Prometheus' per-arm backstops; those it watches but sees
-                offline page as ArmadaArmOffline.
+                The fleet service does not receive this arm's stream, or sees it offline
+                (Zenoh routing, a [zenoh] key_prefix that differs from the gateway's, or a
+                gateway target in Prometheus without the site's key_prefix label). If it
+                does not watch the arm, the arm pages through Prometheus' per-arm
+                backstops; if it watches it and sees it offline, it pages ArmadaArmOffline.
     promql_expr_test:
       - expr: armada_fleet:paging
         eval_time: 15s
@@ -214,6 +222,187 @@ tests:
       - expr: armada_fleet:paging # Alertmanager unreachable: no arm is paged for
         eval_time: 1m
         exp_samples: []
+
+  - name: arms_not_seen compares the sets of arms, so an arm seen that no gateway streams hides none
+    interval: 15s
+    input_series:
+      - series: 'up{job="armada-fleet", instance="fleet:9109"}'
+        values: '1x20'
+      - series: 'armada_fleet_up{job="armada-fleet", instance="fleet:9109"}'
+        values: '1x20'
+      - series: 'armada_fleet_alertmanager_up{job="armada-fleet", instance="fleet:9109"}'
+        values: '1x20'
+      - series: 'armada_fleet_journal_up{job="armada-fleet", instance="fleet:9109"}'
+        values: '1x20'
+      # the fleet service sees two arms online, as many as the gateway streams: arm1, and
+      # arm9 that no scraped gateway streams (another site's, or one Prometheus does not
+      # scrape); it does not see arm2
+      - series: 'armada_fleet_arms_online{job="armada-fleet", instance="fleet:9109"}'
+        values: '2x20'
+      - series: 'armada_fleet_arm_watched{job="armada-fleet", instance="fleet:9109", arm="arm1"}'
+        values: '1x20'
+      - series: 'armada_fleet_arm_watched{job="armada-fleet", instance="fleet:9109", arm="arm9"}'
+        values: '1x20'
+      - series: 'armada_fleet_arm_online{job="armada-fleet", instance="fleet:9109", arm="arm1"}'
+        values: '1x20'
+      - series: 'armada_fleet_arm_online{job="armada-fleet", instance="fleet:9109", arm="arm9"}'
+        values: '1x20'
+      - series: 'armada_arm_up{job="armada-gateway", instance="gateway:9108", arm="arm1"}'
+        values: '1x20'
+      - series: 'armada_arm_up{job="armada-gateway", instance="gateway:9108", arm="arm2"}'
+        values: '1x20'
+      # arm3 is configured on the gateway but does not stream: not the fleet service's miss
+      - series: 'armada_arm_up{job="armada-gateway", instance="gateway:9108", arm="arm3"}'
+        values: '0x20'
+    alert_rule_test:
+      - eval_time: 1m45s # pending
+        alertname: ArmadaFleetDegraded
+        exp_alerts: []
+      - eval_time: 3m
+        alertname: ArmadaFleetDegraded
+        exp_alerts:
+          - exp_labels:
+              job: armada-gateway
+              instance: gateway:9108
+              arm: arm2
+              severity: warning
+              problem: arms_not_seen
+            exp_annotations:
+              summary: "the fleet service does not see arm arm2, which gateway gateway:9108 streams"
+              description: >-
+                The fleet service does not receive this arm's stream, or sees it offline
+                (Zenoh routing, a [zenoh] key_prefix that differs from the gateway's, or a
+                gateway target in Prometheus without the site's key_prefix label). If it
+                does not watch the arm, the arm pages through Prometheus' per-arm
+                backstops; if it watches it and sees it offline, it pages ArmadaArmOffline.
+
+  - name: arms_not_seen is silent while no fleet service runs (ArmadaFleetDown says so)
+    interval: 15s
+    input_series:
+      - series: 'up{job="armada-fleet", instance="fleet:9109"}'
+        values: '0x20'
+      - series: 'armada_arm_up{job="armada-gateway", instance="gateway:9108", arm="arm1"}'
+        values: '1x20'
+    alert_rule_test:
+      - eval_time: 4m
+        alertname: ArmadaFleetDegraded
+        exp_alerts: []
+
+  # --- one arm id under two key prefixes (two sites, one Prometheus) ---------------------
+  - name: the same arm id under two key prefixes is two arms for the fleet joins and the backstops
+    interval: 15s
+    input_series:
+      # hall-a's fleet service pages for hall-a's arm1; hall-b's fleet service is not there
+      - series: 'up{job="armada-fleet", instance="fleet-a:9109"}'
+        values: '1x30'
+      - series: 'armada_fleet_up{job="armada-fleet", instance="fleet-a:9109"}'
+        values: '1x30'
+      - series: 'armada_fleet_alertmanager_up{job="armada-fleet", instance="fleet-a:9109"}'
+        values: '1x30'
+      - series: 'armada_fleet_journal_up{job="armada-fleet", instance="fleet-a:9109"}'
+        values: '1x30'
+      - series: 'armada_fleet_arms_online{job="armada-fleet", instance="fleet-a:9109"}'
+        values: '1x30'
+      - series: 'armada_fleet_arm_watched{job="armada-fleet", instance="fleet-a:9109", key_prefix="hall-a", arm="arm1"}'
+        values: '1x30'
+      - series: 'armada_fleet_arm_online{job="armada-fleet", instance="fleet-a:9109", key_prefix="hall-a", arm="arm1"}'
+        values: '1x30'
+      # one gateway per hall, each target labelled with its hall's key_prefix; both arm1
+      # have the same fault and a hot joint. hall-b's gateway goes down at 5m15s.
+      - series: 'up{job="armada-gateway", instance="gw-a:9108", key_prefix="hall-a"}'
+        values: '1x30'
+      - series: 'up{job="armada-gateway", instance="gw-b:9108", key_prefix="hall-b"}'
+        values: '1x20 0x10'
+      - series: 'armada_arm_info{job="armada-gateway", instance="gw-a:9108", key_prefix="hall-a", arm="arm1", host="10.0.1.5", model="RM75-6F", dof="7", firmware_format="current"}'
+        values: '1x30'
+      - series: 'armada_arm_info{job="armada-gateway", instance="gw-b:9108", key_prefix="hall-b", arm="arm1", host="10.0.2.5", model="RM75-6F", dof="7", firmware_format="current"}'
+        values: '1x20 stale'
+      - series: 'armada_arm_up{job="armada-gateway", instance="gw-a:9108", key_prefix="hall-a", arm="arm1"}'
+        values: '1x30'
+      - series: 'armada_arm_up{job="armada-gateway", instance="gw-b:9108", key_prefix="hall-b", arm="arm1"}'
+        values: '1x20 stale'
+      - series: 'armada_arm_error_active{job="armada-gateway", instance="gw-a:9108", key_prefix="hall-a", arm="arm1", source="arm", code="0x100D", text="collision detected"}'
+        values: '1x30'
+      - series: 'armada_arm_error_active{job="armada-gateway", instance="gw-b:9108", key_prefix="hall-b", arm="arm1", source="arm", code="0x100D", text="collision detected"}'
+        values: '1x20 stale'
+      - series: 'armada_joint_temperature_celsius{job="armada-gateway", instance="gw-a:9108", key_prefix="hall-a", arm="arm1", joint="2"}'
+        values: '71x30'
+      - series: 'armada_joint_temperature_celsius{job="armada-gateway", instance="gw-b:9108", key_prefix="hall-b", arm="arm1", joint="2"}'
+        values: '71x20 stale'
+    promql_expr_test:
+      - expr: armada_fleet:paging
+        eval_time: 1m
+        exp_samples:
+          - labels: 'armada_fleet:paging{key_prefix="hall-a", arm="arm1"}'
+            value: 1
+    alert_rule_test:
+      # hall-b's arm1 pages through its backstops; hall-a's (its fleet service pages) not
+      - eval_time: 1m
+        alertname: ArmadaArmErrorsActive
+        exp_alerts:
+          - exp_labels:
+              job: armada-gateway
+              instance: gw-b:9108
+              key_prefix: hall-b
+              arm: arm1
+              source: arm
+              code: "0x100D"
+              text: collision detected
+              severity: critical
+            exp_annotations:
+              summary: "arm arm1 0x100D: collision detected"
+              description: "Active arm fault 0x100D (collision detected), reported by the controller."
+      - eval_time: 1m
+        alertname: ArmadaJointHot
+        exp_alerts:
+          - exp_labels:
+              job: armada-gateway
+              instance: gw-b:9108
+              key_prefix: hall-b
+              arm: arm1
+              joint: "2"
+              severity: critical
+            exp_annotations:
+              summary: "arm arm1 joint 2 at 71.0 °C (critical at 70 °C)"
+              description: "The joint is at or above 70 °C; the controller may stop the arm."
+      # no fleet service sees hall-b's arm1
+      - eval_time: 3m
+        alertname: ArmadaFleetDegraded
+        exp_alerts:
+          - exp_labels:
+              job: armada-gateway
+              instance: gw-b:9108
+              key_prefix: hall-b
+              arm: arm1
+              severity: warning
+              problem: arms_not_seen
+            exp_annotations:
+              summary: >-
+                the fleet service does not see arm arm1 (key prefix hall-b), which gateway
+                gw-b:9108 streams
+              description: >-
+                The fleet service does not receive this arm's stream, or sees it offline
+                (Zenoh routing, a [zenoh] key_prefix that differs from the gateway's, or a
+                gateway target in Prometheus without the site's key_prefix label). If it
+                does not watch the arm, the arm pages through Prometheus' per-arm
+                backstops; if it watches it and sees it offline, it pages ArmadaArmOffline.
+      # hall-b's gateway is down: the alert carries hall-b's key_prefix, so Alertmanager
+      # inhibits hall-b's arm1 and not hall-a's
+      - eval_time: 6m
+        alertname: ArmadaGatewayDown
+        exp_alerts:
+          - exp_labels:
+              job: armada-gateway
+              instance: gw-b:9108
+              key_prefix: hall-b
+              arm: arm1
+              severity: critical
+            exp_annotations:
+              summary: "gateway gw-b:9108 is down: arm arm1 is not watched"
+              description: >-
+                Prometheus cannot scrape the gateway at gw-b:9108. Its arms' telemetry,
+                metrics and fleet alarms stop; the fleet service's alerts for them are
+                inhibited while this alert fires.
 
   # --- the per-arm backstops: silent while the fleet service pages for their arm ---------
   - name: arm faults page through the backstops only once the fleet service stops
@@ -230,6 +419,10 @@ tests:
       # watches it: it pages ArmadaArmOffline)
       - series: 'armada_fleet_arms_online{job="armada-fleet", instance="fleet:9109"}'
         values: '2x4 1x16 stale'
+      - series: 'armada_fleet_arm_online{job="armada-fleet", instance="fleet:9109", arm="arm1"}'
+        values: '1x20 stale'
+      - series: 'armada_fleet_arm_online{job="armada-fleet", instance="fleet:9109", arm="arm2"}'
+        values: '1x4 0x16 stale'
       - series: 'armada_fleet_arm_watched{job="armada-fleet", instance="fleet:9109", arm="arm1"}'
         values: '1x20 stale'
       - series: 'armada_fleet_arm_watched{job="armada-fleet", instance="fleet:9109", arm="arm2"}'
@@ -353,6 +546,8 @@ tests:
       - series: 'armada_fleet_arms_online{job="armada-fleet", instance="fleet:9109"}'
         values: '1x20'
       - series: 'armada_fleet_arm_watched{job="armada-fleet", instance="fleet:9109", arm="arm1"}'
+        values: '1x20'
+      - series: 'armada_fleet_arm_online{job="armada-fleet", instance="fleet:9109", arm="arm1"}'
         values: '1x20'
       # both arms stream, and both have the same fault and a hot joint
       - series: 'armada_arm_up{job="armada-gateway", instance="gateway:9108", arm="arm1"}'
