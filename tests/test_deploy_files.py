@@ -463,6 +463,20 @@ def test_alerts_carry_the_labels_alertmanager_routes_and_inhibits_by() -> None:
     assert done.returncode == 0 and done.stdout.strip() == "armada-oncall", done.stdout
 
 
+def test_rules_and_inhibitions_tell_arms_apart_by_key_prefix_and_arm() -> None:
+    """An arm id repeats across sites (key prefixes): every join, aggregation, grouping and
+    inhibition that keeps `arm` keeps `key_prefix` with it (rules_test.yml and
+    test_fleet_alertmanager.py show the behaviour with two sites)."""
+    config = yaml.safe_load(ALERTMANAGER_CONFIG.read_text())
+    assert {"key_prefix", "arm"} <= set(config["route"]["group_by"])
+    for rule in config["inhibit_rules"]:
+        assert {"key_prefix", "arm"} <= set(rule["equal"]), rule
+    for rule in rule_list():
+        for labels in re.findall(r"\b(?:on|by)\s*\(([^)]*)\)", rule["expr"]):
+            names = {name.strip() for name in labels.split(",")}
+            assert "arm" not in names or "key_prefix" in names, (rule, labels)
+
+
 def test_amtool_checks_the_alertmanager_config() -> None:
     done = run_tool("amtool", "check-config", str(ALERTMANAGER_CONFIG))
     assert done.returncode == 0, done.stdout + done.stderr

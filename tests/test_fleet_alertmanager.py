@@ -149,6 +149,11 @@ def test_labels_carry_identity_and_annotations_the_text() -> None:
         "joint": "3",
         HELD_LABEL: "true",
     }
+    # a site's key prefix names the arm with its id (no label without a prefix)
+    assert alert_labels(joint, "f1", "hall-a") == {
+        **alert_labels(joint, "f1"),
+        "key_prefix": "hall-a",
+    }
     offline = alarm("o1", kind="arm_offline", text="no datagram for 2 s")
     assert "code" not in alert_labels(offline, "f1")
     assert HELD_LABEL not in alert_labels(offline, "f1")  # the source of the inhibition
@@ -409,6 +414,9 @@ def test_a_per_arm_alert_is_inhibited_while_its_arm_is_offline_or_its_gateway_do
             offline = alarm("off1", kind="arm_offline", text="no datagram for 2 s")
             sender.update(offline)
             sender.set_offline("arm1", True)
+            # the source first: in one batch, err1 may be notified before the inhibitor
+            # has seen off1
+            wait_for(lambda: manager.alert("off1") is not None, what="off1 in AM")
             sender.update(alarm("err1", arm="arm1"))
             sender.update(alarm("err2", arm="arm2"))
             wait_for(lambda: len(manager.alerts()) == 3, what="3 alerts in AM")
@@ -439,6 +447,82 @@ def test_a_per_arm_alert_is_inhibited_while_its_arm_is_offline_or_its_gateway_do
             )
             wait_for(lambda: inhibited_by("err2") != [], what="err2 inhibited by gateway down")
             assert inhibited_by("err1") == []
+
+
+def test_the_same_arm_id_under_two_key_prefixes_is_two_arms_for_the_inhibitions(
+    tmp_path: Path,
+) -> None:
+    """Two sites, each its fleet service (same `[fleet] id`: the default host name) and
+    prefix, both with an ``arm1``: one site's offline arm or gateway down inhibits only that
+    site's alerts."""
+    with alertmanager_with_webhook(tmp_path) as (manager, webhook):
+        hall_a = notifier(manager.url, key_prefix="hall-a")
+        hall_b = notifier(manager.url, key_prefix="hall-b")
+        with NotifierThread(hall_a), NotifierThread(hall_b):
+            hall_a.update(alarm("a-off", kind="arm_offline", text="no datagram for 2 s"))
+            hall_a.set_offline("arm1", True)
+            # the source first: an alert that reaches Alertmanager with its inhibitor in
+            # one batch may be notified before the inhibitor has seen the source
+            wait_for(lambda: manager.alert("a-off") is not None, what="a-off in AM")
+            hall_a.update(alarm("a-err"))
+            hall_b.update(alarm("b-err"))
+            hall_b.update(alarm("b-link", kind="controller_link_down", severity="warning"))
+            wait_for(lambda: len(manager.alerts()) == 4, what="4 alerts in AM")
+            assert manager.stored("b-err")["labels"]["key_prefix"] == "hall-b"
+
+            def inhibited_by(alarm_id: str) -> list[str]:
+                return list(manager.stored(alarm_id)["status"]["inhibitedBy"])
+
+            offline = manager.stored("a-off")
+            wait_for(lambda: inhibited_by("a-err") == [offline["fingerprint"]], what="a held")
+            wait_for(lambda: webhook.last_status("b-err") == "firing", what="b-err notified")
+            wait_for(lambda: webhook.last_status("b-link") == "firing", what="b-link notified")
+            assert inhibited_by("b-err") == [] and inhibited_by("b-link") == []
+            assert webhook.alerts("a-err") == []
+
+            # hall-b's gateway is down (Prometheus' backstop, with its target's key_prefix):
+            # hall-b's arm1 alerts are inhibited, hall-a's offline alert is not
+            manager.post_alerts(
+                [
+                    {
+                        "labels": {
+                            "alertname": "ArmadaGatewayDown",
+                            "arm": "arm1",
+                            "key_prefix": "hall-b",
+                            "instance": "gw-b:9108",
+                            "severity": "critical",
+                        }
+                    }
+                ]
+            )
+            wait_for(lambda: inhibited_by("b-err") != [], what="b-err inhibited by its gateway")
+            wait_for(lambda: inhibited_by("b-link") != [], what="b-link inhibited")
+            assert inhibited_by("a-off") == []
+            assert inhibited_by("a-err") == [offline["fingerprint"]]
+
+
+def test_an_arm_offline_for_one_fleet_service_does_not_hold_another_s_alerts(
+    tmp_path: Path,
+) -> None:
+    """Two fleet services (ids ``fleet-1``, ``fleet-2``) on one site: an arm is held only
+    by the one that sees it offline, so only that one's alerts of the arm are inhibited."""
+    with alertmanager_with_webhook(tmp_path) as (manager, webhook):
+        first = AlertmanagerNotifier(url=manager.url, fleet_id="fleet-1", probe_interval_s=0.5)
+        second = AlertmanagerNotifier(url=manager.url, fleet_id="fleet-2", probe_interval_s=0.5)
+        with NotifierThread(first), NotifierThread(second):
+            first.update(alarm("off1", kind="arm_offline", text="no datagram for 2 s"))
+            first.set_offline("arm1", True)
+            wait_for(lambda: manager.alert("off1") is not None, what="off1 in AM")
+            first.update(alarm("err1"))
+            second.update(alarm("err2"))
+            wait_for(lambda: len(manager.alerts()) == 3, what="3 alerts in AM")
+            source = manager.stored("off1")
+            wait_for(
+                lambda: manager.stored("err1")["status"]["inhibitedBy"] == [source["fingerprint"]],
+                what="fleet-1's alert held",
+            )
+            wait_for(lambda: webhook.last_status("err2") == "firing", what="err2 notified")
+            assert manager.stored("err2")["status"]["inhibitedBy"] == []
 
 
 # --- the fleet service forgets an arm ------------------------------------------------------

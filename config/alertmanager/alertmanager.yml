@@ -6,10 +6,16 @@
 #   - the fleet service (POST /api/v2/alerts): alertname Armada<Kind> (ArmadaArmError,
 #     ArmadaJointError, ArmadaJointOvertemp, ArmadaJointOvertempPredicted,
 #     ArmadaEmergencyStop, ArmadaArmOffline, ArmadaPushConflict, ArmadaControllerLinkDown)
-#     with labels arm, kind, severity, fleet, alarm_id, code/joint where they apply, and
+#     with labels arm, kind, severity, fleet, alarm_id, key_prefix (its [zenoh]
+#     key_prefix, when not empty), code/joint where they apply, and
 #     held_while_offline="true" on every alert except ArmadaArmOffline;
 #   - Prometheus, as a backstop when a gateway itself is down: ArmadaGatewayDown with an
-#     `arm` label per arm of that gateway (see docs/fleet.md, "Alertmanager").
+#     `arm` label per arm of that gateway, and the gateway target's `key_prefix` label
+#     (config/prometheus/prometheus.yml; see docs/fleet.md, "Alertmanager").
+#
+# An arm is (key_prefix, arm): arm ids repeat across sites with different key prefixes
+# (docs/scale-out.md), so the inhibitions match on both (a label absent on both sides,
+# a site without a prefix, is equal).
 #
 # A site changes the receiver below (the placeholder posts to a webhook on this host):
 # replace the webhook URL, or add email_configs / slack_configs / pagerduty_configs to
@@ -23,9 +29,9 @@ global:
 
 route:
   receiver: armada-oncall
-  # One notification per arm and alert name: a collision that raises five joint errors on
-  # one arm pages once, listing the five.
-  group_by: [arm, alertname]
+  # One notification per arm (key_prefix and arm: see above) and alert name: a collision
+  # that raises five joint errors on one arm pages once, listing the five.
+  group_by: [key_prefix, arm, alertname]
   # Wait for the rest of a burst (one fault often raises several codes at once).
   group_wait: 10s
   # New alerts in a group already notified go out after this long.
@@ -53,11 +59,12 @@ receivers:
 # rules verbatim with its own route and receiver.
 inhibit_rules:
   # While an arm is offline, its other alerts are held: Alertmanager does not notify them.
+  # Only the fleet service that sees it offline holds them, hence `fleet` too.
   - source_matchers: ['alertname="ArmadaArmOffline"']
     target_matchers: ['held_while_offline="true"']
-    equal: [arm]
+    equal: [fleet, key_prefix, arm]
   # While the arm's gateway is down (Prometheus backstop), every fleet alert of that arm,
   # its offline alert included, is a consequence.
   - source_matchers: ['alertname="ArmadaGatewayDown"']
     target_matchers: ['fleet=~".+"']
-    equal: [arm]
+    equal: [key_prefix, arm]
