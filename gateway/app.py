@@ -264,6 +264,7 @@ class Gateway:
                 host=metrics.listen_host,
                 port=metrics.listen_port,
                 web_config=metrics.web_config,
+                key_prefix=self.config.zenoh.key_prefix,
             )
             self.metrics_port = self._metrics.port
         _logger.info(

@@ -201,17 +201,20 @@ class _ArmLabels:
         "status",
     )
 
-    def __init__(self, arm: str) -> None:
+    def __init__(self, arm: str, key_prefix: str = "") -> None:
         self.arm = arm
-        self.by_arm: Labels = {"arm": arm}
-        self.skipped: Labels = {"arm": arm}
-        self.push_state = [({"arm": arm, "state": p}, p) for p in PUSH_STATES]
-        self.decode = [({"arm": arm, "reason": r}, r) for r in DECODE_REASONS]
-        self.reassert = [({"arm": arm, "reason": r}, r) for r in REASSERT_REASONS]
-        self.status = [({"arm": arm, "status": k}, k) for k in ARM_STATUSES]
+        #: the labels every series of the arm has: ``arm``, and ``key_prefix`` when the
+        #: gateway has one (an arm id is unique only within its prefix)
+        self.by_arm: Labels = {"key_prefix": key_prefix, "arm": arm} if key_prefix else {"arm": arm}
+        base = self.by_arm
+        self.skipped: Labels = {**base}
+        self.push_state = [({**base, "state": p}, p) for p in PUSH_STATES]
+        self.decode = [({**base, "reason": r}, r) for r in DECODE_REASONS]
+        self.reassert = [({**base, "reason": r}, r) for r in REASSERT_REASONS]
+        self.status = [({**base, "status": k}, k) for k in ARM_STATUSES]
         self.joints: list[Labels] = []
         self.force = {
-            (axis, kind): {"arm": arm, "axis": axis, "kind": kind}
+            (axis, kind): {**base, "axis": axis, "kind": kind}
             for kind in ("raw", "external")
             for axis in AXES
         }
@@ -223,14 +226,14 @@ class _ArmLabels:
     def joint(self, index: int) -> Labels:
         joints = self.joints
         while len(joints) <= index:
-            joints.append({"arm": self.arm, "joint": str(len(joints) + 1)})
+            joints.append({**self.by_arm, "joint": str(len(joints) + 1)})
         return joints[index]
 
     def identity(self, host: str, model: str, dof: str, firmware: str) -> Labels:
         key = (host, model, dof, firmware)
         if self.info is None or self.info[0] != key:
             labels = {
-                "arm": self.arm,
+                **self.by_arm,
                 "host": host,
                 "model": model,
                 "dof": dof,
@@ -242,13 +245,13 @@ class _ArmLabels:
     def sensor(self, sensor: str, frame: str) -> Labels:
         key = (sensor, frame)
         if self.force_info is None or self.force_info[0] != key:
-            self.force_info = (key, {"arm": self.arm, "sensor": sensor, "frame": frame})
+            self.force_info = (key, {**self.by_arm, "sensor": sensor, "frame": frame})
         return self.force_info[1]
 
     def mode(self, mode: str) -> Labels:
         labels = self.expand_mode.get(mode)
         if labels is None:
-            labels = self.expand_mode[mode] = {"arm": self.arm, "mode": mode}
+            labels = self.expand_mode[mode] = {**self.by_arm, "mode": mode}
         return labels
 
     def error(self, source: str, code: str, text: str, joint: str) -> Labels:
@@ -258,7 +261,7 @@ class _ArmLabels:
             if len(self.errors) >= MAX_CACHED_ERROR_LABELS:
                 self.errors.clear()
             labels = self.errors[key] = {
-                "arm": self.arm,
+                **self.by_arm,
                 "source": source,
                 "code": code,
                 "text": text,
@@ -268,12 +271,17 @@ class _ArmLabels:
 
 
 class GatewayCollector(Collector):
-    """Builds every ``armada_*`` metric from the monitors at each scrape."""
+    """Builds every ``armada_*`` metric from the monitors at each scrape.
 
-    def __init__(self, monitors: Sequence[ArmMonitor]) -> None:
+    With a ``key_prefix`` (the gateway's ``[zenoh] key_prefix``) every per-arm series also
+    carries it as the label ``key_prefix``: the rules and Alertmanager's inhibitions name
+    an arm by ``(key_prefix, arm)``, as the fleet service's series and alerts do.
+    """
+
+    def __init__(self, monitors: Sequence[ArmMonitor], key_prefix: str = "") -> None:
         self._monitors = tuple(monitors)
         self._skipped = dict.fromkeys((m.arm_id for m in self._monitors), 0)
-        self._labels = {m.arm_id: _ArmLabels(m.arm_id) for m in self._monitors}
+        self._labels = {m.arm_id: _ArmLabels(m.arm_id, key_prefix) for m in self._monitors}
         self._rejected_labels: Labels = {"reason": "unknown_source"}
 
     def collect(self) -> Iterator[Metric]:
@@ -377,7 +385,7 @@ def _error_rows(s: _Scrape, rows: list[Row], labels: _ArmLabels, state: ArmState
 def _status_rows(s: _Scrape, rows: list[Row], labels: _ArmLabels, status: str | None) -> None:
     rows.extend(s.status.row(lbl, 1.0 if k == status else 0.0) for lbl, k in labels.status)
     if status and status not in ARM_STATUSES:  # made per scrape: any text can come here
-        rows.append(s.status.row({"arm": labels.arm, "status": status}, 1.0))
+        rows.append(s.status.row({**labels.by_arm, "status": status}, 1.0))
 
 
 def _joint_rows(s: _Scrape, rows: list[Row], labels: _ArmLabels, state: ArmState) -> None:
@@ -476,10 +484,10 @@ def merge_families(exports: Iterable[Sequence[ExportedFamily]]) -> list[Metric]:
     return list(merged.values())
 
 
-def build_registry(monitors: Sequence[ArmMonitor]) -> CollectorRegistry:
+def build_registry(monitors: Sequence[ArmMonitor], key_prefix: str = "") -> CollectorRegistry:
     """A private registry holding only the gateway's collector."""
     registry = CollectorRegistry(auto_describe=False)
-    registry.register(GatewayCollector(monitors))
+    registry.register(GatewayCollector(monitors, key_prefix))
     return registry
 
 
@@ -842,11 +850,16 @@ def serve_collector(
 
 
 def start_metrics_server(
-    monitors: Sequence[ArmMonitor], *, host: str, port: int, web_config: Path | None = None
+    monitors: Sequence[ArmMonitor],
+    *,
+    host: str,
+    port: int,
+    web_config: Path | None = None,
+    key_prefix: str = "",
 ) -> MetricsServer:
     """Serve the monitors' metrics on host:port (0 = a free port); ``MetricsListenError``."""
     server = serve_collector(
-        GatewayCollector(monitors), host=host, port=port, web_config=web_config
+        GatewayCollector(monitors, key_prefix), host=host, port=port, web_config=web_config
     )
     scheme = "https" if server.tls else "http"
     _logger.info("metrics on %s://%s:%d/metrics", scheme, host, server.port)

@@ -108,5 +108,8 @@ class WorkerControl:
         if not self._gateway.ready.is_set():
             return []
         if self._collector is None:
-            self._collector = GatewayCollector([a.monitor for a in self._gateway.arms.values()])
+            self._collector = GatewayCollector(
+                [a.monitor for a in self._gateway.arms.values()],
+                self._gateway.config.zenoh.key_prefix,
+            )
         return export_families(self._collector)

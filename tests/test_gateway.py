@@ -6,6 +6,7 @@ import logging
 import socket
 import threading
 import time
+import urllib.request
 from collections.abc import Iterator
 from contextlib import contextmanager
 from typing import Any
@@ -326,11 +327,16 @@ def test_zenoh_key_prefix() -> None:
             zenoh_port=zenoh_port,
             zenoh={"key_prefix": "site-a"},
         )
-        with GatewayThread(config, policy=FAST), zenoh_client(zenoh_port) as session:
+        with GatewayThread(config, policy=FAST) as gateway, zenoh_client(zenoh_port) as session:
             got = Collector()
             sub: zenoh.Subscriber[None] = session.declare_subscriber("site-a/arm/a1/pose", got)
             wait_for(got.bodies, what="prefixed pose")
             sub.undeclare()
+            # ... and its metrics name the arm as the rules do: (key_prefix, arm)
+            url = f"http://127.0.0.1:{gateway.metrics_port}/metrics"
+            with urllib.request.urlopen(url, timeout=5) as reply:
+                text = reply.read().decode()
+            assert 'armada_arm_up{arm="a1",key_prefix="site-a"} 1.0' in text
 
 
 def test_corrupt_datagrams_are_counted_per_reason_and_kept() -> None:

@@ -175,6 +175,33 @@ def test_unknown_status_gets_its_own_series() -> None:
     assert known == [0.0] * len(ARM_STATUSES)
 
 
+def test_a_key_prefix_labels_every_series_of_an_arm_and_only_with_one() -> None:
+    """An arm id is unique within its key prefix only: the rules and inhibitions name an
+    arm by (key_prefix, arm), so the gateway's series carry the prefix it publishes under."""
+    faulty = fixture_variant("current-7dof-plus.json", err=[4097], arm_current_status="warp")
+    monitors = [fed(faulty), fed(fixture_bytes("legacy-7dof.json"), "a2")]
+    prefixed = build_registry(monitors, key_prefix="hall-b/line-2")
+    plain = build_registry(monitors)
+    per_arm = 0
+    for family in prefixed.collect():
+        for sample in family.samples:
+            if "arm" in sample.labels:
+                per_arm += 1
+                assert sample.labels["key_prefix"] == "hall-b/line-2", sample
+            else:  # the gateway's own series (armada_udp_rejected)
+                assert "key_prefix" not in sample.labels, sample
+    assert per_arm > 200  # joints, faults, states, reasons, identity, an unknown status
+    samples = [(f.name, s.labels, s.value) for f in plain.collect() for s in f.samples]
+    assert not [s for s in samples if "key_prefix" in s[1]]
+    relabelled = [(f.name, s.labels, s.value) for f in prefixed.collect() for s in f.samples]
+    unprefixed = [
+        (n, {k: v for k, v in lbl.items() if k != "key_prefix"}, v) for n, lbl, v in relabelled
+    ]
+    assert unprefixed == samples  # the same series and values otherwise
+    assert value(prefixed, "armada_arm_up", key_prefix="hall-b/line-2", arm="a1") == 1.0
+    assert value(prefixed, "armada_arm_up", arm="a1") is None
+
+
 def test_a_repeated_code_is_one_series() -> None:
     data = fixture_variant("current-7dof-plus.json", err=[4097, 4097])
     text = generate_latest(registry_of(fed(data))).decode()

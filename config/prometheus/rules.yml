@@ -14,9 +14,9 @@
 #
 # An arm is (key_prefix, arm): its id is unique only within its site's [zenoh] key_prefix
 # (docs/scale-out.md), so every join between a gateway's arm and the fleet service's is
-# `on (key_prefix, arm)`. The fleet service exports `key_prefix` on its per-arm series
-# itself; a gateway's series get it from the target label of its scrape config
-# (config/prometheus/prometheus.yml). Without a prefix the label is absent on both sides.
+# `on (key_prefix, arm)`. The gateway and the fleet service each export `key_prefix` on
+# their per-arm series (from their [zenoh] key_prefix; docs/metrics.md). Without a prefix
+# the label is absent on both sides.
 #
 # Labels: `arm` on every per-arm alert, with `key_prefix` where the site has one
 # (Alertmanager groups and inhibits by both), and `severity` (`critical` or `warning`,

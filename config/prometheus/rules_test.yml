@@ -307,7 +307,8 @@ tests:
         values: '1x30'
       - series: 'armada_fleet_arm_online{job="armada-fleet", instance="fleet-a:9109", key_prefix="hall-a", arm="arm1"}'
         values: '1x30'
-      # one gateway per hall, each target labelled with its hall's key_prefix; both arm1
+      # one gateway per hall, each exporting its hall's key_prefix (here on its target's up
+      # too, as a site that also labels its targets would have it); both arm1
       # have the same fault and a hot joint. hall-b's gateway goes down at 5m15s.
       - series: 'up{job="armada-gateway", instance="gw-a:9108", key_prefix="hall-a"}'
         values: '1x30'
