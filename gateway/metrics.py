@@ -463,7 +463,7 @@ def merge_families(exports: Iterable[Sequence[ExportedFamily]]) -> list[Metric]:
     summed, so that every series appears once and ``promtool check metrics`` passes.
     """
     merged: dict[str, Metric] = {}
-    shared: dict[tuple[str, str, tuple[tuple[str, str], ...]], int] = {}
+    shared: SharedSeries = {}
     for families in exports:
         for name, documentation, kind, unit, samples in families:
             metric = merged.get(name)
@@ -473,15 +473,34 @@ def merge_families(exports: Iterable[Sequence[ExportedFamily]]) -> list[Metric]:
             for sample_name, labels, value in samples:
                 if _OWNED_BY_ONE in labels:
                     into.append(Sample(sample_name, labels, value))
-                    continue
-                key = (name, sample_name, tuple(sorted(labels.items())))
-                at = shared.get(key)
-                if at is None:
-                    shared[key] = len(into)
-                    into.append(Sample(sample_name, labels, value))
                 else:
-                    into[at] = into[at]._replace(value=into[at].value + value)
+                    add_shared(into, shared, name, sample_name, labels, value=value)
     return list(merged.values())
+
+
+#: Where each series without an ``arm`` label is in its family's samples, by
+#: (family, sample name, sorted labels).
+SharedSeries = dict[tuple[str, str, tuple[tuple[str, str], ...]], int]
+
+
+def add_shared(
+    into: list[Sample],
+    shared: SharedSeries,
+    name: str,
+    sample_name: str,
+    labels: dict[str, str],
+    *,
+    value: float,
+) -> None:
+    """A series that every process has (no ``arm`` label: ``armada_udp_rejected``) into
+    ``into`` once: the first one appended, the equal ones after it added to its value."""
+    key = (name, sample_name, tuple(sorted(labels.items())))
+    at = shared.get(key)
+    if at is None:
+        shared[key] = len(into)
+        into.append(Sample(sample_name, labels, value))
+    else:
+        into[at] = into[at]._replace(value=into[at].value + value)
 
 
 def build_registry(monitors: Sequence[ArmMonitor], key_prefix: str = "") -> CollectorRegistry:

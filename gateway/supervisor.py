@@ -62,7 +62,14 @@ from gateway.control import (
     write_frame,
 )
 from gateway.errors import ConfigError, GatewayError
-from gateway.metrics import ExportedFamily, MetricsServer, merge_families, serve_collector
+from gateway.metrics import (
+    ExportedFamily,
+    MetricsServer,
+    SharedSeries,
+    add_shared,
+    merge_families,
+    serve_collector,
+)
 
 _logger = logging.getLogger(__name__)
 
@@ -409,7 +416,7 @@ class FamilyMerger:
         kept_next: dict[int, _KeptLabels],
     ) -> list[Metric]:
         merged: dict[str, Metric] = {}
-        shared: dict[tuple[str, str, LabelKey], int] = {}
+        shared: SharedSeries = {}
         room = self._max_kept
         for worker, families in exports:
             last = self._kept.get(worker, _NOTHING_KEPT)
@@ -453,13 +460,7 @@ class FamilyMerger:
                     if _OWNED_BY_ONE in same:
                         append(new_sample(Sample, (sample_name, same, value, None, None, None)))
                         continue
-                    at_key = (name, sample_name, tuple(sorted(same.items())))
-                    at = shared.get(at_key)
-                    if at is None:
-                        shared[at_key] = len(into)
-                        into.append(Sample(sample_name, same, value))
-                    else:
-                        into[at] = into[at]._replace(value=into[at].value + value)
+                    add_shared(into, shared, name, sample_name, same, value=value)
             if not changed and len(now) == count:  # the very same dicts, in the same order
                 kept_next[worker] = last
             else:

@@ -382,6 +382,34 @@ def wait_until(predicate: Callable[[], object], timeout_s: float = 10.0, what: s
 # --- a synthetic gateway: what the gateway publishes, for many arms, from one session --------
 
 
+def link_payload(
+    arm: str,
+    *,
+    ts: float = 1.0,
+    seq: int = 5,
+    push_state: payloads.PushState = "streaming",
+    push_target: str = "127.0.0.1:8089",
+) -> payloads.Link:
+    """A gateway's ``link`` sample of a streaming arm (a healthy link unless told)."""
+    return payloads.Link(
+        arm=arm,
+        ts=ts,
+        seq=seq,
+        push_state=push_state,
+        controller_connected=True,
+        push_target=push_target,
+        last_datagram_ts=ts,
+        rate_hz=200.0,
+        datagrams=seq,
+        decode_errors=0,
+        decode_errors_by_reason={},
+        rejected=0,
+        reassertions=0,
+        reassertions_by_reason={},
+        takeovers=0,
+    )
+
+
 class SyntheticArms:
     """Publishes ``errors``, ``status``, ``link`` and ``thermal`` for many arms once a period,
     and holds each arm's liveliness token: the gateway's low-rate output without arms.
@@ -467,23 +495,7 @@ class SyntheticArms:
             return payloads.Status(arm=arm, ts=ts, seq=seq, status=self.status[arm])
         if name == "thermal":
             return payloads.Thermal(arm=arm, ts=ts, seq=seq, temperature_c=self.temperature_c[arm])
-        return payloads.Link(
-            arm=arm,
-            ts=ts,
-            seq=seq,
-            push_state="streaming",
-            controller_connected=True,
-            push_target="127.0.0.1:8089",
-            last_datagram_ts=ts,
-            rate_hz=200.0,
-            datagrams=seq,
-            decode_errors=0,
-            decode_errors_by_reason={},
-            rejected=0,
-            reassertions=0,
-            reassertions_by_reason={},
-            takeovers=0,
-        )
+        return link_payload(arm, ts=ts, seq=seq)
 
     def _publish(self, arm: str, name: str) -> None:
         with self._lock:

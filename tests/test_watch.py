@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 import zenoh
-from fleet_support import SyntheticArms, fleet_config, forget, wait_until
+from fleet_support import SyntheticArms, fleet_config, forget, link_payload, wait_until
 from gateway_support import ARMADA, free_tcp_port, gateway_config, wait_for, zenoh_client
 
 from armada import keys, payloads, watch
@@ -116,23 +116,7 @@ class Clock:
 
 
 def link(arm: str, push_state: payloads.PushState = "streaming") -> bytes:
-    return payloads.Link(
-        arm=arm,
-        ts=1.0,
-        seq=5,
-        push_state=push_state,
-        controller_connected=True,
-        push_target="127.0.0.1:1",
-        last_datagram_ts=1.0,
-        rate_hz=200.0,
-        datagrams=5,
-        decode_errors=0,
-        decode_errors_by_reason={},
-        rejected=0,
-        reassertions=0,
-        reassertions_by_reason={},
-        takeovers=0,
-    ).encode()
+    return link_payload(arm, push_state=push_state, push_target="127.0.0.1:1").encode()
 
 
 def text_of(board: Board) -> str:
