@@ -10,8 +10,9 @@
 #     key_prefix, when not empty), code/joint where they apply, and
 #     held_while_offline="true" on every alert except ArmadaArmOffline;
 #   - Prometheus, as a backstop when a gateway itself is down: ArmadaGatewayDown with an
-#     `arm` label per arm of that gateway, and the gateway target's `key_prefix` label
-#     (config/prometheus/prometheus.yml; see docs/fleet.md, "Alertmanager").
+#     `arm` label per arm of that gateway, and its `key_prefix` label when the gateway
+#     has a [zenoh] key_prefix (from the gateway's last armada_arm_info; see
+#     docs/fleet.md, "Alertmanager").
 #
 # An arm is (key_prefix, arm): arm ids repeat across sites with different key prefixes
 # (docs/scale-out.md), so the inhibitions match on both (a label absent on both sides,
