@@ -17,12 +17,17 @@ rendered by ``gateway.exposition.Renderer`` (byte for byte what ``generate_lates
 it is timed first, beside ``generate_latest`` (prometheus_client's renderer, the baseline:
 the same collector and the same text). Issue 11's target is 10 ms of the gateway's time
 per 100-arm scrape. For context it also times the collector alone (building the samples,
-no text) and the OpenMetrics text that Prometheus itself asks for, both cold.
+no text) and the OpenMetrics text that Prometheus itself asks for, both cold, and the gzip
+of the text that ``/metrics`` adds when the scrape asks for it (Prometheus does, by
+default): at ``metrics.GZIP_LEVEL`` and at 9, ``gzip.compress``'s and prometheus_client's
+default.
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
+import gzip
 import platform
 import statistics
 import sys
@@ -35,7 +40,7 @@ from prometheus_client.openmetrics.exposition import generate_latest as generate
 
 from armada.protocol import decode_datagram
 from gateway.exposition import Renderer
-from gateway.metrics import GatewayCollector, build_registry
+from gateway.metrics import GZIP_LEVEL, GatewayCollector, build_registry
 from gateway.monitor import ArmMonitor
 
 DATAGRAM = Path(__file__).resolve().parent.parent / "tests" / "data" / "current-7dof-plus.json"
@@ -141,6 +146,15 @@ def main() -> int:
         "collector alone (no text), cold", time_runs(monitors, data, collect, runs=runs, cold=True)
     )
     report("OpenMetrics text, cold", time_runs(monitors, data, openmetrics, runs=runs, cold=True))
+    body = armada()
+    for level, label in ((GZIP_LEVEL, "GZIP_LEVEL"), (9, "the default")):
+        size = len(gzip.compress(body, compresslevel=level))
+        report(
+            f"gzip {level} ({label}): {size // 1024} KiB",
+            time_runs(
+                monitors, data, functools.partial(gzip.compress, body, level), runs=runs, cold=False
+            ),
+        )
     print(
         f"/metrics / generate_latest (the same collector, prometheus_client's renderer): "
         f"{cold_median / baseline:.2f}x"

@@ -548,6 +548,11 @@ _STATUS_TEXT = {
 }
 
 Wsgi = Callable[[dict[str, Any], Callable[..., Any]], Iterable[bytes]]
+#: gzip level of a scrape that asks for gzip (Prometheus does, by default): the fastest.
+#: A 100-arm scrape's 650 KB take about 1.3 ms at 1 (46 KB) against 27 ms at 9, the
+#: default of ``gzip.compress`` and of prometheus_client's app (36 KB): ~25 ms of CPU per
+#: scrape saved for ~10 KB more every scrape interval (benchmarks/scrape_cost.py).
+GZIP_LEVEL = 1
 
 
 def metrics_app(registry: Collector) -> Wsgi:
@@ -556,9 +561,10 @@ def metrics_app(registry: Collector) -> Wsgi:
 
     It answers as ``make_wsgi_app`` does (OPTIONS, 405 for other methods, an empty
     favicon, ``name[]`` filters, gzip when accepted; a test holds the two together), in
-    about half the time for a 100-arm gateway. Prometheus asks for OpenMetrics first,
-    which prometheus_client renders ~1.7x slower than the text format; the text format
-    carries the same samples, and Prometheus accepts it.
+    about half the time for a 100-arm gateway, and compresses at ``GZIP_LEVEL``, not 9.
+    Prometheus asks for OpenMetrics first, which prometheus_client renders ~1.7x slower
+    than the text format; the text format carries the same samples, and Prometheus
+    accepts it.
     """
 
     renderer = exposition.Renderer()  # keeps label texts from one scrape to the next
@@ -582,7 +588,7 @@ def metrics_app(registry: Collector) -> Wsgi:
             status, body = "200 OK", renderer.render(families)
             headers = [("Content-Type", CONTENT_TYPE_PLAIN_0_0_4)]
             if gzip_accepted(environ.get("HTTP_ACCEPT_ENCODING", "")):
-                body = gzip.compress(body)
+                body = gzip.compress(body, compresslevel=GZIP_LEVEL)
                 headers.append(("Content-Encoding", "gzip"))
         start_response(status, headers)
         return [body]

@@ -37,6 +37,7 @@ from gateway.config import MetricsConfig
 from gateway.errors import GatewayError, MetricsListenError
 from gateway.metrics import (
     DEFAULT_HTTP_LIMITS,
+    GZIP_LEVEL,
     GatewayCollector,
     HttpLimits,
     MetricsServer,
@@ -376,10 +377,13 @@ def test_gzip_is_served_when_asked() -> None:
         connection = http.client.HTTPConnection("127.0.0.1", server.port, timeout=5)
         connection.request("GET", "/metrics", headers={"Accept-Encoding": "gzip"})
         response = connection.getresponse()
-        body = gzip.decompress(response.read()).decode()
+        compressed = response.read()
+        body = gzip.decompress(compressed).decode()
         connection.close()
     assert response.getheader("Content-Encoding") == "gzip"
     assert 'armada_arm_up{arm="a1"} 1.0' in body
+    # the header's XFL byte: 4 = the fastest level (metrics.GZIP_LEVEL), 2 = level 9
+    assert GZIP_LEVEL == 1 and compressed[8] == 4
 
 
 class _FleetLike(Collector):
