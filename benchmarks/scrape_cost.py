@@ -12,12 +12,15 @@ with ``time.perf_counter``. Two cases:
 - warm: the same states again, sections already scaled.
 
 Prints the median and p99 of ``--runs`` runs (default 50), the exposition size and the
-sample count. What ``/metrics`` runs is ``gateway.metrics.metrics_app``: the collector
-rendered by ``gateway.exposition.Renderer`` (byte for byte what ``generate_latest`` writes);
-it is timed first, beside ``generate_latest`` (prometheus_client's renderer, the baseline:
-the same collector and the same text). Issue 11's target is 10 ms of the gateway's time
-per 100-arm scrape. For context it also times the collector alone (building the samples,
-no text) and the OpenMetrics text that Prometheus itself asks for, both cold, and the gzip
+sample count. What a gateway's ``/metrics`` runs is ``GatewayCollector.render_text``: the
+collector's rows written as text directly (byte for byte what ``generate_latest`` writes of
+a collect). It is timed first, in the same runs (alternated, each run in turn first) as
+the collector's samples rendered by ``gateway.exposition.Renderer`` (what ``/metrics`` ran
+before, and still runs for a ``name[]`` filter or the workers' merged view) and as
+``generate_latest`` (prometheus_client's renderer, the baseline: the same collector and
+the same text). Issue 11's target is 10 ms of the gateway's time per 100-arm scrape.
+For context it also times the collector alone (building the samples, no text) and the
+OpenMetrics text that Prometheus itself asks for, both cold, and the gzip
 of the text that ``/metrics`` adds when the scrape asks for it (Prometheus does, by
 default): at ``metrics.GZIP_LEVEL`` and at 9, ``gzip.compress``'s and prometheus_client's
 default.
@@ -85,6 +88,29 @@ def time_runs(
     return times_ms
 
 
+def alternated(
+    monitors: list[ArmMonitor],
+    data: bytes,
+    renders: list[Callable[[], object]],
+    *,
+    runs: int,
+    cold: bool,
+) -> list[list[float]]:
+    """``time_runs`` of several renders in the same runs, each run starting with the next."""
+    for render in renders:
+        render()
+    times_ms: list[list[float]] = [[] for _ in renders]
+    for run in range(runs):
+        if cold:
+            feed(monitors, data)
+        for step in range(len(renders)):
+            index = (run + step) % len(renders)
+            start = time.perf_counter()
+            renders[index]()
+            times_ms[index].append((time.perf_counter() - start) * 1000.0)
+    return times_ms
+
+
 def report(label: str, times: list[float]) -> float:
     median = statistics.median(times)
     print(
@@ -129,19 +155,20 @@ def main() -> int:
         return body
 
     assert armada() == text(), "gateway.exposition must write what generate_latest writes"
+    assert collector.render_text() == text(), "render_text must write what generate_latest writes"
     print(f"{runs} runs each:")
-    cold_median = report(
-        "/metrics (exposition.Renderer), cold",
-        time_runs(monitors, data, armada, runs=runs, cold=True),
-    )
-    report(
-        "/metrics (exposition.Renderer), warm",
-        time_runs(monitors, data, armada, runs=runs, cold=False),
-    )
-    baseline = report(
-        "generate_latest, cold", time_runs(monitors, data, text, runs=runs, cold=True)
-    )
-    report("generate_latest, warm", time_runs(monitors, data, text, runs=runs, cold=False))
+    medians: dict[str, float] = {}
+    for cold in (True, False):
+        case = "cold" if cold else "warm"
+        found = alternated(
+            monitors, data, [collector.render_text, armada, text], runs=runs, cold=cold
+        )
+        for label, times in zip(
+            ("/metrics (render_text)", "exposition.Renderer", "generate_latest"), found, strict=True
+        ):
+            medians[f"{label}, {case}"] = report(f"{label}, {case}", times)
+    cold_median = medians["/metrics (render_text), cold"]
+    baseline = medians["generate_latest, cold"]
     report(
         "collector alone (no text), cold", time_runs(monitors, data, collect, runs=runs, cold=True)
     )

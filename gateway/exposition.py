@@ -9,6 +9,10 @@ scrape that reuses the same dicts (the gateway's collector does); metric and lab
 are escaped once, and repeated values formatted once per scrape. A 100-arm scrape's text
 takes about 7 ms with a kept ``Renderer`` (``benchmarks/scrape_cost.py``).
 
+``FamilyText`` is the same text for a collector that writes its lines itself, making no
+samples at all (``gateway.metrics.GatewayCollector.render_text``: what a gateway's
+``/metrics`` serves, about 10 ms for 100 arms).
+
 Covers what the Armada collectors produce: gauge, counter, untyped, info and stateset
 families without timestamps or exemplars. Anything else (a histogram, a sample with a
 timestamp) is handed to ``generate_latest``, so the output is never different, only
@@ -40,6 +44,9 @@ _NAME_SUFFIX = {"counter": "_total", "info": "_info"}
 #: Samples of these suffixes are moved to families of their own by ``generate_latest``.
 _OPENMETRICS_SUFFIXES = ("_created", "_gsum", "_gcount")
 _INF = math.inf
+#: Positive floats from here on (seven digits before the point) Go writes with an exponent
+#: where Python's repr does not; below it (and for every negative or zero) they agree.
+_GO_EXPONENT_FROM = 1e6
 #: Distinct values formatted once per scrape at most (counters and flags repeat; readings
 #: rarely do, so the cache stays small and bounded).
 MAX_CACHED_VALUES = 4096
@@ -50,6 +57,8 @@ MAX_CACHED_NAMES = 10_000
 def go_float(value: float) -> str:
     """``prometheus_client.utils.floatToGoString``: Go's formatting of a float."""
     d = float(value)
+    if -_INF < d < _GO_EXPONENT_FROM:  # finite (NaN fails), and Go writes what Python does
+        return repr(d)
     if d == _INF:
         return "+Inf"
     if d == -_INF:
@@ -166,6 +175,73 @@ class Renderer:
                 escaped = label_names[key] = escape_label_name(key)
             parts.append(f'{escaped}="{_escape_value(value)}"')
         return "{" + ",".join(parts) + "}"
+
+
+#: Line prefixes one ``FamilyText`` keeps at most; past it they are all dropped at the end
+#: of a scrape and made again as they come (a 100-arm gateway's biggest family has 1,800).
+MAX_KEPT_PREFIXES = 65_536
+
+
+class FamilyText:
+    """One gauge or counter family's text, written a sample at a time by a collector that
+    makes no samples (``gateway.metrics.GatewayCollector.render_text``): its header, and
+    the line prefix (``name{labels} ``) of each label dict it was given, kept for every
+    later scrape that gives it the same dict, as ``Renderer`` keeps label texts (by
+    identity; a label dict must not change once given; the kept entry holds its dict, so
+    its id is not taken by another one). At most ``MAX_KEPT_PREFIXES``. Not thread-safe:
+    one scrape at a time uses it.
+    """
+
+    __slots__ = ("_name", "header", "kept")
+
+    def __init__(self, name: str, documentation: str, kind: str) -> None:
+        self._name = escape_metric_name(name + _NAME_SUFFIX.get(kind, ""))
+        self.header = (
+            f"# HELP {self._name} {_escape_doc(documentation)}\n"
+            f"# TYPE {self._name} {_TYPES[kind]}\n"
+        )
+        #: by ``id`` of a label dict: (the dict, its prefix)
+        self.kept: dict[int, tuple[dict[str, str], str]] = {}
+
+    def prefix(self, labels: dict[str, str]) -> str:
+        """``name{labels} `` for this label dict."""
+        entry = self.kept.get(id(labels))
+        if entry is None or entry[0] is not labels:
+            entry = self.entry(labels)
+        return entry[1]
+
+    def entry(self, labels: dict[str, str]) -> tuple[dict[str, str], str]:
+        """A label dict's entry, made anew and kept: the dict and its prefix."""
+        entry = self.kept[id(labels)] = (
+            labels,
+            f"{self._name}{label_text(labels) if labels else ''} ",
+        )
+        return entry
+
+    def end_scrape(self) -> None:
+        """Past ``MAX_KEPT_PREFIXES``, start over (label dicts of gone faults, arms)."""
+        if len(self.kept) > MAX_KEPT_PREFIXES:
+            self.kept = {}
+
+
+def value_text(value: float, cache: dict[float, str]) -> str:
+    """``go_float(value)``, formatted once per ``cache`` (one scrape's) for a repeated
+    value; zero is never kept (-0.0 == 0.0 but prints differently)."""
+    text = cache.get(value)
+    if text is None:
+        text = go_float(value)
+        if value and len(cache) < MAX_CACHED_VALUES:
+            cache[value] = text
+    return text
+
+
+def label_text(labels: dict[str, str]) -> str:
+    """``{name="value",...}``: sorted by name, escaped (``generate_latest``'s form)."""
+    parts = [
+        f'{escape_label_name(key)}="{_escape_value(value)}"'
+        for key, value in sorted(labels.items())
+    ]
+    return "{" + ",".join(parts) + "}"
 
 
 def _library_text(metric: Metric) -> str:

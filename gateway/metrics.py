@@ -64,8 +64,9 @@ MAX_ERROR_SERIES_PER_ARM = 64
 #: characters in the ``model`` label.
 MAX_MODEL_LABEL_LENGTH = 64
 
-#: A staged sample and the list it goes to once its arm was read without error.
-Row = tuple[list[Sample], Sample]
+#: A staged sample (a ``Sample``, or its line of text) and the list it goes to once its
+#: arm was read without error.
+Row = tuple[list[Any], Any]
 
 
 class _Series:
@@ -78,20 +79,50 @@ class _Series:
 
     __slots__ = ("metric", "name", "samples")
 
-    def __init__(self, metric: Metric, sample_name: str) -> None:
-        self.metric = metric
-        self.name = sample_name
-        self.samples = metric.samples
+    def __init__(self, name: str, documentation: str, kind: str) -> None:
+        family = CounterMetricFamily if kind == "counter" else GaugeMetricFamily
+        self.metric: Metric = family(name, documentation)
+        self.name = self.metric.name + ("_total" if kind == "counter" else "")
+        self.samples = self.metric.samples
 
     def row(self, labels: dict[str, str], value: float) -> Row:
         return self.samples, Sample(self.name, labels, value)
 
 
-class _Scrape:
-    """The metric families of one scrape, created empty and filled arm by arm."""
+class _TextSeries:
+    """One family of a text scrape (``GatewayCollector.render_text``): ``row`` stages the
+    sample's line, ``name{labels} value``, from the prefix its ``FamilyText`` keeps."""
 
-    def __init__(self) -> None:
-        self.families: list[Metric] = []
+    __slots__ = ("_kept", "family", "lines", "values")
+
+    def __init__(self, family: exposition.FamilyText, values: dict[float, str]) -> None:
+        self.family = family
+        self.lines: list[str] = []
+        self.values = values  # the scrape's formatted values
+        self._kept = family.kept
+
+    def row(self, labels: dict[str, str], value: float) -> Row:
+        # FamilyText.prefix and exposition.value_text inlined: this is a scrape's cost
+        entry = self._kept.get(id(labels))
+        if entry is None or entry[0] is not labels:
+            entry = self.family.entry(labels)
+        text = self.values.get(value)
+        if text is None:
+            text = exposition.value_text(value, self.values)
+        return self.lines, f"{entry[1]}{text}\n"
+
+
+#: Makes one family of a scrape: (name, documentation, "gauge" or "counter").
+SeriesFactory = Callable[[str, str, str], Any]
+
+
+class _Scrape:
+    """The metric families of one scrape, created empty and filled arm by arm: sample
+    families (``_Series``) for ``collect``, text (``_TextSeries``) for ``render_text``."""
+
+    def __init__(self, make: SeriesFactory = _Series) -> None:
+        self.series: list[Any] = []
+        self._make = make
         g, c = self._gauge, self._counter
         self.up = g("armada_arm_up", "1 while fresh datagrams arrive, 0 when stale or down")
         self.last_ts = g(
@@ -159,15 +190,15 @@ class _Scrape:
         self.expand_error = g("armada_expand_error_code", "Expansion joint error bit flags, raw")
         self.expand_mode = g("armada_expand_mode", "1 for the expansion joint's current mode")
 
-    def _gauge(self, name: str, doc: str) -> _Series:
-        family = GaugeMetricFamily(name, doc)
-        self.families.append(family)
-        return _Series(family, name)
+    def _gauge(self, name: str, doc: str) -> Any:
+        series = self._make(name, doc, "gauge")
+        self.series.append(series)
+        return series
 
-    def _counter(self, name: str, doc: str) -> _Series:
-        family = CounterMetricFamily(name, doc)
-        self.families.append(family)
-        return _Series(family, family.name + "_total")
+    def _counter(self, name: str, doc: str) -> Any:
+        series = self._make(name, doc, "counter")
+        self.series.append(series)
+        return series
 
 
 Labels = dict[str, str]
@@ -283,9 +314,49 @@ class GatewayCollector(Collector):
         self._skipped = dict.fromkeys((m.arm_id for m in self._monitors), 0)
         self._labels = {m.arm_id: _ArmLabels(m.arm_id, key_prefix) for m in self._monitors}
         self._rejected_labels: Labels = {"reason": "unknown_source"}
+        #: render_text's families, kept with their line prefixes from scrape to scrape
+        self._texts: dict[str, exposition.FamilyText] = {}
+        self._text_lock = threading.Lock()
 
     def collect(self) -> Iterator[Metric]:
         scrape = _Scrape()
+        self._fill(scrape)
+        for series in scrape.series:
+            yield series.metric
+
+    def render_text(self) -> bytes:
+        """What ``/metrics`` serves: the text format 0.0.4 of one collect, byte for byte
+        what ``generate_latest`` writes of it, in about a third of the time.
+
+        The same rows as ``collect``, each written as its line of text at once: no
+        ``Sample`` is made, and each label dict's ``name{labels} `` prefix is kept from one
+        scrape to the next (``exposition.FamilyText``). A scrape that finds another one
+        writing takes the ``collect`` way instead.
+        """
+        if not self._text_lock.acquire(blocking=False):
+            return exposition.render(self.collect())
+        try:
+            values: dict[float, str] = {1.0: "1.0"}
+            scrape = _Scrape(
+                lambda name, doc, kind: _TextSeries(self._text(name, doc, kind), values)
+            )
+            self._fill(scrape)
+            out: list[str] = []
+            for series in scrape.series:
+                out.append(series.family.header)
+                out.extend(series.lines)
+                series.family.end_scrape()
+            return "".join(out).encode()
+        finally:
+            self._text_lock.release()
+
+    def _text(self, name: str, doc: str, kind: str) -> exposition.FamilyText:
+        family = self._texts.get(name)
+        if family is None:
+            family = self._texts[name] = exposition.FamilyText(name, doc, kind)
+        return family
+
+    def _fill(self, scrape: _Scrape) -> None:
         rejected = 0
         for monitor in self._monitors:
             arm_id = monitor.arm_id
@@ -299,14 +370,11 @@ class GatewayCollector(Collector):
                 level = logging.WARNING if first else logging.DEBUG
                 _logger.log(level, "metrics: arm %s skipped in a scrape", arm_id, exc_info=True)
                 rows = []
+            rows.append(scrape.skipped.row(labels.skipped, self._skipped[arm_id]))
             for samples, sample in rows:
                 samples.append(sample)
-            scrape.skipped.samples.append(
-                Sample(scrape.skipped.name, labels.skipped, self._skipped[arm_id])
-            )
-        rejected_labels = self._rejected_labels
-        scrape.rejected.samples.append(Sample(scrape.rejected.name, rejected_labels, rejected))
-        yield from scrape.families
+        samples, sample = scrape.rejected.row(self._rejected_labels, rejected)
+        samples.append(sample)
 
 
 def _arm_rows(s: _Scrape, monitor: ArmMonitor, labels: _ArmLabels) -> list[Row]:
@@ -555,7 +623,7 @@ Wsgi = Callable[[dict[str, Any], Callable[..., Any]], Iterable[bytes]]
 GZIP_LEVEL = 1
 
 
-def metrics_app(registry: Collector) -> Wsgi:
+def metrics_app(registry: Collector, text: Callable[[], bytes] | None = None) -> Wsgi:
     """The ``/metrics`` WSGI app: prometheus_client's ``make_wsgi_app``, rendered by
     ``gateway.exposition`` and always in the text format 0.0.4.
 
@@ -564,7 +632,9 @@ def metrics_app(registry: Collector) -> Wsgi:
     about half the time for a 100-arm gateway, and compresses at ``GZIP_LEVEL``, not 9.
     Prometheus asks for OpenMetrics first, which prometheus_client renders ~1.7x slower
     than the text format; the text format carries the same samples, and Prometheus
-    accepts it.
+    accepts it. ``text``, when given, writes that text of the whole registry directly
+    (``GatewayCollector.render_text``); it answers every scrape without a ``name[]``
+    filter.
     """
 
     renderer = exposition.Renderer()  # keeps label texts from one scrape to the next
@@ -581,11 +651,14 @@ def metrics_app(registry: Collector) -> Wsgi:
         elif environ["PATH_INFO"] == "/favicon.ico":
             status, headers, body = "200 OK", [], b""
         else:
-            families: Iterable[Metric] = registry.collect()
             names = urllib.parse.parse_qs(environ.get("QUERY_STRING", "")).get("name[]")
             if names:
-                families = _restricted(families, set(names))
-            status, body = "200 OK", renderer.render(families)
+                body = renderer.render(_restricted(registry.collect(), set(names)))
+            elif text is not None:
+                body = text()
+            else:
+                body = renderer.render(registry.collect())
+            status = "200 OK"
             headers = [("Content-Type", CONTENT_TYPE_PLAIN_0_0_4)]
             if gzip_accepted(environ.get("HTTP_ACCEPT_ENCODING", "")):
                 body = gzip.compress(body, compresslevel=GZIP_LEVEL)
@@ -663,6 +736,7 @@ class MetricsServer:
         port: int,
         limits: HttpLimits = DEFAULT_HTTP_LIMITS,
         web_config: Path | None = None,
+        text: Callable[[], bytes] | None = None,
     ) -> None:
         self.registry = registry
         self.host = host
@@ -674,7 +748,7 @@ class MetricsServer:
             raise MetricsListenError(host, port, exc.strerror or str(exc)) from exc
         self.port: int = listener.getsockname()[1]
         _warn_if_exposed(host, self.port, self._security)
-        self._app = metrics_app(registry)
+        self._app = metrics_app(registry, text)
         self._render = ThreadPoolExecutor(limits.render_threads, "armada-metrics-render")
         #: Open connections, oldest first; True once the request is read (being answered).
         self._connections: dict[asyncio.StreamWriter, bool] = {}
@@ -871,7 +945,10 @@ def serve_collector(
     else:
         registry = CollectorRegistry(auto_describe=False)
         registry.register(collector)
-    return MetricsServer(registry, host=host, port=port, limits=limits, web_config=web_config)
+    text = collector.render_text if isinstance(collector, GatewayCollector) else None
+    return MetricsServer(
+        registry, host=host, port=port, limits=limits, web_config=web_config, text=text
+    )
 
 
 def start_metrics_server(

@@ -4,7 +4,9 @@ The fast renderer serves every ``/metrics`` scrape, so it is held to the library
 byte: on the gateway's collector fed every fixture (and a stale arm, an arm with a
 controller model full of characters to escape) and on generated families (hypothesis:
 any label values, any floats, shared and unshared label dicts, every family type the
-renderer formats and some it hands back to the library).
+renderer formats and some it hands back to the library). So is the gateway collector's
+own text (``GatewayCollector.render_text``, what a gateway's ``/metrics`` serves), scrape
+after scrape as the arms change, against a twin collector over the same monitors.
 """
 
 from __future__ import annotations
@@ -31,9 +33,11 @@ from prometheus_client.core import (
 from prometheus_client.registry import Collector
 from prometheus_client.samples import Sample
 
-from armada.protocol import decode_datagram
+from armada.protocol import ArmState, decode_datagram
+from gateway import exposition
 from gateway.exposition import Renderer, go_float, render, render_collector
-from gateway.metrics import build_registry, metrics_app
+from gateway.metrics import GatewayCollector, build_registry, metrics_app
+from gateway.monitor import ArmMonitor
 
 
 class Families(Collector):
@@ -64,6 +68,71 @@ def test_the_gateway_collector_on_every_fixture_and_a_stale_arm() -> None:
     text = same(build_registry([*monitors, stale, odd]))
     assert b'model="RM75 \\"6F\\"\\\\ \\n\xc3\xa9"' in text
     assert text.count(b"armada_joint_temperature_celsius{") >= 6 * len(monitors)
+
+
+class Twins:
+    """Scrapes of ``render_text``, each checked against ``generate_latest`` of a twin
+    collector over the same monitors (each keeps its own count of skipped arms)."""
+
+    def __init__(self, monitors: list[ArmMonitor], key_prefix: str = "") -> None:
+        self.fast = GatewayCollector(monitors, key_prefix)
+        self.reference = CollectorRegistry(auto_describe=False)
+        self.reference.register(GatewayCollector(monitors, key_prefix))
+
+    def __call__(self) -> bytes:
+        text = self.fast.render_text()
+        assert text == generate_latest(self.reference)
+        return text
+
+
+@pytest.mark.parametrize("key_prefix", ["", "hall-b/line 2"])
+def test_render_text_is_generate_latest_scrape_after_scrape(key_prefix: str) -> None:
+    clock = ManualClock()
+    changing = make_monitor("a1", clock)
+    others = [
+        fed(path.read_bytes(), arm_id=path.stem.replace(".", "_"))
+        for path in sorted(DATA.glob("*.json"))
+    ]
+    broken = fed(fixture_bytes("legacy-7dof.json"), "broken")
+    raw = decode_datagram(fixture_bytes("legacy-7dof.json")).raw
+    raw["joint_status"]["joint_temperature"] = [33000]  # reading it fails: skipped, counted
+    broken.latest = ArmState(raw)
+    never = make_monitor("never", clock)
+    scrape = Twins([changing, *others, broken, never], key_prefix)
+    for index, path in enumerate([*sorted(DATA.glob("*.json")), DATA / "legacy-7dof.json"]):
+        changing.accept(decode_datagram(path.read_bytes()), 1.0 + index)
+        changing.info.model = f'model "{index}"\\ \n\u00e9'
+        changing.counters.decode_errors["not_json"] += index
+        text = scrape()
+        assert f'model="model \\"{index}\\"'.encode() in text
+        assert b'armada_metrics_collect_errors_total{arm="broken"' in text
+        assert b'armada_joint_temperature_celsius{arm="a1"' in text
+    clock.now_s += 3600.0  # a1 goes stale: its value series go
+    text = scrape()
+    assert b'armada_joint_temperature_celsius{arm="a1"' not in text
+    assert text.count(b"armada_arm_up{") == len(others) + 2  # not the skipped arm's
+
+
+def test_render_text_keeps_at_most_its_bound_of_prefixes(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(exposition, "MAX_KEPT_PREFIXES", 3)
+    monitor = fed(fixture_bytes("current-6dof-faults.json"))
+    scrape = Twins([monitor, fed(fixture_bytes("legacy-7dof.json"), "b")])
+    for index in range(3):
+        monitor.info.model = f"m{index}"  # a new identity label dict each scrape
+        scrape()
+        assert all(len(family.kept) <= 3 for family in scrape.fast._texts.values())
+
+
+def test_render_text_while_another_scrape_writes_takes_the_collect_way() -> None:
+    monitors = [
+        fed(fixture_bytes("current-7dof-plus.json")),
+        fed(fixture_bytes("legacy-6dof.json"), "b"),
+    ]
+    fast = GatewayCollector(monitors)
+    first = fast.render_text()
+    with fast._text_lock:  # a scrape writing on another render thread
+        assert fast.render_text() == first  # rendered from collect(), the kept texts untouched
+    assert fast.render_text() == first
 
 
 labels = st.dictionaries(
@@ -195,3 +264,7 @@ def test_the_app_answers_as_prometheus_client_does(request_environ: dict[str, st
     library = make_wsgi_app(reference)
     expected = call(lambda env, start: library({**env, "HTTP_ACCEPT": "text/plain"}, start))
     assert call(metrics_app(registry)) == expected
+    # ... and so does a gateway's, which writes its text without samples (render_text)
+    (collector,) = reference._collector_to_names
+    assert isinstance(collector, GatewayCollector)
+    assert call(metrics_app(registry, collector.render_text)) == expected
