@@ -5,16 +5,20 @@ thread renders a 100-arm scrape, at Python's default GIL switch interval and the
 
 A sender process sends 5000 datagrams/s (a time stamp and 600 bytes) to a UDP socket
 read by an asyncio loop the way ``gateway.receiver`` reads (``add_reader``, drain up to
-64); a thread of the same process renders ``generate_latest`` of ``--arms`` monitors
+64); a thread of the same process renders a scrape of ``--arms`` monitors
 (``scrape_cost.py``'s) every ``--every`` seconds. Prints the latency percentiles
-(send -> read, one clock) with no scrape, with scrapes at the default switch interval
-(5 ms) and at ``gateway.app.GIL_SWITCH_INTERVAL_S``. Not a test.
+(send -> read, one clock) with no scrape, with ``generate_latest`` scrapes at the default
+switch interval (5 ms) and at ``gateway.app.GIL_SWITCH_INTERVAL_S``, and at the latter
+with the collector's samples rendered by ``exposition.Renderer`` (what ``/metrics`` ran
+until 2026-12-15) and with what it renders now (``GatewayCollector.render_text``). Not a
+test.
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import functools
 import socket
 import statistics
 import struct
@@ -22,13 +26,15 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 
 from harness import HOST, percentile
-from prometheus_client import generate_latest
+from prometheus_client import CollectorRegistry, generate_latest
 from scrape_cost import DATAGRAM, make_monitors
 
 from gateway.app import GIL_SWITCH_INTERVAL_S
-from gateway.metrics import build_registry
+from gateway.exposition import Renderer
+from gateway.metrics import GatewayCollector
 from gateway.receiver import MAX_BATCH
 
 RATE_HZ = 5000
@@ -47,9 +53,18 @@ while time.perf_counter() - start < seconds:
 """
 
 
-def run(switch_s: float, every_s: float | None, args: argparse.Namespace) -> str:
+def run(switch_s: float, every_s: float | None, args: argparse.Namespace, *, how: str) -> str:
     sys.setswitchinterval(switch_s)
-    registry = build_registry(make_monitors(args.arms, DATAGRAM.read_bytes()))
+    collector = GatewayCollector(make_monitors(args.arms, DATAGRAM.read_bytes()))
+    registry = CollectorRegistry(auto_describe=False)
+    registry.register(collector)
+    renderer = Renderer()
+    renders_by_name: dict[str, Callable[[], bytes]] = {
+        "generate_latest": functools.partial(generate_latest, registry),
+        "Renderer": lambda: renderer.render(collector.collect()),
+        "render_text": collector.render_text,
+    }
+    render = renders_by_name.get(how, bytes)  # no scrape: never called
     latency: list[float] = []
     renders: list[float] = []
     done = threading.Event()
@@ -57,7 +72,7 @@ def run(switch_s: float, every_s: float | None, args: argparse.Namespace) -> str
     def scraper() -> None:
         while every_s and not done.wait(every_s):
             started = time.perf_counter()
-            generate_latest(registry)
+            render()
             renders.append(time.perf_counter() - started)
 
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
@@ -85,12 +100,13 @@ def run(switch_s: float, every_s: float | None, args: argparse.Namespace) -> str
         done.set()
         sender.wait(10)
     latency.sort()
-    render = f", render {statistics.median(renders) * 1e3:.0f} ms" if renders else ""
+    took = f", render {statistics.median(renders) * 1e3:.0f} ms" if renders else ""
+    how = how if every_s else ""
     return (
         f"switch interval {switch_s * 1e3:4.1f} ms, scrape "
-        f"{f'every {every_s:g}s' if every_s else 'never':9s}: p50 "
+        f"{f'every {every_s:g}s' if every_s else 'never':9s} {how:15s}: p50 "
         f"{percentile(latency, 0.5) * 1e3:.2f} p99 {percentile(latency, 0.99) * 1e3:.2f} "
-        f"p999 {percentile(latency, 0.999) * 1e3:.2f} max {latency[-1] * 1e3:.1f} ms{render}"
+        f"p999 {percentile(latency, 0.999) * 1e3:.2f} max {latency[-1] * 1e3:.1f} ms{took}"
     )
 
 
@@ -101,12 +117,14 @@ def main() -> int:
     parser.add_argument("--every", type=float, default=1.0)
     args = parser.parse_args()
     default = sys.getswitchinterval()
-    for switch_s, every_s in (
-        (default, None),
-        (default, args.every),
-        (GIL_SWITCH_INTERVAL_S, args.every),
+    for switch_s, every_s, how in (
+        (default, None, ""),
+        (default, args.every, "generate_latest"),
+        (GIL_SWITCH_INTERVAL_S, args.every, "generate_latest"),
+        (GIL_SWITCH_INTERVAL_S, args.every, "Renderer"),
+        (GIL_SWITCH_INTERVAL_S, args.every, "render_text"),
     ):
-        print(run(switch_s, every_s, args), flush=True)
+        print(run(switch_s, every_s, args, how=how), flush=True)
     return 0
 
 
