@@ -177,9 +177,11 @@ class Renderer:
         return "{" + ",".join(parts) + "}"
 
 
-#: Line prefixes one ``FamilyText`` keeps at most; past it they are all dropped at the end
-#: of a scrape and made again as they come (a 100-arm gateway's biggest family has 1,800).
-MAX_KEPT_PREFIXES = 65_536
+#: Line prefixes one ``FamilyText`` keeps beyond twice the lines of the last scrape at most;
+#: past that they are all dropped at the end of the scrape and made again as they come (a
+#: label dict made anew at every scrape, e.g. for an unknown arm status, is not kept
+#: forever). A 100-arm gateway's biggest family has 1,800 lines.
+KEPT_PREFIXES_SLACK = 1024
 
 
 class FamilyText:
@@ -188,8 +190,8 @@ class FamilyText:
     the line prefix (``name{labels} ``) of each label dict it was given, kept for every
     later scrape that gives it the same dict, as ``Renderer`` keeps label texts (by
     identity; a label dict must not change once given; the kept entry holds its dict, so
-    its id is not taken by another one). At most ``MAX_KEPT_PREFIXES``. Not thread-safe:
-    one scrape at a time uses it.
+    its id is not taken by another one). At most twice a scrape's lines plus
+    ``KEPT_PREFIXES_SLACK``. Not thread-safe: one scrape at a time uses it.
     """
 
     __slots__ = ("_name", "header", "kept")
@@ -218,9 +220,10 @@ class FamilyText:
         )
         return entry
 
-    def end_scrape(self) -> None:
-        """Past ``MAX_KEPT_PREFIXES``, start over (label dicts of gone faults, arms)."""
-        if len(self.kept) > MAX_KEPT_PREFIXES:
+    def end_scrape(self, lines: int) -> None:
+        """After a scrape that wrote ``lines`` lines: past twice those and the slack, start
+        over (label dicts of gone faults, of statuses made anew at every scrape)."""
+        if len(self.kept) > 2 * lines + KEPT_PREFIXES_SLACK:
             self.kept = {}
 
 

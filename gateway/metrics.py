@@ -345,7 +345,7 @@ class GatewayCollector(Collector):
             for series in scrape.series:
                 out.append(series.family.header)
                 out.extend(series.lines)
-                series.family.end_scrape()
+                series.family.end_scrape(len(series.lines))
             return "".join(out).encode()
         finally:
             self._text_lock.release()

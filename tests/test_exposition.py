@@ -17,7 +17,7 @@ from collections.abc import Callable, Iterable
 from typing import Any
 
 import pytest
-from datagram_support import DATA, ManualClock, fed, fixture_bytes, make_monitor
+from datagram_support import DATA, ManualClock, fed, fixture_bytes, fixture_variant, make_monitor
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from prometheus_client import CollectorRegistry, generate_latest, make_wsgi_app
@@ -34,6 +34,7 @@ from prometheus_client.registry import Collector
 from prometheus_client.samples import Sample
 
 from armada.protocol import ArmState, decode_datagram
+from armada.protocol.codes import ARM_STATUSES
 from gateway import exposition
 from gateway.exposition import Renderer, go_float, render, render_collector
 from gateway.metrics import GatewayCollector, build_registry, metrics_app
@@ -114,13 +115,17 @@ def test_render_text_is_generate_latest_scrape_after_scrape(key_prefix: str) -> 
 
 
 def test_render_text_keeps_at_most_its_bound_of_prefixes(monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setattr(exposition, "MAX_KEPT_PREFIXES", 3)
-    monitor = fed(fixture_bytes("current-6dof-faults.json"))
+    """An unknown status gets a label dict made anew at every scrape: not kept forever."""
+    monkeypatch.setattr(exposition, "KEPT_PREFIXES_SLACK", 3)
+    monitor = fed(fixture_variant("current-6dof-faults.json", arm_current_status="warp"))
     scrape = Twins([monitor, fed(fixture_bytes("legacy-7dof.json"), "b")])
-    for index in range(3):
-        monitor.info.model = f"m{index}"  # a new identity label dict each scrape
-        scrape()
-        assert all(len(family.kept) <= 3 for family in scrape.fast._texts.values())
+    for index in range(60):  # without the bound, the made-anew dicts pass it by the 43rd
+        monitor.info.model = f"m{index}"  # a new identity label dict each scrape too
+        text = scrape()
+        status = scrape.fast._texts["armada_arm_status"]
+        lines = text.count(b"\narmada_arm_status{")
+        assert len(status.kept) <= 2 * lines + 3
+    assert lines == 2 * len(ARM_STATUSES) + 1  # both arms' known statuses and "warp"
 
 
 def test_render_text_while_another_scrape_writes_takes_the_collect_way() -> None:
