@@ -326,7 +326,8 @@ class GatewayCollector(Collector):
 
     def render_text(self) -> bytes:
         """What ``/metrics`` serves: the text format 0.0.4 of one collect, byte for byte
-        what ``generate_latest`` writes of it, in about a third of the time.
+        what ``generate_latest`` writes of it, in a fifth of its time (0.6x of ``collect``
+        rendered by ``exposition.Renderer``; ``benchmarks/scrape_cost.py``).
 
         The same rows as ``collect``, each written as its line of text at once: no
         ``Sample`` is made, and each label dict's ``name{labels} `` prefix is kept from one
