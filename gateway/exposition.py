@@ -129,10 +129,7 @@ class Renderer:
                 continue
             start = len(out)
             name = self._name(metric.name + _NAME_SUFFIX.get(metric.type, ""))
-            append(
-                f"# HELP {name} {_escape_doc(metric.documentation)}\n"
-                f"# TYPE {name} {_TYPES[metric.type]}\n"
-            )
+            append(family_header(name, metric.documentation, metric.type))
             moved = {metric.name + suffix for suffix in _OPENMETRICS_SUFFIXES}
             # The loop below is the whole cost of a scrape's text: lookups inlined.
             for sample_name, labels, value, timestamp, exemplar, _ in metric.samples:
@@ -149,15 +146,11 @@ class Renderer:
                         if entry is None or entry[0] is not labels:
                             entry = (labels, self._labels(labels))
                         used[key] = entry
-                    label_text = entry[1]
+                    labels_str = entry[1]
                 else:
-                    label_text = ""
-                value_text = values.get(value)
-                if value_text is None:
-                    value_text = go_float(value)
-                    if value and len(values) < MAX_CACHED_VALUES:
-                        values[value] = value_text
-                append(f"{sample_text}{label_text} {value_text}\n")
+                    labels_str = ""
+                value_str = values.get(value) or value_text(value, values)
+                append(f"{sample_text}{labels_str} {value_str}\n")
         return "".join(out).encode()
 
     def _name(self, name: str) -> str:
@@ -167,14 +160,7 @@ class Renderer:
         return escaped
 
     def _labels(self, labels: dict[str, str]) -> str:
-        label_names = self._label_names
-        parts = []
-        for key, value in sorted(labels.items()):
-            escaped = label_names.get(key)
-            if escaped is None:
-                escaped = label_names[key] = escape_label_name(key)
-            parts.append(f'{escaped}="{_escape_value(value)}"')
-        return "{" + ",".join(parts) + "}"
+        return label_text(labels, self._label_names)
 
 
 #: Line prefixes one ``FamilyText`` keeps beyond twice the lines of the last scrape at most;
@@ -198,19 +184,10 @@ class FamilyText:
 
     def __init__(self, name: str, documentation: str, kind: str) -> None:
         self._name = escape_metric_name(name + _NAME_SUFFIX.get(kind, ""))
-        self.header = (
-            f"# HELP {self._name} {_escape_doc(documentation)}\n"
-            f"# TYPE {self._name} {_TYPES[kind]}\n"
-        )
-        #: by ``id`` of a label dict: (the dict, its prefix)
+        self.header = family_header(self._name, documentation, kind)
+        #: by ``id`` of a label dict: (the dict, its prefix); the writer looks them up
+        #: itself (``_TextSeries.row``) and calls ``entry`` for a dict it does not find
         self.kept: dict[int, tuple[dict[str, str], str]] = {}
-
-    def prefix(self, labels: dict[str, str]) -> str:
-        """``name{labels} `` for this label dict."""
-        entry = self.kept.get(id(labels))
-        if entry is None or entry[0] is not labels:
-            entry = self.entry(labels)
-        return entry[1]
 
     def entry(self, labels: dict[str, str]) -> tuple[dict[str, str], str]:
         """A label dict's entry, made anew and kept: the dict and its prefix."""
@@ -238,13 +215,22 @@ def value_text(value: float, cache: dict[float, str]) -> str:
     return text
 
 
-def label_text(labels: dict[str, str]) -> str:
-    """``{name="value",...}``: sorted by name, escaped (``generate_latest``'s form)."""
-    parts = [
-        f'{escape_label_name(key)}="{_escape_value(value)}"'
-        for key, value in sorted(labels.items())
-    ]
+def label_text(labels: dict[str, str], names: dict[str, str] | None = None) -> str:
+    """``{name="value",...}``: sorted by name, escaped (``generate_latest``'s form);
+    ``names`` keeps escaped label names between calls."""
+    names = {} if names is None else names
+    parts = []
+    for key, value in sorted(labels.items()):
+        escaped = names.get(key)
+        if escaped is None:
+            escaped = names[key] = escape_label_name(key)
+        parts.append(f'{escaped}="{_escape_value(value)}"')
     return "{" + ",".join(parts) + "}"
+
+
+def family_header(name: str, documentation: str, kind: str) -> str:
+    """A family's ``# HELP`` and ``# TYPE`` lines (``name`` escaped, with its suffix)."""
+    return f"# HELP {name} {_escape_doc(documentation)}\n# TYPE {name} {_TYPES[kind]}\n"
 
 
 def _library_text(metric: Metric) -> str:

@@ -102,13 +102,11 @@ class _TextSeries:
         self._kept = family.kept
 
     def row(self, labels: dict[str, str], value: float) -> Row:
-        # FamilyText.prefix and exposition.value_text inlined: this is a scrape's cost
+        # the lookups inlined (this is a scrape's cost); a miss goes to the helpers
         entry = self._kept.get(id(labels))
         if entry is None or entry[0] is not labels:
             entry = self.family.entry(labels)
-        text = self.values.get(value)
-        if text is None:
-            text = exposition.value_text(value, self.values)
+        text = self.values.get(value) or exposition.value_text(value, self.values)
         return self.lines, f"{entry[1]}{text}\n"
 
 
