@@ -213,6 +213,15 @@ class Link(Sample):
     reassertions: int
     reassertions_by_reason: dict[str, int]
     takeovers: int
+    #: accepted datagrams whose Zenoh puts or payloads failed (should stay 0)
+    publish_errors: int = 0
+    #: reliable payloads replaced by a newer one before they were sent (a slow Zenoh link)
+    events_coalesced: int = 0
+    #: unexpected errors in this arm's link handling, caught so that other arms go on
+    internal_errors: int = 0
+    #: telemetry samples put per key since the gateway started; a key nobody subscribes
+    #: to is not put (a ``get`` still answers it)
+    published: dict[str, int] = {}
 
 
 class State(Sample):

@@ -148,6 +148,18 @@ class _Scrape:
             "armada_controller_tcp_lines_too_long",
             "Controller TCP connections reset for a line over the framing limit",
         )
+        self.publish_errors = c(
+            "armada_zenoh_publish_errors",
+            "Accepted datagrams whose Zenoh puts or payloads failed",
+        )
+        self.events_coalesced = c(
+            "armada_zenoh_events_coalesced",
+            "Reliable payloads replaced by a newer one of the same key before they were sent",
+        )
+        self.internal_errors = c(
+            "armada_arm_internal_errors",
+            "Unexpected errors in the arm's link handling, caught so that other arms go on",
+        )
         self.skipped = c(
             "armada_metrics_collect_errors",
             "Scrapes that skipped the arm because its state could not be read",
@@ -414,6 +426,9 @@ def _link_rows(
         s.relay_errors.row(by_arm, counters.relay_errors),
         s.takeovers.row(by_arm, counters.takeovers),
         s.lines_too_long.row(by_arm, counters.tcp_lines_too_long),
+        s.publish_errors.row(by_arm, counters.publish_errors),
+        s.events_coalesced.row(by_arm, counters.events_coalesced),
+        s.internal_errors.row(by_arm, counters.internal_errors),
     ]
     if last_ts > 0:
         rows.append(s.last_ts.row(by_arm, last_ts))

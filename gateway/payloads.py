@@ -137,6 +137,9 @@ def link_body(monitor: ArmMonitor) -> Body:
         "reassertions": sum(counters.reassertions.values()),
         "reassertions_by_reason": {k: v for k, v in counters.reassertions.items() if v},
         "takeovers": counters.takeovers,
+        "publish_errors": counters.publish_errors,
+        "events_coalesced": counters.events_coalesced,
+        "internal_errors": counters.internal_errors,
     }
 
 

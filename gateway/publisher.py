@@ -284,6 +284,7 @@ class ArmPublisher:
         monitor = self._monitor
         body = {"arm": self._arm, "ts": time.time(), "seq": monitor.seq}
         body.update(payloads.link_body(monitor))
+        body["published"] = dict(self.puts)
         self._put_event("link", orjson.dumps(body))
 
     def set_alive(self, alive: bool) -> None:

@@ -334,6 +334,9 @@ def test_counters_follow_the_monitor() -> None:
     first.counters.relay_errors = 3
     first.counters.takeovers = 2
     first.counters.tcp_lines_too_long = 1
+    first.counters.publish_errors = 4
+    first.counters.events_coalesced = 6
+    first.counters.internal_errors = 8
     first.counters.reassertions["takeover"] = 2
     first.info.model = "RM65-B"
     first.rate_hz = 199.5
@@ -346,6 +349,10 @@ def test_counters_follow_the_monitor() -> None:
     assert value(reg, "armada_udp_relay_errors_total", arm="a1") == 3.0
     assert value(reg, "armada_push_takeovers_total", arm="a1") == 2.0
     assert value(reg, "armada_controller_tcp_lines_too_long_total", arm="a1") == 1.0
+    assert value(reg, "armada_zenoh_publish_errors_total", arm="a1") == 4.0
+    assert value(reg, "armada_zenoh_events_coalesced_total", arm="a1") == 6.0
+    assert value(reg, "armada_arm_internal_errors_total", arm="a1") == 8.0
+    assert value(reg, "armada_zenoh_publish_errors_total", arm="a2") == 0.0
     assert value(reg, "armada_push_reassertions_total", arm="a1", reason="takeover") == 2.0
     assert value(reg, "armada_push_reassertions_total", arm="a1", reason="reconnect") == 0.0
     assert value(reg, "armada_arm_receive_rate_hz", arm="a1") == 199.5

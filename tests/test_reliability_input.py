@@ -236,6 +236,24 @@ def send_paced(
 WARM_SLOPE_MIN_COUNT = 10_000
 
 
+#: Of the telemetry samples the gateway put, the share the transport may drop (DROP) here.
+MAX_DROPPED_SHARE = 0.05
+
+
+def next_link(stack: Stack, arm: str, timeout_s: float = 5.0) -> dict[str, Any]:
+    """The arm's first ``link`` sample published from now on: its counters as of now."""
+    since = time.time()
+    found: list[dict[str, Any]] = []
+
+    def published() -> bool:
+        found[:] = [body for _, body in stack.watch.links_since(arm, since)]
+        return bool(found)
+
+    poll_until(published, timeout_s)
+    assert found, f"no link sample of {arm} within {timeout_s} s"
+    return found[0]
+
+
 def mutated_input(stack: Stack, *, count: int = 100_000, rate_hz: float = 2000.0) -> Result:
     arm = "fz"
     result = Result(
@@ -262,6 +280,7 @@ def mutated_input(stack: Stack, *, count: int = 100_000, rate_hz: float = 2000.0
             generated_s = time.monotonic() - began
             tally = Counter(outcome for _, outcome in made)
             before = decode_counts(stack.gateway.scrape(), arm)
+            link_before = next_link(stack, arm)
             drops = udp_socket_drops(port)
             start = time.time()
             datagrams = [d for d, _ in made]
@@ -280,7 +299,9 @@ def mutated_input(stack: Stack, *, count: int = 100_000, rate_hz: float = 2000.0
                     return sum(counted.values()) >= len(made)
 
                 poll_until(all_counted, 30, poll_s=0.2)
-                poll_until(lambda: states.count >= tally["accepted"], 10)
+                link_after = next_link(stack, arm)
+                put = link_after["published"]["state"] - link_before["published"]["state"]
+                poll_until(lambda: states.count >= put, 10)
             kernel_drops = udp_socket_drops(port) - drops
             during = witness_windows(stack, start, max(end, start + 1.0))
             rss = [v for _, v in sampler.series("gateway", "rss_mb")]
@@ -294,7 +315,9 @@ def mutated_input(stack: Stack, *, count: int = 100_000, rate_hz: float = 2000.0
             largest_bytes=max(len(d) for d, _ in made),
             expected=dict(sorted(tally.items())),
             counted={k: v for k, v in sorted(counted.items()) if v},
-            published_state_samples=states.count,
+            state_puts=put,
+            publish_errors=link_after["publish_errors"] - link_before["publish_errors"],
+            delivered_state_samples=states.count,
             kernel_drops=kernel_drops,
             gateway_rss_mb={
                 "before": rss_before,
@@ -313,10 +336,19 @@ def mutated_input(stack: Stack, *, count: int = 100_000, rate_hz: float = 2000.0
             f"as the decoder says (mismatches {mismatch})",
             not mismatch,
         )
+        publish_errors = result.figures["publish_errors"]
         result.check(
-            f"every accepted one published ({states.count} state samples for "
-            f"{tally['accepted']} accepted)",
-            states.count == tally["accepted"],
+            f"every accepted one published: the gateway put {put} state samples for "
+            f"{tally['accepted']} accepted, with {publish_errors} publish errors",
+            put == tally["accepted"] and publish_errors == 0,
+        )
+        # Telemetry is put with congestion control DROP (a late sample is worthless), so a
+        # loaded machine may drop a few between the gateway, the router and this process;
+        # what this checks is that what was put arrives, not Zenoh's queues.
+        result.check(
+            f"what was put arrived: {states.count} of {put} state samples "
+            f"(at least {1 - MAX_DROPPED_SHARE:.0%}: the key is DROP)",
+            put * (1 - MAX_DROPPED_SHARE) <= states.count <= put,
         )
         peak = max([*rss, rss_warm])
         result.check(
