@@ -31,7 +31,18 @@ DASHBOARD_PROVIDERS = CONFIG / "grafana" / "provisioning" / "dashboards" / "arma
 SYSTEMD_UNITS = sorted((CONFIG / "systemd").glob("*.service"))
 SERVICES = {"zenoh", "gateway", "fleet", "sim", "prometheus", "alertmanager", "grafana"}
 #: Dashboard variables and what the tests put in their place.
-DASHBOARD_VARIABLES = {"$arm", "$__rate_interval"}
+DASHBOARD_VARIABLES = {"$arm", "$key_prefix", "$__rate_interval"}
+#: Series with one value per fleet service or gateway process, not per arm: no `key_prefix`.
+SERVICE_WIDE_SERIES = {
+    "armada_fleet_up",
+    "armada_fleet_journal_up",
+    "armada_fleet_alertmanager_up",
+    "armada_fleet_alertmanager_sent_total",
+    "armada_fleet_alertmanager_failed_total",
+    "armada_fleet_alertmanager_queued",
+    "armada_fleet_alarm_transitions_total",
+    "armada_udp_rejected_total",
+}
 
 
 def load_compose() -> dict[str, Any]:

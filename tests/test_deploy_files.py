@@ -46,6 +46,7 @@ from deploy_support import (
     REPO,
     RULES,
     RULES_TEST,
+    SERVICE_WIDE_SERIES,
     SERVICES,
     SYSTEMD_UNITS,
     build_stage_sources,
@@ -523,17 +524,100 @@ def test_dashboards_use_only_known_variables_and_the_arm_detail_is_per_arm() -> 
             used = set(re.findall(r"\$\w+", expr))
             assert used <= DASHBOARD_VARIABLES, f"{where}: {used - DASHBOARD_VARIABLES}"
     variables = {v["name"]: v for v in dashboard("arm-detail")["templating"]["list"]}
-    assert variables["arm"]["query"]["query"] == "label_values(armada_arm_info, arm)"
+    arms = 'label_values(armada_arm_info{key_prefix=~"$key_prefix"}, arm)'
+    assert variables["arm"]["query"]["query"] == arms
     assert variables["datasource"]["query"] == "prometheus"
     for where, expr in dashboard_expressions("arm-detail"):
         selectors = re.findall(r"armada_\w+(?:\{[^}]*\})?", expr)
         assert all('arm="$arm"' in s for s in selectors), f"{where}: {expr}"
 
 
+def test_dashboards_tell_sites_apart_by_key_prefix() -> None:
+    """One Prometheus for several sites: an arm id repeats across key prefixes, so every
+    per-arm selector filters on the site variable, every aggregation that keeps `arm`
+    keeps `key_prefix`, and a legend that names the arm names its site (empty for a
+    single site: its series have no `key_prefix`)."""
+    for name in DASHBOARDS:
+        board = dashboard(name)
+        (site,) = [v for v in board["templating"]["list"] if v["name"] == "key_prefix"]
+        assert site["query"]["query"] == "label_values(armada_arm_info, key_prefix)"
+        # All must match series without the label too: a single site, or a mixed one
+        assert site["includeAll"] and site["allValue"] == ".*", site
+        assert site["current"]["value"] == "$__all", site
+        for where, expr in dashboard_expressions(name):
+            for series, labels in re.findall(r"\b(armada_\w+)(\{[^}]*\})?", expr):
+                if series not in SERVICE_WIDE_SERIES:
+                    assert 'key_prefix=~"$key_prefix"' in labels, f"{where}: {series}"
+            for grouping in re.findall(r"\bby\s*\(([^)]*)\)", expr):
+                names = {n.strip() for n in grouping.split(",")}
+                assert "arm" not in names or "key_prefix" in names, f"{where}: {grouping}"
+        for panel in panels(board):
+            for target in panel.get("targets", []):
+                legend = target.get("legendFormat", "")
+                assert "{{arm}}" not in legend or "{{key_prefix}}" in legend, legend
+
+
+def test_prometheus_keeps_two_sites_arms_apart_on_the_fleet_dashboard(tmp_path: Path) -> None:
+    """promtool evaluates the fleet board's per-arm panels over three `arm1`s: one of a
+    single site (no `key_prefix`) and one each of sites a and b. All shows three series,
+    a site its own; before the site variable, the aggregations merged them into one."""
+    sites = {"": 40.0, "a": 50.0, "b": 60.0}
+
+    def labels(site: str, **more: str) -> str:
+        found = {**({"key_prefix": site} if site else {}), "arm": "arm1", **more}
+        return "{" + ", ".join(f'{k}="{v}"' for k, v in found.items()) + "}"
+
+    series = []
+    for site, celsius in sites.items():
+        instance = f"gw-{site or 'single'}"
+        for joint, offset in (("1", 0.0), ("2", -5.0)):
+            series.append(
+                {
+                    "series": "armada_joint_temperature_celsius"
+                    + labels(site, joint=joint, instance=instance),
+                    "values": f"{celsius + offset}x5",
+                }
+            )
+        for state in ("streaming", "stale", "conflict", "down", "connecting", "configuring"):
+            series.append(
+                {
+                    "series": "armada_push_state" + labels(site, state=state, instance=instance),
+                    "values": f"{1 if state == 'streaming' else 0}x5",
+                }
+            )
+    expressions = {
+        where.split(": ", 1)[1]: expr for where, expr in dashboard_expressions("fleet-overview")
+    }
+    hottest = expressions["Hottest joint per arm / A"]
+    states = expressions["Push states / A"]
+    tests = []
+    for chosen, shown in ((".*", list(sites)), ("a", ["a"]), ("b", ["b"])):
+        for expr, value in ((hottest, sites.__getitem__), (states, lambda _: 1.0)):
+            tests.append(
+                {
+                    "expr": expr.replace("$key_prefix", chosen),
+                    "eval_time": "1m",
+                    "exp_samples": [{"labels": labels(s), "value": value(s)} for s in shown],
+                }
+            )
+    spec = tmp_path / "sites_test.yml"
+    spec.write_text(
+        yaml.safe_dump(
+            {
+                "rule_files": [],
+                "evaluation_interval": "1m",
+                "tests": [{"interval": "1m", "input_series": series, "promql_expr_test": tests}],
+            }
+        )
+    )
+    done = run_tool("promtool", "test", "rules", str(spec))
+    assert done.returncode == 0, done.stdout + done.stderr
+
+
 #: What the issue asks each dashboard to show, as the metric each needs.
 DASHBOARD_CONTENT = {
     "fleet-overview": [
-        "armada_fleet_arms_online",  # arms online
+        "armada_fleet_arm_online",  # arms online (per arm: a site filters them)
         "armada_fleet_alarms_active",  # active alarms by severity
         "armada_arm_error_active",  # error codes with text
         "armada_joint_temperature_celsius",  # hottest joints

@@ -50,7 +50,7 @@ ARMS = ["arm1", "arm2", "arm3"]  # config/gateway.compose.toml, sim arms 0, 1, 2
 #: The arm the Arm detail dashboard is evaluated for: the one with a six-axis sensor.
 DETAIL_ARM = "arm1"
 #: What the dashboards' variables stand for here (1 s scrapes).
-VARIABLES = {"$arm": DETAIL_ARM, "$__rate_interval": "10s"}
+VARIABLES = {"$arm": DETAIL_ARM, "$key_prefix": ".*", "$__rate_interval": "10s"}  # All sites
 START_TIMEOUT_S = 20.0
 WAIT_S = 15.0
 POLL_S = 0.1
