@@ -6,7 +6,9 @@
     --> every 0.25 s: a rich table (a terminal) or plain lines (a pipe or a file)
 
 At start the view asks the gateways' and the fleet service's queryables for the current
-state, so it is complete at once instead of after the first periodic round.
+state, so it is complete at once instead of after the first periodic round; the fleet
+service's active alarms are asked again every ``RESYNC_S`` (on a thread of its own), so a
+transition the subscriber missed is put right (``Board.resync``).
 
 Which arms have a row (``docs/fleet.md``, "armada watch"):
 
@@ -63,6 +65,14 @@ SILENT_AFTER_S = 3.0
 #: A row with no sample for this long and no active alarm is dropped.
 DROP_AFTER_S = 60.0
 REFRESH_S = 0.25
+#: The active alarms are asked of the fleet service this often, so that a transition the
+#: subscriber missed (a dropped link, a restarted router) is put right within this long.
+RESYNC_S = 10.0
+#: How long one ask waits for the fleet service's replies.
+RESYNC_TIMEOUT_S = 2.0
+#: A ``fleet/alarms`` reply lists at most this many alarms (``fleet.service.MAX_HISTORY_ROWS``):
+#: a reply that long may be cut short, so it adds alarms but removes none.
+FLEET_REPLY_LIMIT = 1000
 #: Plain mode: one summary line per arm this often (alarm transitions print at once).
 PLAIN_SUMMARY_S = 5.0
 OPEN_ATTEMPTS = 50
@@ -132,6 +142,13 @@ class Board:
     bad_samples: int = 0
     #: samples of arms and alarms beyond MAX_ARMS / MAX_ALARMS
     refused: int = 0
+    #: active alarms a resync found cleared, and alarms it found that the feed had missed
+    resync_removed: int = 0
+    resync_added: int = 0
+    #: when the board last took a transition of each active alarm (the board's clock)
+    _taken_at: dict[str, float] = field(default_factory=dict)
+    #: the ``seq`` of the clear of recently cleared alarms (at most MAX_ALARMS, oldest go)
+    _cleared: collections.OrderedDict[str, int] = field(default_factory=collections.OrderedDict)
 
     def feed_sample(self, key: str, data: bytes) -> payloads.AlarmEvent | None:
         """Take one sample; returns it when it is an alarm transition (for plain mode)."""
@@ -149,24 +166,60 @@ class Board:
 
     def take_alarm(self, event: payloads.AlarmEvent, *, announce: bool = True) -> None:
         if event.state == "cleared":
-            self.active.pop(event.id, None)
+            self._drop_alarm(event.id)
+            self._cleared[event.id] = event.seq
+            self._cleared.move_to_end(event.id)
+            if len(self._cleared) > MAX_ALARMS:
+                self._cleared.popitem(last=False)
             if (event.detail or {}).get("forgotten_by") is not None:
                 self.forget(event.arm)  # the fleet service forgot the arm: it is gone
         elif event.id in self.active or len(self.active) < MAX_ALARMS:
             if self._row(event.arm) is None:
                 return
             self.active[event.id] = event  # keeps (or makes) the arm's row
+            self._taken_at[event.id] = self.clock()
         else:
             self.refused += 1
             return
         if announce:
             self.feed.append(event)
 
+    def resync(self, requested_at: float, replies: list[list[payloads.AlarmEvent]]) -> None:
+        """Put the active alarms right from the fleet service's answer to an ask made at
+        ``requested_at`` (the board's clock), one list per reply.
+
+        The answer was taken after the ask, and transitions that came meanwhile may be
+        older or newer than it, so: an active alarm the answer lacks is removed only if the
+        board had it before the ask (its clear was missed); an alarm of the answer is taken
+        unless the board has seen a later transition of it (its ``seq``). A reply that may
+        have been cut short (``FLEET_REPLY_LIMIT``) removes nothing.
+        """
+        listed = {alarm.id: alarm for reply in replies for alarm in reply}
+        if all(len(reply) < FLEET_REPLY_LIMIT for reply in replies):
+            for alarm_id in list(self.active):
+                if alarm_id not in listed and self._taken_at[alarm_id] < requested_at:
+                    self._drop_alarm(alarm_id)
+                    self.resync_removed += 1
+        for alarm_id, alarm in listed.items():
+            known = self.active.get(alarm_id)
+            cleared = self._cleared.get(alarm_id)
+            if (known is not None and known.seq >= alarm.seq) or (
+                cleared is not None and cleared >= alarm.seq
+            ):
+                continue
+            self.take_alarm(alarm, announce=False)
+            if known is None and alarm_id in self.active:
+                self.resync_added += 1
+
     def forget(self, arm: str) -> None:
         """Drop the arm's row and its active alarms."""
         self.arms.pop(arm, None)
         for alarm_id in [i for i, a in self.active.items() if a.arm == arm]:
-            del self.active[alarm_id]
+            self._drop_alarm(alarm_id)
+
+    def _drop_alarm(self, alarm_id: str) -> None:
+        self.active.pop(alarm_id, None)
+        self._taken_at.pop(alarm_id, None)
 
     def expire(self) -> list[str]:
         """Drop the rows with no sample for ``DROP_AFTER_S`` and no active alarm; their arms."""
@@ -338,10 +391,13 @@ def render(board: Board) -> Any:
 
 
 class Inbox:
-    """Raw samples handed over by Zenoh's threads (bounded: the oldest go first)."""
+    """Raw samples handed over by Zenoh's threads (bounded: the oldest go first), and the
+    answers of the resync thread."""
 
     def __init__(self) -> None:
         self._items: collections.deque[tuple[str, bytes]] = collections.deque(maxlen=INBOX_LIMIT)
+        #: (asked at, the payload of each reply); only the latest few are worth applying
+        self._answers: collections.deque[tuple[float, list[bytes]]] = collections.deque(maxlen=2)
         self._lock = threading.Lock()
 
     def __call__(self, sample: Any) -> None:  # a Zenoh callback: append and return
@@ -353,6 +409,63 @@ class Inbox:
             items = list(self._items)
             self._items.clear()
         return items
+
+    def put_answer(self, asked_at: float, replies: list[bytes]) -> None:
+        with self._lock:
+            self._answers.append((asked_at, replies))
+
+    def drain_answers(self) -> list[tuple[float, list[bytes]]]:
+        with self._lock:
+            answers = list(self._answers)
+            self._answers.clear()
+        return answers
+
+
+def ask_active(session: Any, board: Board, timeout_s: float = RESYNC_TIMEOUT_S) -> list[bytes]:
+    """The payload of every reply to ``fleet/alarms`` (the active alarms); none when no
+    fleet service answers."""
+    return [
+        reply.ok.payload.to_bytes()
+        for reply in session.get(keys.fleet_alarms_key(board.prefix), timeout=timeout_s)
+        if reply.ok is not None
+    ]
+
+
+class Resync:
+    """A thread that asks the fleet service for the active alarms every ``every_s`` and
+    hands the answer to the view through the inbox (never from a Zenoh callback)."""
+
+    def __init__(self, session: Any, board: Board, inbox: Inbox, every_s: float = RESYNC_S):
+        self._session, self._board, self._inbox, self._every_s = session, board, inbox, every_s
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="watch-resync", daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(RESYNC_TIMEOUT_S + 1.0)
+
+    def _run(self) -> None:
+        import zenoh  # noqa: PLC0415
+
+        while not self._stop.wait(self._every_s):
+            asked_at = self._board.clock()
+            try:
+                replies = ask_active(self._session, self._board)
+            except zenoh.ZError:  # the session is closing
+                return
+            if replies:  # no answer: the fleet service is away, keep what the feed says
+                self._inbox.put_answer(asked_at, replies)
+
+
+def apply_answers(board: Board, inbox: Inbox) -> tuple[int, int]:
+    """Apply the resync thread's answers; the alarms they removed and added."""
+    removed, added = board.resync_removed, board.resync_added
+    for asked_at, replies in inbox.drain_answers():
+        board.resync(asked_at, [_alarm_list(board, data) for data in replies])
+    return board.resync_removed - removed, board.resync_added - added
 
 
 def open_client(endpoints: list[str], config_file: Path | None = None) -> Any:
@@ -371,8 +484,11 @@ def open_client(endpoints: list[str], config_file: Path | None = None) -> Any:
 
 
 @contextmanager
-def watching(session: Any, board: Board, inbox: Inbox) -> Iterator[None]:
-    """Subscribe the inbox to every watched key; fill the board from the queryables first."""
+def watching(
+    session: Any, board: Board, inbox: Inbox, resync_every_s: float | None = None
+) -> Iterator[None]:
+    """Subscribe the inbox to every watched key; fill the board from the queryables first;
+    ask for the active alarms again every ``resync_every_s`` (default ``RESYNC_S``)."""
     prefix = board.prefix
     selectors = [keys.arm_selector(name, prefix=prefix) for name in _EVENT_NAMES]
     selectors.append(keys.fleet_alarm_selector(prefix=prefix))
@@ -382,26 +498,36 @@ def watching(session: Any, board: Board, inbox: Inbox) -> Iterator[None]:
             for reply in session.get(selector, timeout=2.0):
                 if reply.ok is not None:
                     board.feed_sample(str(reply.ok.key_expr), reply.ok.payload.to_bytes())
-        for reply in session.get(keys.fleet_alarms_key(prefix), timeout=2.0):
-            if reply.ok is not None:
-                _take_active(board, reply.ok.payload.to_bytes())
-        yield
+        asked_at = board.clock()
+        board.resync(asked_at, [_alarm_list(board, data) for data in ask_active(session, board)])
+        resync = Resync(session, board, inbox, resync_every_s or RESYNC_S)
+        resync.start()
+        try:
+            yield
+        finally:
+            resync.stop()
     finally:
         for subscriber in subscribers:
             subscriber.undeclare()
 
 
-def _take_active(board: Board, data: bytes) -> None:
+def _alarm_list(board: Board, data: bytes) -> list[payloads.AlarmEvent]:
+    """The alarms of one ``fleet/alarms`` reply (what does not decode is counted bad)."""
     try:
         items = json.loads(data)
     except ValueError:
         board.bad_samples += 1
-        return
-    for item in items if isinstance(items, list) else []:
+        return []
+    if not isinstance(items, list):
+        board.bad_samples += 1
+        return []
+    found = []
+    for item in items:
         try:
-            board.take_alarm(payloads.AlarmEvent.model_validate(item), announce=False)
+            found.append(payloads.AlarmEvent.model_validate(item))
         except ValidationError:
             board.bad_samples += 1
+    return found
 
 
 # --- the loop ------------------------------------------------------------------------------
@@ -427,6 +553,7 @@ def view_loop(
             time.sleep(REFRESH_S)
             for key, data in inbox.drain():
                 board.feed_sample(key, data)
+            apply_answers(board, inbox)
             board.expire()
             live.update(render(board))
 
@@ -438,6 +565,14 @@ def _plain_loop(board: Board, inbox: Inbox, *, out: TextIO, until: Callable[[], 
             event = board.feed_sample(key, data)
             if event is not None:
                 print(event_line(event), file=out, flush=True)
+        removed, added = apply_answers(board, inbox)
+        if removed or added:
+            print(
+                f"resync with the fleet service: {removed} alarms removed (their clear was "
+                f"missed), {added} added (their raise was missed)",
+                file=out,
+                flush=True,
+            )
         for arm in board.expire():
             print(
                 f"{arm}: removed (no data for {DROP_AFTER_S:.0f} s, no active alarm)",

@@ -262,3 +262,108 @@ def test_the_board_drops_an_arm_once_the_fleet_service_forgets_it(tmp_path: Path
         wait_until(lambda: board_has(lambda: "w1" not in board.arms), what="w1's row to go")
         assert board.alarms_of("w1") == []
         assert board.arms["w2"].push_text(board.clock()) == "streaming"
+
+
+# --- resync: what the subscriber missed is put right from the fleet service's answer --------
+
+
+def test_a_resync_removes_missed_clears_and_adds_missed_raises_but_nothing_newer() -> None:
+    clock = Clock()
+    board = Board(clock=clock)
+    board.take_alarm(alarm(id="a1-1", seq=1))  # taken at 1000
+    board.take_alarm(alarm(id="a1-2", seq=2, state="acknowledged", acked_at=1.0, acked_by="bo"))
+    clock.now = 1010.0
+    board.take_alarm(alarm(id="a1-3", seq=3))  # taken after the ask below
+    board.take_alarm(alarm(id="a1-4", seq=4))
+    board.take_alarm(alarm(id="a1-4", seq=6, state="cleared", cleared_at=2.0))
+    # asked at 1005: a1-1's clear was missed; a1-3 came after the answer was taken; a1-2 is
+    # listed as it was before its ack; a1-4 as it was before the clear the board has seen;
+    # a1-5 was raised while the feed was away
+    answer = [
+        alarm(id="a1-2", seq=1),
+        alarm(id="a1-4", seq=4),
+        alarm(id="a1-5", seq=5),
+    ]
+    board.resync(1005.0, [answer])
+    assert sorted(board.active) == ["a1-2", "a1-3", "a1-5"]
+    assert board.active["a1-2"].state == "acknowledged"  # the newer transition stays
+    assert (board.resync_removed, board.resync_added) == (1, 1)
+    assert [e.id for e in board.feed][-1] == "a1-4"  # a resync announces nothing
+    # the answers of several fleet services are one set; one that may be cut short
+    # (as long as the limit) adds but removes nothing
+    board.resync(1020.0, [[alarm(id="a1-2", seq=2)], []])
+    assert sorted(board.active) == ["a1-2"]
+    full = [alarm(id=f"b-{n}", arm="b", seq=10 + n) for n in range(watch.FLEET_REPLY_LIMIT)]
+    board.take_alarm(alarm(id="a1-9", seq=9))
+    clock.now = 1030.0
+    board.resync(1025.0, [full])
+    assert "a1-9" in board.active and len(board.active) == 2 + watch.FLEET_REPLY_LIMIT
+
+
+def test_the_reply_limit_is_the_fleet_services() -> None:
+    from fleet.service import MAX_HISTORY_ROWS
+
+    assert watch.FLEET_REPLY_LIMIT == MAX_HISTORY_ROWS
+
+
+def router_conf(listen: str, connect: list[str]) -> zenoh.Config:
+    conf = peer_conf(listen=[listen], connect=connect)
+    conf.insert_json5("mode", '"router"')
+    return conf
+
+
+def test_a_clear_missed_while_the_router_was_down_goes_at_the_next_resync(
+    tmp_path: Path,
+) -> None:
+    """The view reaches the bus through a router; the router goes while an alarm clears
+    (the clear is published once, and the view's subscriber never sees it), then comes
+    back on its port. The next resync removes the alarm."""
+    bus = f"tcp/127.0.0.1:{free_tcp_port()}"
+    routed = f"tcp/127.0.0.1:{free_tcp_port()}"
+    fleet_at = f"tcp/127.0.0.1:{free_tcp_port()}"
+    config = fleet_config(
+        tmp_path / "journal.sqlite3", mode="peer", listen=[fleet_at], connect=[bus]
+    )
+    board = Board()
+    inbox = Inbox()
+
+    def board_has(predicate: Callable[[], object]) -> bool:
+        for key, data in inbox.drain():
+            board.feed_sample(key, data)
+        watch.apply_answers(board, inbox)
+        return bool(predicate())
+
+    router = zenoh.open(router_conf(routed, [bus, fleet_at]))
+    try:
+        with (
+            peer(listen=[bus]) as gateway_side,
+            SyntheticArms(gateway_side, ["w1"], period_s=0.5) as arms,
+            FleetThread(config),
+            watch.open_client([routed]) as viewer,
+            watching(viewer, board, inbox, resync_every_s=0.5),
+        ):
+            wait_until(lambda: board_has(lambda: "w1" in board.arms), what="w1 on the board")
+            arms.set_errors("w1", 0x100D)
+            wait_until(lambda: board_has(lambda: board.alarms_of("w1")), what="the alarm")
+            router.close()
+            arms.set_errors("w1")
+            wait_until(
+                lambda: not json.loads(active_alarms(gateway_side)),
+                what="the fleet service to clear the alarm",
+            )
+            time.sleep(1.0)  # resyncs without an answer change nothing
+            assert board_has(lambda: board.alarms_of("w1")), "the view cannot know yet"
+            router = zenoh.open(router_conf(routed, [bus, fleet_at]))
+            wait_until(
+                lambda: board_has(lambda: not board.alarms_of("w1")),
+                what="the resync to remove the alarm",
+            )
+            assert board.resync_removed == 1
+            assert board.feed[-1].state == "raised"  # the clear itself never came
+    finally:
+        router.close()
+
+
+def active_alarms(session: zenoh.Session) -> bytes:
+    (reply,) = [r.ok for r in session.get(keys.fleet_alarms_key(), timeout=2.0) if r.ok]
+    return reply.payload.to_bytes()
