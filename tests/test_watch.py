@@ -348,14 +348,15 @@ def test_a_clear_missed_while_the_router_was_down_goes_at_the_next_resync(
             router.close()
             arms.set_errors("w1")
             wait_until(
-                lambda: not json.loads(active_alarms(gateway_side)),
+                lambda: active_alarms(gateway_side) == [],
                 what="the fleet service to clear the alarm",
             )
             time.sleep(1.0)  # resyncs without an answer change nothing
             assert board_has(lambda: board.alarms_of("w1")), "the view cannot know yet"
             router = zenoh.open(router_conf(routed, [bus, fleet_at]))
-            wait_until(
+            wait_until(  # the client's reconnection, then a resync
                 lambda: board_has(lambda: not board.alarms_of("w1")),
+                30.0,
                 what="the resync to remove the alarm",
             )
             assert board.resync_removed == 1
@@ -364,6 +365,7 @@ def test_a_clear_missed_while_the_router_was_down_goes_at_the_next_resync(
         router.close()
 
 
-def active_alarms(session: zenoh.Session) -> bytes:
-    (reply,) = [r.ok for r in session.get(keys.fleet_alarms_key(), timeout=2.0) if r.ok]
-    return reply.payload.to_bytes()
+def active_alarms(session: zenoh.Session) -> list[object] | None:
+    """The fleet service's active alarms (its ``fleet/alarms`` reply); None without one."""
+    replies = [r.ok for r in session.get(keys.fleet_alarms_key(), timeout=2.0) if r.ok]
+    return json.loads(replies[0].payload.to_bytes()) if replies else None
