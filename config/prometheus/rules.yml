@@ -194,3 +194,34 @@ groups:
             arm {{ $labels.arm }} joint {{ $labels.joint }} at {{ printf "%.1f" $value }} °C
             (warning at 60 °C)
           description: "The joint is at or above 60 °C and below the critical 70 °C."
+
+      # The gateway's own faults, per arm (docs/metrics.md): an accepted datagram whose
+      # Zenoh puts or payloads failed, or an unexpected error in the arm's controller link
+      # handling, caught so that the other arms go on. Both should stay 0; the gateway logs
+      # the first of each (with its traceback) and every change between failing and working.
+      - alert: ArmadaGatewayFaults
+        expr: increase(armada_zenoh_publish_errors_total{job="armada-gateway"}[10m]) > 0
+        labels:
+          severity: warning
+          problem: publish_errors
+        annotations:
+          summary: >-
+            arm {{ $labels.arm }}: the gateway failed to publish {{ printf "%.0f" $value }}
+            accepted datagrams in 10 min (gateway {{ $labels.instance }})
+          description: >-
+            Zenoh refused the puts or a payload could not be built; subscribers miss those
+            datagrams. The gateway's log has the error.
+
+      - alert: ArmadaGatewayFaults
+        expr: increase(armada_arm_internal_errors_total{job="armada-gateway"}[10m]) > 0
+        labels:
+          severity: warning
+          problem: internal_errors
+        annotations:
+          summary: >-
+            arm {{ $labels.arm }}: {{ printf "%.0f" $value }} internal errors of the gateway
+            in 10 min (gateway {{ $labels.instance }})
+          description: >-
+            An unexpected error in the arm's controller link handling (a bug, or a reply
+            the gateway does not foresee); the link is retried with back-off. The gateway's
+            log has the traceback: please report it.

@@ -662,3 +662,50 @@ tests:
             exp_annotations:
               summary: "arm arm3 joint 6 at 60.0 °C (warning at 60 °C)"
               description: "The joint is at or above 60 °C and below the critical 70 °C."
+
+  # --- ArmadaGatewayFaults -----------------------------------------------------------------
+  - name: the gateway's own faults raise a warning per arm and problem, gone 10 min later
+    interval: 15s
+    input_series:
+      # arm1 fails to publish 3 datagrams at 1m; arm2 has an internal error at 2m
+      - series: 'armada_zenoh_publish_errors_total{job="armada-gateway", instance="gateway:9108", arm="arm1"}'
+        values: '0x3 3x60'
+      - series: 'armada_zenoh_publish_errors_total{job="armada-gateway", instance="gateway:9108", arm="arm2"}'
+        values: '0x63'
+      - series: 'armada_arm_internal_errors_total{job="armada-gateway", instance="gateway:9108", arm="arm1"}'
+        values: '0x63'
+      - series: 'armada_arm_internal_errors_total{job="armada-gateway", instance="gateway:9108", arm="arm2"}'
+        values: '0x7 1x56'
+    alert_rule_test:
+      - eval_time: 30s
+        alertname: ArmadaGatewayFaults
+        exp_alerts: []
+      - eval_time: 2m
+        alertname: ArmadaGatewayFaults
+        exp_alerts:
+          - exp_labels:
+              job: armada-gateway
+              instance: gateway:9108
+              arm: arm1
+              severity: warning
+              problem: publish_errors
+            exp_annotations:
+              summary: "arm arm1: the gateway failed to publish 3 accepted datagrams in 10 min (gateway gateway:9108)"
+              description: >-
+                Zenoh refused the puts or a payload could not be built; subscribers miss those
+                datagrams. The gateway's log has the error.
+          - exp_labels:
+              job: armada-gateway
+              instance: gateway:9108
+              arm: arm2
+              severity: warning
+              problem: internal_errors
+            exp_annotations:
+              summary: "arm arm2: 1 internal errors of the gateway in 10 min (gateway gateway:9108)"
+              description: >-
+                An unexpected error in the arm's controller link handling (a bug, or a reply
+                the gateway does not foresee); the link is retried with back-off. The gateway's
+                log has the traceback: please report it.
+      - eval_time: 14m
+        alertname: ArmadaGatewayFaults
+        exp_alerts: []
