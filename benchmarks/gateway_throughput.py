@@ -152,7 +152,7 @@ class Case:
         return self.workdir / f"{self.target}-{self.arms}-{role}.log"
 
     def start(self) -> None:
-        self.sim = Sim(self.arms, self.args.model, self._log("sender"))
+        self.sim = Sim(self.arms, self.args.model, self._log("sender"), self.args.phases)
         ports = ["--tcp-ports", ",".join(map(str, self.sim.tcp_ports))]
         ports += ["--udp-ports", ",".join(map(str, self.udp_ports))]
         if self.target == "floor":
@@ -359,7 +359,12 @@ def context_line(
     ended = results[-1].load_1m if results else load_average()[0]  # read after the last case
     return (
         f"Window {args.seconds:g} s after {args.warmup:g} s warm-up; model {args.model}; "
-        f"{os.cpu_count()} CPUs, Python {platform.python_version()}; load average (1 min) "
+        + (
+            "every arm pushes at the same instant (a burst of N datagrams every 5 ms); "
+            if args.phases == 1
+            else f"the arms' pushes spread over {args.phases} slots of the 5 ms cycle; "
+        )
+        + f"{os.cpu_count()} CPUs, Python {platform.python_version()}; load average (1 min) "
         f"{started[0]:.2f} at the start, {ended:.2f} at the end"
         + (f"; /metrics scraped every {args.scrape_every:g} s" if args.scrape_every else "")
         + ". The machine is shared with other engineers running tests: their load is in "
@@ -437,6 +442,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--doc", type=Path, help="replace the sweep section of this page")
     parser.add_argument("--keep-logs", action="store_true")
     parser.add_argument(
+        "--phases",
+        type=int,
+        default=1,
+        metavar="P",
+        help="spread the simulated arms over P slots of the 5 ms cycle, as independent "
+        "controllers are (default 1: all in phase, one burst of every arm each cycle)",
+    )
+    parser.add_argument(
         "--event-loop",
         choices=get_args(EventLoopChoice),
         default="auto",
@@ -448,10 +461,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         saved = json.loads(args.from_json.read_text())
         results = [Result(**row) for row in saved["results"]]
         started = tuple(saved["load_at_start"])
+        args.phases = saved.get("phases", 1)
     else:
         results = sweep(args)
     if args.json and not args.from_json:
-        body = {"load_at_start": started, "results": [asdict(r) for r in results]}
+        body = {
+            "load_at_start": started,
+            "phases": args.phases,
+            "results": [asdict(r) for r in results],
+        }
         args.json.write_text(json.dumps(body, indent=1))
     text = render(results, args, started)
     print(text)

@@ -279,8 +279,10 @@ class Child:
 class Sim:
     """The sender role (``sender.py``: N simulated controllers), driven by its control channel."""
 
-    def __init__(self, arms: int, model: str, log: Path) -> None:
-        self._child = Child.role("sender", "--arms", str(arms), "--model", model, log=log)
+    def __init__(self, arms: int, model: str, log: Path, phases: int = 1) -> None:
+        self._child = Child.role(
+            "sender", "--arms", str(arms), "--model", model, "--phases", str(phases), log=log
+        )
         ready = self._child.reply(STARTUP_TIMEOUT_S)
         self.tcp_ports: list[int] = list(ready["tcp_ports"])
         self._control = socket.create_connection((HOST, int(ready["control_port"])), timeout=10)

@@ -1,6 +1,6 @@
 """Benchmark role: the sender, N simulated controllers in this process (5 ms push).
 
-    .venv/bin/python benchmarks/sender.py --arms 50 --model RM75-6F
+    .venv/bin/python benchmarks/sender.py --arms 50 --model RM75-6F [--phases P]
 
 Each controller answers TCP commands on an ephemeral port of 127.0.0.1 and pushes nothing
 until a ``set_realtime_push`` names a target. Prints one JSON line once listening,
@@ -22,13 +22,14 @@ from simulator.app import Simulator
 from simulator.spec import ArmSpec
 
 
-async def serve(arms: int, model: str) -> None:
+async def serve(arms: int, model: str, phases: int) -> None:
     stopping = asyncio.Event()
     loop = asyncio.get_running_loop()
     for signum in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(signum, stopping.set)
     loop.add_reader(sys.stdin.fileno(), lambda: _on_stdin(stopping))
-    async with Simulator([ArmSpec(model=model)] * arms, host=HOST, control_port=0) as sim:
+    specs = [ArmSpec(model=model)] * arms
+    async with Simulator(specs, host=HOST, control_port=0, phases=phases) as sim:
         assert sim.control is not None
         print_json(
             {"tcp_ports": [arm.tcp_port for arm in sim.arms], "control_port": sim.control.port}
@@ -46,8 +47,9 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=(__doc__ or "").splitlines()[0])
     parser.add_argument("--arms", type=int, required=True)
     parser.add_argument("--model", default="RM75-6F")
+    parser.add_argument("--phases", type=int, default=1, help="simulator.Simulator's phases")
     args = parser.parse_args()
-    asyncio.run(serve(args.arms, args.model))
+    asyncio.run(serve(args.arms, args.model, args.phases))
     return 0
 
 

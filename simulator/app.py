@@ -31,7 +31,7 @@ from simulator.faults import (
     parse_arm_selector,
     parse_fault,
 )
-from simulator.pusher import Pusher
+from simulator.pusher import MAX_PHASES, Pusher
 from simulator.spec import ArmSpec
 
 _logger = logging.getLogger(__name__)
@@ -55,9 +55,13 @@ class Simulator:
         scenario: str | Path | Sequence[ScenarioEvent] | None = None,
         printout: TextIO | None = None,
         allow_remote: bool = False,
+        phases: int = 1,
     ) -> None:
         if not specs:
             raise SimulatorError("at least one arm is needed")
+        if not 1 <= phases <= MAX_PHASES:
+            raise SimulatorError(f"phases must be 1..{MAX_PHASES}, not {phases}")
+        self.phases = phases
         self.specs = list(specs)
         self.host = host
         self.base_port = base_port
@@ -97,7 +101,7 @@ class Simulator:
                 control = ControlServer(self, host="127.0.0.1", port=self.control_port)
                 self.control = await stack.enter_async_context(control)
             stack.push_async_callback(self._cancel_tasks)
-            self.pusher = Pusher(self.arms)
+            self.pusher = Pusher(self.arms, phases=self.phases)
             self._spawn(self.pusher.run(), "pusher")
             if self.events:
                 self._spawn(self._play_scenario(), "scenario")
@@ -280,6 +284,7 @@ def run_cli(args: argparse.Namespace) -> int:
             scenario=args.scenario,
             printout=sys.stdout if args.print_status else None,
             allow_remote=args.allow_remote_push,
+            phases=args.phases,
         )
     except SimulatorError as exc:
         return _usage_error(str(exc))

@@ -144,6 +144,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--static", action="store_true", help="constant signals (the home pose), no motion"
     )
     parser.add_argument(
+        "--phases",
+        type=_positive,
+        default=1,
+        metavar="P",
+        help="spread the arms' pushes over P evenly spaced slots of the 5 ms cycle (arm i "
+        "in slot i mod P), as independent controllers are; 1 = all at once, a burst of every "
+        "arm's datagram each cycle (default: %(default)s, at most 50)",
+    )
+    parser.add_argument(
         "--scenario",
         metavar="FILE",
         help="TOML file of timed faults: [[event]] at = 2.0, arm = 0 or "

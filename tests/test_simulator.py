@@ -266,6 +266,45 @@ def test_push_rate_follows_the_cycle() -> None:
     slow.close()
 
 
+def bunched_share(phases: int, arms: int = 4, seconds: float = 1.5) -> float:
+    """The share of 5 ms cycles in which every arm's datagram reached one socket within
+    0.5 ms of the cycle's first (all the arms in one burst)."""
+    receiver = Receiver()
+    try:
+        with SimulatorThread([ArmSpec(dof=6)] * arms, base_port=0, phases=phases) as sim:
+            for arm in sim.arms:
+                Client(arm.tcp_port).call(push_request(receiver.port))
+            receiver.collect(0.3)
+            times = []
+            end = time.monotonic() + seconds
+            while (left := end - time.monotonic()) > 0:
+                receiver.sock.settimeout(left)
+                try:
+                    receiver.sock.recv(65536)
+                except TimeoutError:
+                    break
+                times.append(time.monotonic())
+    finally:
+        receiver.close()
+    bursts = [times[i : i + arms] for i in range(0, len(times) - arms + 1, arms)]
+    assert len(bursts) > 100, len(times)
+    return sum(1 for b in bursts if b[-1] - b[0] < 0.0005) / len(bursts)
+
+
+def test_phases_spread_the_arms_over_the_cycle() -> None:
+    # all in phase (the default): every cycle is one burst of the four arms
+    assert bunched_share(1) > 0.8
+    # four slots of 1.25 ms (asyncio's timers round to 1 ms: the slots move, but apart)
+    assert bunched_share(4) < 0.2
+
+
+def test_phases_out_of_range_are_refused() -> None:
+    with pytest.raises(SimulatorError, match=r"phases must be 1\.\.50, not"):
+        SimulatorThread([ArmSpec()], phases=51)
+    with pytest.raises(SimulatorError, match=r"phases must be 1\.\.50, not"):
+        SimulatorThread([ArmSpec()], phases=0)
+
+
 def test_send_errors_do_not_stop_the_push(receiver: Receiver) -> None:
     with SimulatorThread([ArmSpec()], base_port=0) as sim:
         client = Client(sim.arms[0].tcp_port)
