@@ -24,7 +24,8 @@ Which arms have a row (``docs/fleet.md``, "armada watch"):
   Data of the arm again makes it a row again.
 
 Bounds on what the bus can make the view hold: ``MAX_ARMS`` rows, ``MAX_ALARMS`` active
-alarms, ``INBOX_LIMIT`` samples waiting, ``FEED_LIMIT`` transitions in the feed.
+alarms, ``INBOX_LIMIT`` samples waiting, ``FEED_LIMIT`` transitions in the feed,
+``MAX_REPLIES`` replies of at most ``MAX_REPLY_BYTES`` to one ask of the active alarms.
 """
 
 from __future__ import annotations
@@ -73,6 +74,10 @@ RESYNC_TIMEOUT_S = 2.0
 #: A ``fleet/alarms`` reply lists at most this many alarms (``fleet.service.MAX_HISTORY_ROWS``):
 #: a reply that long may be cut short, so it adds alarms but removes none.
 FLEET_REPLY_LIMIT = 1000
+#: Replies to one ask that are read at most, and the bytes of one (1000 alarms are about
+#: 0.5 MB); anyone on the bus can answer, so the rest are counted bad and ignored.
+MAX_REPLIES = 16
+MAX_REPLY_BYTES = 4 * 1024 * 1024
 #: Plain mode: one summary line per arm this often (alarm transitions print at once).
 PLAIN_SUMMARY_S = 5.0
 OPEN_ATTEMPTS = 50
@@ -194,6 +199,8 @@ class Board:
         unless the board has seen a later transition of it (its ``seq``). A reply that may
         have been cut short (``FLEET_REPLY_LIMIT``) removes nothing.
         """
+        if not replies:  # nobody answered: nothing is known
+            return
         listed = {alarm.id: alarm for reply in replies for alarm in reply}
         if all(len(reply) < FLEET_REPLY_LIMIT for reply in replies):
             for alarm_id in list(self.active):
@@ -396,8 +403,10 @@ class Inbox:
 
     def __init__(self) -> None:
         self._items: collections.deque[tuple[str, bytes]] = collections.deque(maxlen=INBOX_LIMIT)
-        #: (asked at, the payload of each reply); only the latest few are worth applying
-        self._answers: collections.deque[tuple[float, list[bytes]]] = collections.deque(maxlen=2)
+        #: (asked at, the payload of each reply, replies refused); the latest two at most
+        self._answers: collections.deque[tuple[float, list[bytes], int]] = collections.deque(
+            maxlen=2
+        )
         self._lock = threading.Lock()
 
     def __call__(self, sample: Any) -> None:  # a Zenoh callback: append and return
@@ -410,25 +419,41 @@ class Inbox:
             self._items.clear()
         return items
 
-    def put_answer(self, asked_at: float, replies: list[bytes]) -> None:
+    def put_answer(self, asked_at: float, replies: list[bytes], refused: int) -> None:
         with self._lock:
-            self._answers.append((asked_at, replies))
+            self._answers.append((asked_at, replies, refused))
 
-    def drain_answers(self) -> list[tuple[float, list[bytes]]]:
+    def drain_answers(self) -> list[tuple[float, list[bytes], int]]:
         with self._lock:
             answers = list(self._answers)
             self._answers.clear()
         return answers
 
 
-def ask_active(session: Any, board: Board, timeout_s: float = RESYNC_TIMEOUT_S) -> list[bytes]:
-    """The payload of every reply to ``fleet/alarms`` (the active alarms); none when no
-    fleet service answers."""
-    return [
-        reply.ok.payload.to_bytes()
-        for reply in session.get(keys.fleet_alarms_key(board.prefix), timeout=timeout_s)
-        if reply.ok is not None
-    ]
+def ask_active(
+    session: Any, prefix: str, timeout_s: float = RESYNC_TIMEOUT_S
+) -> tuple[list[bytes], int]:
+    """The payload of every reply to ``fleet/alarms`` (the active alarms; none when no
+    fleet service answers), at most ``MAX_REPLIES`` of at most ``MAX_REPLY_BYTES`` each,
+    and how many replies were refused for those bounds."""
+    import zenoh  # noqa: PLC0415 - the CLI parser must not import Zenoh
+
+    found: list[bytes] = []
+    refused = 0
+    # every service's reply, not Zenoh's one latest per key: the answer is their union
+    replies = session.get(
+        keys.fleet_alarms_key(prefix),
+        timeout=timeout_s,
+        consolidation=zenoh.ConsolidationMode.NONE,
+    )
+    for reply in replies:
+        if reply.ok is None:
+            continue
+        if len(found) < MAX_REPLIES and len(reply.ok.payload) <= MAX_REPLY_BYTES:
+            found.append(reply.ok.payload.to_bytes())
+        else:
+            refused += 1
+    return found, refused
 
 
 class Resync:
@@ -453,18 +478,20 @@ class Resync:
         while not self._stop.wait(self._every_s):
             asked_at = self._board.clock()
             try:
-                replies = ask_active(self._session, self._board)
+                replies, refused = ask_active(self._session, self._board.prefix)
             except zenoh.ZError:  # the session is closing
                 return
-            if replies:  # no answer: the fleet service is away, keep what the feed says
-                self._inbox.put_answer(asked_at, replies)
+            # no answer: the fleet service is away; the board keeps what the feed says
+            self._inbox.put_answer(asked_at, replies, refused)
 
 
 def apply_answers(board: Board, inbox: Inbox) -> tuple[int, int]:
     """Apply the resync thread's answers; the alarms they removed and added."""
     removed, added = board.resync_removed, board.resync_added
-    for asked_at, replies in inbox.drain_answers():
-        board.resync(asked_at, [_alarm_list(board, data) for data in replies])
+    for asked_at, replies, refused in inbox.drain_answers():
+        board.bad_samples += refused
+        if replies:
+            board.resync(asked_at, [_alarm_list(board, data) for data in replies])
     return board.resync_removed - removed, board.resync_added - added
 
 
@@ -499,7 +526,9 @@ def watching(
                 if reply.ok is not None:
                     board.feed_sample(str(reply.ok.key_expr), reply.ok.payload.to_bytes())
         asked_at = board.clock()
-        board.resync(asked_at, [_alarm_list(board, data) for data in ask_active(session, board)])
+        replies, refused = ask_active(session, prefix)
+        board.bad_samples += refused
+        board.resync(asked_at, [_alarm_list(board, data) for data in replies])
         resync = Resync(session, board, inbox, resync_every_s or RESYNC_S)
         resync.start()
         try:

@@ -369,3 +369,29 @@ def active_alarms(session: zenoh.Session) -> list[object] | None:
     """The fleet service's active alarms (its ``fleet/alarms`` reply); None without one."""
     replies = [r.ok for r in session.get(keys.fleet_alarms_key(), timeout=2.0) if r.ok]
     return json.loads(replies[0].payload.to_bytes()) if replies else None
+
+
+def test_answers_to_an_ask_are_bounded_in_number_and_size() -> None:
+    """Anyone on the bus can answer ``fleet/alarms``: at most MAX_REPLIES replies of at most
+    MAX_REPLY_BYTES are read, the others counted."""
+    big = b"[" + b" " * watch.MAX_REPLY_BYTES + b"]"
+
+    def answer(query: zenoh.Query) -> None:
+        query.reply(query.key_expr, big)
+        for _ in range(watch.MAX_REPLIES + 3):
+            query.reply(query.key_expr, b"[]")
+
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    with peer(listen=[endpoint]) as fleet_side, peer(connect=[endpoint]) as viewer:
+        queryable = fleet_side.declare_queryable(keys.fleet_alarms_key(), answer)
+        try:
+            wait_until(lambda: watch.ask_active(viewer, "")[0], what="the queryable")
+            replies, refused = watch.ask_active(viewer, "")
+        finally:
+            queryable.undeclare()
+    assert replies == [b"[]"] * watch.MAX_REPLIES
+    assert refused == 4
+    board = Board()
+    board.take_alarm(alarm())
+    board.resync(board.clock() + 1.0, [])  # no answer: nothing is removed
+    assert list(board.active) == ["a1-arm_error-1"]
