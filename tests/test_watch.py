@@ -16,6 +16,7 @@ from gateway_support import ARMADA, free_tcp_port, gateway_config, wait_for, zen
 
 from armada import keys, payloads, watch
 from armada.watch import Board, Inbox, event_line, render, summary_line, watching
+from fleet.config import FleetConfig
 from fleet.service import FleetThread
 from gateway.app import GatewayThread
 from simulator import ArmSpec, SimulatorThread
@@ -227,19 +228,38 @@ def peer(**endpoints: list[str]) -> Iterator[zenoh.Session]:
         session.close()
 
 
-def test_the_board_drops_an_arm_once_the_fleet_service_forgets_it(tmp_path: Path) -> None:
-    bus = f"tcp/127.0.0.1:{free_tcp_port()}"
-    fleet_at = f"tcp/127.0.0.1:{free_tcp_port()}"
-    config = fleet_config(
-        tmp_path / "journal.sqlite3", mode="peer", listen=[fleet_at], connect=[bus]
-    )
+BoardHas = Callable[[Callable[[], object]], bool]
+
+
+def viewed() -> tuple[Board, Inbox, BoardHas]:
+    """A board, its inbox, and ``board_has(predicate)``: the predicate once the board has
+    taken what came (samples and resync answers), as the view loop does."""
     board = Board()
     inbox = Inbox()
 
     def board_has(predicate: Callable[[], object]) -> bool:
         for key, data in inbox.drain():
             board.feed_sample(key, data)
+        watch.apply_answers(board, inbox)
         return bool(predicate())
+
+    return board, inbox, board_has
+
+
+def bus_and_fleet(tmp_path: Path) -> tuple[str, str, FleetConfig]:
+    """The gateways' bus endpoint, the fleet service's own, and its config (a peer of the
+    bus that listens on its own)."""
+    bus = f"tcp/127.0.0.1:{free_tcp_port()}"
+    fleet_at = f"tcp/127.0.0.1:{free_tcp_port()}"
+    config = fleet_config(
+        tmp_path / "journal.sqlite3", mode="peer", listen=[fleet_at], connect=[bus]
+    )
+    return bus, fleet_at, config
+
+
+def test_the_board_drops_an_arm_once_the_fleet_service_forgets_it(tmp_path: Path) -> None:
+    bus, fleet_at, config = bus_and_fleet(tmp_path)
+    board, inbox, board_has = viewed()
 
     with (
         peer(listen=[bus]) as gateway_side,
@@ -318,20 +338,9 @@ def test_a_clear_missed_while_the_router_was_down_goes_at_the_next_resync(
     """The view reaches the bus through a router; the router goes while an alarm clears
     (the clear is published once, and the view's subscriber never sees it), then comes
     back on its port. The next resync removes the alarm."""
-    bus = f"tcp/127.0.0.1:{free_tcp_port()}"
+    bus, fleet_at, config = bus_and_fleet(tmp_path)
     routed = f"tcp/127.0.0.1:{free_tcp_port()}"
-    fleet_at = f"tcp/127.0.0.1:{free_tcp_port()}"
-    config = fleet_config(
-        tmp_path / "journal.sqlite3", mode="peer", listen=[fleet_at], connect=[bus]
-    )
-    board = Board()
-    inbox = Inbox()
-
-    def board_has(predicate: Callable[[], object]) -> bool:
-        for key, data in inbox.drain():
-            board.feed_sample(key, data)
-        watch.apply_answers(board, inbox)
-        return bool(predicate())
+    board, inbox, board_has = viewed()
 
     router = zenoh.open(router_conf(routed, [bus, fleet_at]))
     try:
