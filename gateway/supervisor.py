@@ -30,6 +30,7 @@ own session, so that a terminal's Ctrl-C reaches only the supervisor, which stop
 
 from __future__ import annotations
 
+import gc
 import itertools
 import json
 import logging
@@ -476,6 +477,7 @@ class SupervisorCollector(Collector):
         self._policy = policy
         self._ids = itertools.count(1)
         self._merger = FamilyMerger()
+        self._frozen = False
 
     def collect(self) -> Iterator[Metric]:
         asked: list[tuple[WorkerSlot, Future[list[ExportedFamily]]]] = []
@@ -502,6 +504,21 @@ class SupervisorCollector(Collector):
                     _logger.info("metrics: worker %s answers scrapes again", slot.name)
         yield from self._merger.merge(exports)
         yield from self._own()
+        if not self._frozen and exports and len(exports) == len(self._slots):
+            self._freeze_heap()
+
+    def _freeze_heap(self) -> None:
+        """Once, after the first scrape every worker answered: collect, then move what is
+        left (start-up and the merger's kept label dicts, which live as long as the
+        process) out of the cyclic collector's way. Each scrape unpickles some 10,000 new
+        dicts per 100 arms, and every collection they set off walked the kept ones too: the
+        freeze took the supervisor's CPU per 100-arm scrape from 36-43 ms to 28-34 ms
+        (``docs/gateway.md``, "Workers")."""
+        self._frozen = True
+        gc.collect()
+        gc.freeze()
+        _logger.debug("metrics: %d objects frozen after the first full scrape",
+                      gc.get_freeze_count())  # fmt: skip
 
     def _own(self) -> Iterator[Metric]:
         workers = GaugeMetricFamily(

@@ -204,6 +204,10 @@ def test_four_arms_over_two_workers_stream_and_scrape_as_one_gateway(
 
     log = deployment.log.read_text()
     assert "[w0] " in log and "[w1] " in log, "the workers' lines, tagged, in the supervisor's log"
+    # the supervisor's heap is frozen once, after the first scrape every worker answered
+    deployment.scrape()
+    log = deployment.log.read_text()
+    assert log.count("objects frozen after the first full scrape") == 1, log[-2000:]
     for index in (0, 1):  # [recording]: a subdirectory per worker
         folder = deployment.recording / f"w{index}"
         wait_for(partial(_has_recording, folder), 5, f"raw files in {folder}")
