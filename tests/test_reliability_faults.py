@@ -426,9 +426,13 @@ def udp_lost(stack: Stack, *, lost_s: float = 4.0) -> Result:
             arm_offline_after_s=rounded(offline.raised_at - lost_at),
             streaming_after_udp_back_s=rounded(back_at - back_from),
             arm_offline_cleared_after_s=rounded((cleared.cleared_at or 0) - back_from),
+            # a link sample replaced before it was sent (a put blocked): the first 'stale'
+            # link seen is then a later one
+            events_coalesced=after["events_coalesced"] - before["events_coalesced"],
         )
         result.check(
-            f"'stale' {stale_at - lost_at:.2f} s after the loss (stale_after 0.5 s + 0.3)",
+            f"'stale' {stale_at - lost_at:.2f} s after the loss (stale_after 0.5 s + 0.3; "
+            f"{result.figures['events_coalesced']} reliable payloads coalesced meanwhile)",
             stale_at - lost_at < STALE_AFTER_S + 0.3,
         )
         result.check("the TCP link stayed up throughout", connected)

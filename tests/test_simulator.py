@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import itertools
 import json
 import math
 import socket
@@ -267,8 +268,8 @@ def test_push_rate_follows_the_cycle() -> None:
 
 
 def bunched_share(phases: int, arms: int = 4, seconds: float = 1.5) -> float:
-    """The share of 5 ms cycles in which every arm's datagram reached one socket within
-    0.5 ms of the cycle's first (all the arms in one burst)."""
+    """The share of the bursts (arrivals less than 0.5 ms apart) reaching one socket that
+    hold every arm's datagram: all the arms sent at once."""
     receiver = Receiver()
     try:
         with SimulatorThread([ArmSpec(dof=6)] * arms, base_port=0, phases=phases) as sim:
@@ -286,9 +287,15 @@ def bunched_share(phases: int, arms: int = 4, seconds: float = 1.5) -> float:
                 times.append(time.monotonic())
     finally:
         receiver.close()
-    bursts = [times[i : i + arms] for i in range(0, len(times) - arms + 1, arms)]
-    assert len(bursts) > 100, len(times)
-    return sum(1 for b in bursts if b[-1] - b[0] < 0.0005) / len(bursts)
+    assert len(times) > 100 * arms, len(times)
+    bursts = [1]
+    for before, after in itertools.pairwise(times):
+        if after - before < 0.0005:
+            bursts[-1] += 1
+        else:
+            bursts.append(1)
+    whole = bursts[1:-1]  # the first and last may be cut by the window
+    return sum(1 for size in whole if size >= arms) / len(whole)
 
 
 def test_phases_spread_the_arms_over_the_cycle() -> None:
