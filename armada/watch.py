@@ -489,10 +489,13 @@ def apply_answers(board: Board, inbox: Inbox) -> tuple[int, int]:
     """Apply the resync thread's answers; the alarms they removed and added."""
     removed, added = board.resync_removed, board.resync_added
     for asked_at, replies, refused in inbox.drain_answers():
-        board.bad_samples += refused
-        if replies:
-            board.resync(asked_at, [_alarm_list(board, data) for data in replies])
+        _apply_answer(board, asked_at, replies, refused)
     return board.resync_removed - removed, board.resync_added - added
+
+
+def _apply_answer(board: Board, asked_at: float, replies: list[bytes], refused: int) -> None:
+    board.bad_samples += refused
+    board.resync(asked_at, [_alarm_list(board, data) for data in replies])
 
 
 def open_client(endpoints: list[str], config_file: Path | None = None) -> Any:
@@ -526,9 +529,7 @@ def watching(
                 if reply.ok is not None:
                     board.feed_sample(str(reply.ok.key_expr), reply.ok.payload.to_bytes())
         asked_at = board.clock()
-        replies, refused = ask_active(session, prefix)
-        board.bad_samples += refused
-        board.resync(asked_at, [_alarm_list(board, data) for data in replies])
+        _apply_answer(board, asked_at, *ask_active(session, prefix))
         resync = Resync(session, board, inbox, resync_every_s or RESYNC_S)
         resync.start()
         try:

@@ -56,7 +56,6 @@ class Pusher:
     ) -> None:
         if not 1 <= phases <= MAX_PHASES:
             raise ValueError(f"phases must be 1..{MAX_PHASES}, not {phases}")
-        self._arms = arms
         self._period_s = period_s
         self._phases = phases
         #: the arms of each slot of a tick

@@ -16,6 +16,7 @@ from typing import Any, get_args
 
 from alertmanager_support import (
     SHIPPED_CONFIG,
+    Alertmanager,
     NotifierThread,
     alarm,
     alertmanager_with_webhook,
@@ -421,14 +422,13 @@ def test_a_per_arm_alert_is_inhibited_while_its_arm_is_offline_or_its_gateway_do
             sender.update(alarm("err2", arm="arm2"))
             wait_for(lambda: len(manager.alerts()) == 3, what="3 alerts in AM")
 
-            def inhibited_by(alarm_id: str) -> list[str]:
-                return list(manager.stored(alarm_id)["status"]["inhibitedBy"])
-
             source = manager.stored("off1")
-            wait_for(lambda: inhibited_by("err1") == [source["fingerprint"]], what="inhibited")
+            wait_for(
+                lambda: inhibitors(manager, "err1") == [source["fingerprint"]], what="inhibited"
+            )
             assert manager.stored("err1")["status"]["state"] == "suppressed"
             assert manager.stored("err1")["annotations"]["held"] == "true"
-            assert inhibited_by("err2") == [] and inhibited_by("off1") == []
+            assert inhibitors(manager, "err2") == [] and inhibitors(manager, "off1") == []
             wait_for(lambda: webhook.last_status("err2") == "firing", what="err2 notified")
             wait_for(lambda: webhook.last_status("off1") == "firing", what="off1 notified")
             assert webhook.alerts("err1") == []
@@ -445,8 +445,15 @@ def test_a_per_arm_alert_is_inhibited_while_its_arm_is_offline_or_its_gateway_do
             manager.post_alerts(
                 [{"labels": {"alertname": "ArmadaGatewayDown", "arm": "arm2", "instance": "gw"}}]
             )
-            wait_for(lambda: inhibited_by("err2") != [], what="err2 inhibited by gateway down")
-            assert inhibited_by("err1") == []
+            wait_for(
+                lambda: inhibitors(manager, "err2") != [], what="err2 inhibited by gateway down"
+            )
+            assert inhibitors(manager, "err1") == []
+
+
+def inhibitors(manager: Alertmanager, alarm_id: str) -> list[str]:
+    """The fingerprints of the alerts that inhibit ``alarm_id``'s alert in Alertmanager."""
+    return list(manager.stored(alarm_id)["status"]["inhibitedBy"])
 
 
 def test_the_same_arm_id_under_two_key_prefixes_is_two_arms_for_the_inhibitions(
@@ -470,14 +477,13 @@ def test_the_same_arm_id_under_two_key_prefixes_is_two_arms_for_the_inhibitions(
             wait_for(lambda: len(manager.alerts()) == 4, what="4 alerts in AM")
             assert manager.stored("b-err")["labels"]["key_prefix"] == "hall-b"
 
-            def inhibited_by(alarm_id: str) -> list[str]:
-                return list(manager.stored(alarm_id)["status"]["inhibitedBy"])
-
             offline = manager.stored("a-off")
-            wait_for(lambda: inhibited_by("a-err") == [offline["fingerprint"]], what="a held")
+            wait_for(
+                lambda: inhibitors(manager, "a-err") == [offline["fingerprint"]], what="a held"
+            )
             wait_for(lambda: webhook.last_status("b-err") == "firing", what="b-err notified")
             wait_for(lambda: webhook.last_status("b-link") == "firing", what="b-link notified")
-            assert inhibited_by("b-err") == [] and inhibited_by("b-link") == []
+            assert inhibitors(manager, "b-err") == [] and inhibitors(manager, "b-link") == []
             assert webhook.alerts("a-err") == []
 
             # hall-b's gateway is down (Prometheus' backstop, with its target's key_prefix):
@@ -495,10 +501,12 @@ def test_the_same_arm_id_under_two_key_prefixes_is_two_arms_for_the_inhibitions(
                     }
                 ]
             )
-            wait_for(lambda: inhibited_by("b-err") != [], what="b-err inhibited by its gateway")
-            wait_for(lambda: inhibited_by("b-link") != [], what="b-link inhibited")
-            assert inhibited_by("a-off") == []
-            assert inhibited_by("a-err") == [offline["fingerprint"]]
+            wait_for(
+                lambda: inhibitors(manager, "b-err") != [], what="b-err inhibited by its gateway"
+            )
+            wait_for(lambda: inhibitors(manager, "b-link") != [], what="b-link inhibited")
+            assert inhibitors(manager, "a-off") == []
+            assert inhibitors(manager, "a-err") == [offline["fingerprint"]]
 
 
 def test_an_arm_offline_for_one_fleet_service_does_not_hold_another_s_alerts(
@@ -518,11 +526,11 @@ def test_an_arm_offline_for_one_fleet_service_does_not_hold_another_s_alerts(
             wait_for(lambda: len(manager.alerts()) == 3, what="3 alerts in AM")
             source = manager.stored("off1")
             wait_for(
-                lambda: manager.stored("err1")["status"]["inhibitedBy"] == [source["fingerprint"]],
+                lambda: inhibitors(manager, "err1") == [source["fingerprint"]],
                 what="fleet-1's alert held",
             )
             wait_for(lambda: webhook.last_status("err2") == "firing", what="err2 notified")
-            assert manager.stored("err2")["status"]["inhibitedBy"] == []
+            assert inhibitors(manager, "err2") == []
 
 
 # --- the fleet service forgets an arm ------------------------------------------------------
