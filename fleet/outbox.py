@@ -2,13 +2,15 @@
 
     AlarmEngine.drain  --submit (on the loop)-->  pending
     a group is everything pending when the last group has been published:
-        Journal.append_many     writer thread, one transaction, one fsync (FULL)
+        Journal.append_many     writer thread, one transaction, one fsync (FULL); it also
+                                carries the marks that are due (below)
         publish, in seq order   on the loop (a Zenoh put does not wait for the disk)
-        the group's marks       at once, on the loop while the writer is idle:
-                                Journal.mark_published_many (NORMAL: no fsync)
         the next group's commit starts now, on the writer, while the loop goes on:
         notify, delivered       on the loop: Alertmanager's update, the service's count and log
         the submitters' futures resolve with the committed events (``seq`` set)
+    the group's marks           ``MARK_AFTER_S`` after its publication: in the next append,
+                                or in a commit of their own on the writer
+                                (Journal.mark_published_many, NORMAL: no fsync)
 
 Why: a burst of transitions (a site-wide e-stop: 50 arms at once) used to cost one fsync
 and a second commit each, one after another on the event loop; now it costs one fsync per
@@ -16,11 +18,15 @@ group, and while a slow disk (an industrial PC's flash) commits, the loop goes o
 samples in (they form the next group). The journal's writes all run on one thread, one
 after another, in the order the transitions were made.
 
-Exactly once across a crash is the journal's as before: a transition is published only
-after its group is committed; a row committed but not marked (killed between the commit and
-the mark) is republished at the next start (:meth:`Outbox.republish`, same ``id`` and
-``seq``). A group the journal refuses is still published, with ``seq`` 0 (counted by the
-service, as one transition the journal refused was).
+Exactly once across a crash is the journal's: a transition is published only after its
+group is committed; a row committed but not marked is republished at the next start
+(:meth:`Outbox.republish`, same ``id`` and ``seq``). Why the marks wait: a Zenoh ``put``
+returns when the sample is queued, not sent; a mark written at once and a SIGKILL before
+Zenoh's threads sent the sample lost that transition for good (the reliability run caught
+it). Marked ``MARK_AFTER_S`` later, a kill in that window costs a repeat (same ``id`` and
+``seq``, which consumers drop, docs/fleet.md "Delivery"), never a loss, unless Zenoh held the
+sample longer than that. A group the journal refuses is still published, with ``seq`` 0
+(counted by the service, as one transition the journal refused was).
 """
 
 from __future__ import annotations
@@ -29,6 +35,7 @@ import asyncio
 import concurrent.futures
 import functools
 import logging
+from collections import deque
 from collections.abc import Callable, Sequence
 from typing import Final, Protocol
 
@@ -41,6 +48,9 @@ _logger = logging.getLogger(__name__)
 #: The most transitions one group commits (a backlog after a slow commit goes in chunks,
 #: so publishing starts after the first, and one transaction stays a few MB at most).
 MAX_GROUP_TRANSITIONS: Final = 5000
+#: How long after its publication a transition is marked published: longer than Zenoh
+#: holds a queued sample on a working link, short enough that a restart republishes little.
+MARK_AFTER_S: Final = 0.5
 #: The writer thread's name (one thread: the journal's writes stay in submission order).
 WRITER_THREAD: Final = "armada-journal"
 
@@ -87,6 +97,9 @@ class Outbox:
         self._writer = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix=WRITER_THREAD)
         self._pending: _Batch = []
         self._worker: asyncio.Task[None] | None = None
+        #: published, not yet marked: (when the marks are due, on the loop's clock; seqs)
+        self._unmarked: deque[tuple[float, list[int]]] = deque()
+        self._marker: asyncio.Task[None] | None = None
 
     def submit(self, events: Sequence[AlarmEvent]) -> asyncio.Future[list[AlarmEvent]]:
         """Queue transitions (in the engine's order); the future gives them committed.
@@ -104,16 +117,20 @@ class Outbox:
             self._worker = loop.create_task(self._run(), name="armada.fleet.outbox")
         return future
 
-    async def republish(self, events: Sequence[AlarmEvent]) -> None:
-        """Publish transitions committed by an earlier run but never marked; mark them."""
+    def republish(self, events: Sequence[AlarmEvent]) -> None:
+        """Publish transitions committed by an earlier run but never marked; mark them
+        ``MARK_AFTER_S`` later, as every publication."""
         for event in events:
             self._publisher.publish(event)
-        await self._mark([e.seq for e in events if e.seq])
+        self._marks_due([e.seq for e in events if e.seq])
 
     async def drain(self) -> None:
-        """Wait until everything submitted is published and every mark is written."""
+        """Wait until everything submitted is published and every mark is written (up to
+        ``MARK_AFTER_S`` after the last publication)."""
         while self._worker is not None and not self._worker.done():
             await asyncio.shield(self._worker)
+        while self._marker is not None and not self._marker.done():
+            await asyncio.shield(self._marker)
         await asyncio.get_running_loop().run_in_executor(self._writer, lambda: None)
 
     def close(self) -> None:
@@ -123,22 +140,19 @@ class Outbox:
     # --- inside -------------------------------------------------------------------------
 
     async def _run(self) -> None:
-        """Groups until nothing is pending. As soon as a group is published its marks are
-        committed, here on the loop, while the writer is idle (its last commit is done, the
-        next not begun): a commit without fsync (NORMAL; the WAL's checkpoints run on the
-        writer, ``Journal._checkpoint``), so that a kill republishes a published group
-        (same ``id`` and ``seq``) only inside that one small commit, as before the outbox.
-        Then the next group's commit starts on the writer while the loop delivers."""
-        commit: asyncio.Task[_Committed] | None = self._commit(self._take(), marks=[])
+        """Groups until nothing is pending. A group published, its marks are due
+        ``MARK_AFTER_S`` later (:meth:`_marks_due`); the next group's commit starts on the
+        writer at once, with the marks due by then, while the loop delivers."""
+        commit: asyncio.Task[_Committed] | None = self._commit(self._take())
         while commit is not None:
             batch, committed = await commit
             commit = None
             try:
                 for event in committed:
                     self._publisher.publish(event)
-                self._mark_now([e.seq for e in committed if e.seq])
+                self._marks_due([e.seq for e in committed if e.seq])
                 if self._pending:
-                    commit = self._commit(self._take(), marks=[])
+                    commit = self._commit(self._take())
                 for event in committed:
                     if self._notifier is not None:
                         self._notifier.update(event)
@@ -148,14 +162,32 @@ class Outbox:
             finally:
                 _resolve(batch, committed)  # published: the acks and forgets get their replies
             if commit is None and self._pending:
-                commit = self._commit(self._take(), marks=[])
+                commit = self._commit(self._take())
 
-    def _mark_now(self, seqs: list[int]) -> None:
-        """Mark published transitions in a commit of their own; a failure is counted."""
-        try:
-            self._journal.mark_published_many(seqs)
-        except JournalError as exc:
-            self._journal_failed(exc)
+    def _marks_due(self, seqs: list[int]) -> None:
+        """Published just now: mark these ``MARK_AFTER_S`` from now (the marker task, or
+        the next append if it comes after that)."""
+        if not seqs:
+            return
+        loop = asyncio.get_running_loop()
+        self._unmarked.append((loop.time() + MARK_AFTER_S, seqs))
+        if self._marker is None or self._marker.done():
+            self._marker = loop.create_task(self._mark_when_due(), name="armada.fleet.marks")
+
+    def _take_due(self) -> list[int]:
+        """The seqs whose marks are due now (taken: the caller writes them)."""
+        now = asyncio.get_running_loop().time()
+        seqs: list[int] = []
+        while self._unmarked and self._unmarked[0][0] <= now:
+            seqs.extend(self._unmarked.popleft()[1])
+        return seqs
+
+    async def _mark_when_due(self) -> None:
+        """Until nothing is unmarked: sleep until the oldest marks are due, write them."""
+        loop = asyncio.get_running_loop()
+        while self._unmarked:
+            await asyncio.sleep(max(0.0, self._unmarked[0][0] - loop.time()))
+            await self._mark(self._take_due())  # an append may have taken them meanwhile
 
     def _take(self) -> _Batch:
         """The next group: what is pending, up to ``MAX_GROUP_TRANSITIONS`` (whole
@@ -169,10 +201,10 @@ class Outbox:
         batch, self._pending = self._pending, []
         return batch
 
-    def _commit(self, batch: _Batch, *, marks: list[int]) -> asyncio.Task[_Committed]:
-        """Start the group's commit on the writer (with ``marks`` of the last group)."""
+    def _commit(self, batch: _Batch) -> asyncio.Task[_Committed]:
+        """Start the group's commit on the writer, with the marks due by now."""
         events = [event for submitted, _ in batch for event in submitted]
-        return asyncio.ensure_future(self._append(batch, events, marks))
+        return asyncio.ensure_future(self._append(batch, events, self._take_due()))
 
     async def _append(
         self, batch: _Batch, events: list[AlarmEvent], marks: list[int]

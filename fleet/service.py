@@ -308,7 +308,7 @@ class FleetService:
     async def _restore(self, journal: Journal) -> None:
         """Publish what the last run committed but did not publish; hand the engine its alarms."""
         assert self._engine is not None and self._outbox is not None
-        await self._outbox.republish(self._journal_read(journal.unpublished, []))
+        self._outbox.republish(self._journal_read(journal.unpublished, []))
         active = self._journal_read(journal.active, [])
         self._engine.restore(active)
         if self._notifier is not None:

@@ -230,9 +230,10 @@ def test_sigkill_in_the_middle_of_a_group_loses_and_doubles_nothing(tmp_path: Pa
         finally:
             first.kill()
         at_kill = journal_rows(journal)
-        unpublished = [seq for seq, _, _, published in at_kill if not published]
+        unpublished = {seq for seq, _, _, published in at_kill if not published}
         assert unpublished, "the kill came after the group was published"
-        assert len(mine()) < BURST  # the killed group never reached Zenoh
+        seen_before_kill = {seq for _, _, seq in mine()}
+        assert len(seen_before_kill) < BURST  # the killed group never reached Zenoh
 
         second = FleetChild(config)
         try:
@@ -244,7 +245,12 @@ def test_sigkill_in_the_middle_of_a_group_loses_and_doubles_nothing(tmp_path: Pa
             second.kill()
 
     delivered = every_raise_journaled_published_and_delivered(journal, mine())
-    assert set(delivered.values()) == {1}  # each transition once, under its journal seq
+    # Each transition once, under its journal seq; except an earlier group published less
+    # than MARK_AFTER_S before the kill, not yet marked: it is published once more (same id
+    # and seq), and only such a group.
+    repeated = {seq for (_, _, seq), n in delivered.items() if n > 1}
+    assert repeated <= unpublished & seen_before_kill, (repeated, unpublished)
+    assert set(delivered.values()) <= {1, 2}
 
 
 def test_sigkill_after_a_group_is_published_before_its_marks_republishes_only_that_group(

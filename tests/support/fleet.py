@@ -121,6 +121,8 @@ class AlarmWatcher:
     def __init__(self, session: zenoh.Session, prefix: str = "") -> None:
         self._lock = threading.Lock()
         self.events: list[payloads.AlarmEvent] = []
+        #: when each of ``events`` arrived (time.monotonic(), this process)
+        self.arrived: list[float] = []
         self.misses = 0
         self.raw: list[bytes] = []
         self._subscriber = ext.declare_advanced_subscriber(
@@ -138,6 +140,7 @@ class AlarmWatcher:
         with self._lock:
             self.raw.append(data)
             self.events.append(event)
+            self.arrived.append(time.monotonic())
 
     def _on_miss(self, miss: ext.Miss) -> None:
         with self._lock:
@@ -146,6 +149,11 @@ class AlarmWatcher:
     def snapshot(self) -> list[payloads.AlarmEvent]:
         with self._lock:
             return list(self.events)
+
+    def timed(self) -> list[tuple[float, payloads.AlarmEvent]]:
+        """Every event with when it arrived (time.monotonic())."""
+        with self._lock:
+            return list(zip(self.arrived, self.events, strict=True))
 
     def of(self, arm: str, kind: str | None = None) -> list[payloads.AlarmEvent]:
         return [e for e in self.snapshot() if e.arm == arm and (kind is None or e.kind == kind)]

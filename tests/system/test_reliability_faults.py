@@ -33,6 +33,7 @@ from typing import Any
 import pytest
 
 from armada.contract import keys, payloads
+from fleet.outbox import MARK_AFTER_S
 from tests.support.alertmanager import alertmanager_with_webhook
 from tests.support.fleet import query
 from tests.support.processes import RouterProcess
@@ -786,6 +787,7 @@ def fleet_sigkill(stack: Stack, *, rounds: int = 20, seed: int = 12) -> Result:
     journal = stack.tmp / f"{fleet_id}.sqlite3"
     codes = [0x7100 + n for n in range(rounds)]
     kills: Counter[str] = Counter()
+    killed_at: list[float] = []
     restarts: list[float] = []
     with Timer(result), contextlib.ExitStack() as running:
         service: list[FleetProcess] = []
@@ -803,6 +805,7 @@ def fleet_sigkill(stack: Stack, *, rounds: int = 20, seed: int = 12) -> Result:
         def kill_soon(event_seen: Any) -> None:
             time.sleep(rng.uniform(0.0, 0.15))
             kills["after the event" if event_seen() else "before the event"] += 1
+            killed_at.append(time.monotonic())
             service[0].proc.send_signal(signal.SIGKILL)
             service[0].proc.wait(5)
 
@@ -845,8 +848,15 @@ def fleet_sigkill(stack: Stack, *, rounds: int = 20, seed: int = 12) -> Result:
         time.sleep(1.5)  # late (re)publications would arrive now
         exit_code = service[0].stop()
         rows = journal_rows(journal)
-        events = [e for e in stack.alarms.snapshot() if e.fleet == fleet_id]
+        timed = [(at, e) for at, e in stack.alarms.timed() if e.fleet == fleet_id]
+        events = [e for _, e in timed]
         _compare_journal_and_zenoh(result, rows, events, codes)
+        unexplained = _repeats_without_a_kill(timed, killed_at)
+        result.check(
+            f"every repeat follows a kill within {MARK_AFTER_S:g} s of the delivery before "
+            f"it ({len(unexplained)} not)",
+            not unexplained,
+        )
         result.check(f"the last service stopped cleanly (exit {exit_code})", exit_code == 0)
         result.figures.update(
             rounds=rounds,
@@ -855,6 +865,27 @@ def fleet_sigkill(stack: Stack, *, rounds: int = 20, seed: int = 12) -> Result:
             restart_s_max=rounded(max(restarts), 2),
         )
     return result
+
+
+def _repeats_without_a_kill(
+    timed: list[tuple[float, payloads.AlarmEvent]], killed_at: list[float]
+) -> list[tuple[str, str, int]]:
+    """The repeated deliveries that no kill explains. A transition is marked published
+    ``MARK_AFTER_S`` after its publication (fleet/outbox.py): a kill before that republishes
+    it at the next start, same id and seq (docs/fleet.md "Delivery"; the consumer drops it).
+    So each repeat must have a kill between a moment before the delivery before it (the
+    kill may precede the arrival by Zenoh's latency) and ``MARK_AFTER_S`` after it."""
+    last: dict[tuple[str, str, int], float] = {}
+    unexplained: list[tuple[str, str, int]] = []
+    for at, event in sorted(timed, key=lambda pair: pair[0]):
+        key: tuple[str, str, int] = (event.id, event.state, event.seq)
+        before = last.get(key)
+        last[key] = at
+        if before is not None and not any(
+            before - 1.0 <= k <= before + MARK_AFTER_S + 0.25 for k in killed_at
+        ):
+            unexplained.append(key)
+    return unexplained
 
 
 def _seen(stack: Stack, fleet_id: str, arm: str, *, code: int, state: str, since: float) -> bool:
@@ -907,10 +938,7 @@ def _compare_journal_and_zenoh(
     result.check(f"nothing on Zenoh the journal does not have ({len(unknown)})", not unknown)
     result.check(f"no transition on Zenoh under two seqs ({len(doubled)})", not doubled)
     result.check("every event on Zenoh has its journal seq", not wrong_seq)
-    result.check(
-        f"no transition delivered twice on Zenoh ({duplicates} repeated deliveries)",
-        duplicates == 0,
-    )
+
     result.figure = (
         f"{len(rows)} journal rows, {len(events)} events received: {len(missing)} lost, "
         f"{len(doubled)} doubled, {duplicates} repeated deliveries"
