@@ -62,6 +62,14 @@ and journal, all started before Zenoh is imported; the rounds alternate between 
 
     git archive HEAD~3 | tar -x -C /tmp/base   # plus the compiled modules, as ./dev setup
     .venv/bin/python benchmarks/fleet_latency.py --burst 50,200 --baseline-src /tmp/base
+
+``--fleet-src DIR`` (not burst mode) runs the fleet service of that tree (a baseline: a
+checkout before a change, its compiled modules built with this tree's interpreter,
+``(cd DIR && $OLDPWD/.venv/bin/python -m armada.runtime.native build)``; it runs with DIR as
+its working directory, so DIR's modules come first) and everything else from this one;
+alternate runs with and without it, ``--console 0`` and ``--console N``, to put a change
+beside its baseline on the same machine. ``--json FILE`` writes every result's
+raw figures (each latency sample, ms) for such comparisons.
 """
 
 from __future__ import annotations
@@ -392,7 +400,8 @@ class Case:
         journal = self.workdir / "journal.sqlite3"
         console = free_ports(socket.SOCK_STREAM, 1)[0] if self.args.console else None
         fleet_config.write_text(fleet_toml(router, journal, fleet_metrics, alertmanager, console))
-        self._start("fleet", ["fleet", "--config", str(fleet_config)], r"watching")
+        fleet_command = ["fleet", "--config", str(fleet_config)]
+        self._start("fleet", fleet_command, r"watching", src=self.args.fleet_src)
         if console is not None:  # benchmarks/console_clients.py: SSE + page polls, as pages do
             clients = Path(__file__).with_name("console_clients.py")
             url = f"http://{_HOST}:{console}"
@@ -409,11 +418,14 @@ class Case:
         prometheus.wait_ready()
         return router, prometheus
 
-    def _start(self, name: str, command: list[str], ready: str | None) -> Proc:
+    def _start(
+        self, name: str, command: list[str], ready: str | None, src: Path | None = None
+    ) -> Proc:
+        program = [str(_ARMADA)]
+        if src is not None:  # --fleet-src: that tree's fleet service (its modules first)
+            program = [sys.executable, "-m", _cli_module(src)]
         proc = Proc(
-            name,
-            [str(_ARMADA), "--log-level", "INFO", *command],
-            self.workdir / f"{name}.log",
+            name, [*program, "--log-level", "INFO", *command], self.workdir / f"{name}.log", cwd=src
         )
         self.procs.append(proc)
         if ready is not None:
@@ -584,6 +596,12 @@ class BurstVariant:
     missing: dict[int, int] = field(default_factory=dict)
 
 
+def _cli_module(src: Path) -> str:
+    """The command's module in a source tree: one from before the tools moved (issue 20)
+    has it at armada.cli."""
+    return "armada.tools.cli" if (src / "armada" / "tools" / "cli.py").exists() else "armada.cli"
+
+
 def start_burst_variant(name: str, src: Path, workdir: Path) -> BurstVariant:
     router_port, metrics_port = free_ports(socket.SOCK_STREAM, 2)
     router = f"tcp/{_HOST}:{router_port}"
@@ -601,9 +619,7 @@ def start_burst_variant(name: str, src: Path, workdir: Path) -> BurstVariant:
         toml.replace('id = "bench"', f'id = "bench-{name}"')
         + f"[rules]\nclear_after = {BURST_CLEAR_AFTER_S}\n"
     )
-    # a baseline tree from before the tools moved (issue 20) has the command at armada.cli
-    cli = "armada.tools.cli" if (src / "armada" / "tools" / "cli.py").exists() else "armada.cli"
-    command = [sys.executable, "-m", cli, "--log-level", "INFO"]
+    command = [sys.executable, "-m", _cli_module(src), "--log-level", "INFO"]
     fleet = Proc(
         f"{name}-fleet",
         [*command, "fleet", "--config", str(config)],
@@ -959,7 +975,9 @@ def markdown(results: list[Result], args: argparse.Namespace) -> str:
         f"\nfleet phase {args.samples} injections at {args.rate:g}/s; rule phase "
         f"{args.rule_rounds} rounds, scrape and evaluation every {interval} s; "
         f"quiet CPU window {args.cpu_seconds:g} s; model {args.model}; "
-        f"{os.cpu_count()} CPUs; Python {sys.version.split()[0]}"
+        f"{os.cpu_count()} CPUs; Python {sys.version.split()[0]}; console clients "
+        f"{args.console}; fleet service from "
+        f"{args.fleet_src if args.fleet_src else 'this tree'}"
     )
     return "\n".join(out) + "\n"
 
@@ -1018,11 +1036,24 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument(
         "--console", type=int, default=0, metavar="N", help="the console on, N clients open"
     )
+    parser.add_argument(
+        "--fleet-src",
+        type=Path,
+        metavar="DIR",
+        help="run the fleet service of this source tree (a baseline), the rest from this one",
+    )
     parser.add_argument("--markdown", type=Path, metavar="FILE", help="also write the table")
+    parser.add_argument(
+        "--json", type=Path, metavar="FILE", help="also write every result's figures (JSON)"
+    )
     parser.add_argument("--keep-logs", action="store_true", help="keep the per-process logs")
     parser.add_argument("--workdir", type=Path, help=argparse.SUPPRESS)
     parser.add_argument("--one-case", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
+    if args.fleet_src is not None:
+        args.fleet_src = args.fleet_src.resolve()
+        if not (args.fleet_src / "fleet" / "service.py").is_file():
+            parser.error(f"--fleet-src {args.fleet_src}: not a source tree (no fleet/service.py)")
     if args.burst:
         return run_bursts(args)
     if args.one_case:  # the child of the loop below: one arm count, its result as JSON
@@ -1050,6 +1081,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(table)
     if args.markdown:
         args.markdown.write_text(table)
+    if args.json:
+        args.json.write_text(json.dumps([asdict(r) for r in results]))
     return 0
 
 
@@ -1061,10 +1094,10 @@ def _without_arms(argv: list[str]) -> list[str]:
         if skip:
             skip = False
             continue
-        if arg in ("--arms", "--markdown"):
+        if arg in ("--arms", "--markdown", "--json"):
             skip = True
             continue
-        if arg.startswith(("--arms=", "--markdown=")):
+        if arg.startswith(("--arms=", "--markdown=", "--json=")):
             continue
         out.append(arg)
     return out
