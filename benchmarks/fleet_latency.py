@@ -313,6 +313,8 @@ class Reading:
     gateway_s: float
     ours_s: float
     machine: tuple[float, float]
+    #: benchmarks/console_clients.py (--console N), 0 without
+    clients_s: float = 0.0
 
     def pct(self, before: Reading, name: str) -> float:
         """CPU of one of the fields since ``before``, in % of a core."""
@@ -359,6 +361,8 @@ class Result:
     #: CPU of processes this benchmark did not start, while alarming (a shared machine)
     others_busy_pct: float
     fleet_rss_mb: float
+    #: benchmarks/console_clients.py's CPU while alarming (--console N; 0 without)
+    clients_busy_pct: float = 0.0
 
 
 def stats(values: Sequence[float]) -> tuple[float, float, float]:
@@ -459,6 +463,7 @@ class Case:
         time.sleep(self.args.warmup)  # let the fleet service settle (offline alarms clear)
         fleet_pid, gateway_pid = self.proc("fleet").pid, self.proc("gateway").pid
         ours = [os.getpid(), self.sim.pid, *(p.pid for p in self.procs)]
+        clients = [p.pid for p in self.procs if p.name == "console-clients"]
 
         def reading() -> Reading:
             return Reading(
@@ -467,6 +472,7 @@ class Case:
                 gateway_s=cpu_seconds(gateway_pid),
                 ours_s=sum(cpu_seconds(pid) for pid in ours),
                 machine=machine_ticks(),
+                clients_s=sum(cpu_seconds(pid) for pid in clients),
             )
 
         start = reading()
@@ -496,6 +502,7 @@ class Case:
             machine_busy_pct=alarming.machine_pct(quiet),
             others_busy_pct=alarming.machine_pct(quiet) - alarming.pct(quiet, "ours_s"),
             fleet_rss_mb=rss_mb(fleet_pid),
+            clients_busy_pct=alarming.pct(quiet, "clients_s"),
         )
 
     def _fleet_phase(self, watcher: Watcher) -> FleetPhase:
@@ -917,7 +924,8 @@ def lines(result: Result) -> list[str]:
         f"arms {result.arms:3d}  fleet CPU {result.cpu_quiet_pct:5.1f}% of a core quiet, "
         f"{result.cpu_busy_pct:5.1f}% while alarming; RSS {result.fleet_rss_mb:.0f} MB; "
         f"gateway {result.gateway_cpu_pct:5.1f}%; machine {result.machine_pct:5.1f}% of "
-        f"{100 * (os.cpu_count() or 1)}",
+        f"{100 * (os.cpu_count() or 1)}; console clients {result.clients_busy_pct:.1f}% "
+        "while alarming",
     ]
 
 

@@ -9,6 +9,11 @@
 Every parameter from outside is bounded and checked; a bad one gets an error reply
 (``_BadQueryError``), never an exception in the service. An ack's or a forget's reply waits
 for its transitions to be committed and published by the outbox (the loop goes on).
+
+Inside the service (the console), :meth:`FleetQueries.ack` and :meth:`FleetQueries.forget`
+take the same acknowledgement and forget as typed arguments, through the same checks and
+the same engine steps as ``fleet/ack`` and ``fleet/forget``, and give the reply itself
+(a note with ``;by=someone`` in it stays a note: nothing is parsed from text).
 """
 
 from __future__ import annotations
@@ -96,15 +101,25 @@ class FleetQueries:
             (keys.fleet_incident_key(self._prefix), self._answer_incident),
         ]
 
-    def command(self, name: str, parameters: zenoh.Parameters) -> bytes | Awaitable[bytes]:
-        """An ``ack`` or ``forget`` from inside the service (the console), through the very
-        answers of ``fleet/ack`` and ``fleet/forget``; ValueError with the answer's message
-        when its parameters are refused."""
-        answer = {"ack": self._answer_ack, "forget": self._answer_forget}[name]
+    async def ack(self, alarm_id: str, by: str, note: str = "") -> payloads.AckReply:
+        """Acknowledge from inside the service (the console), as ``fleet/ack`` does: the
+        reply once the transition is committed and published (``ok`` False for an unknown
+        alarm); ValueError with ``fleet/ack``'s error text when an argument is refused."""
         try:
-            return answer(parameters)
+            reply = self._ack(alarm_id, by, note)
         except _BadQueryError as exc:
             raise ValueError(str(exc)) from None
+        return reply if isinstance(reply, payloads.AckReply) else await reply
+
+    async def forget(self, arm: str, by: str, reason: str = "") -> payloads.ForgetReply:
+        """Forget an arm from inside the service (the console), as ``fleet/forget?arm=``
+        does: the reply once its clears are committed and published; ValueError with
+        ``fleet/forget``'s error text when an argument is refused."""
+        try:
+            reply = self._forget(arm, False, by, reason)
+        except _BadQueryError as exc:
+            raise ValueError(str(exc)) from None
+        return reply if isinstance(reply, payloads.ForgetReply) else await reply
 
     def reply(self, key: str, answer: Answer, query: zenoh.Query) -> None:
         """Answer one query (on the loop): at once, or once its commit is done."""
@@ -182,11 +197,19 @@ class FleetQueries:
 
     def _answer_ack(self, parameters: zenoh.Parameters) -> bytes | Awaitable[bytes]:
         """``fleet/ack?id=<alarm id>;by=<name>[;note=<text>]``: an AckReply, ok or not."""
-        alarm_id = parameters.get("id") or ""
+        reply = self._ack(parameters.get("id"), parameters.get("by"), parameters.get("note"))
+        return reply.encode() if isinstance(reply, payloads.AckReply) else _encoded(reply)
+
+    def _ack(
+        self, alarm_id: str | None, by: str | None, note: str | None
+    ) -> payloads.AckReply | Awaitable[payloads.AckReply]:
+        """The ack of ``fleet/ack`` and :meth:`ack`: checked, then the engine's step; its
+        reply at once (an unknown alarm) or once committed."""
+        alarm_id = alarm_id or ""
         usage = f"need id (1..{MAX_ALARM_ID_CHARS} chars) and by (up to {MAX_ACKED_BY_CHARS})"
         try:
-            by = _text_parameter(parameters, "by", MAX_ACKED_BY_CHARS) or "unknown"
-            note = _text_parameter(parameters, "note", MAX_ACK_NOTE_CHARS) or ""
+            by = _text(by, "by", MAX_ACKED_BY_CHARS) or "unknown"
+            note = _text(note, "note", MAX_ACK_NOTE_CHARS) or ""
         except _BadQueryError as exc:
             raise _BadQueryError(f"{usage}: {exc}") from None
         if not alarm_id or len(alarm_id) > MAX_ALARM_ID_CHARS:
@@ -194,16 +217,16 @@ class FleetQueries:
         try:
             acked = self._engine.ack(alarm_id, by, note=note)
         except UnknownAlarmError as exc:
-            return payloads.AckReply(ok=False, error=str(exc)).encode()
+            return payloads.AckReply(ok=False, error=str(exc))
         return self._ack_reply(acked, self._flush())
 
     async def _ack_reply(
         self, acked: payloads.AlarmEvent, committing: Awaitable[list[payloads.AlarmEvent]]
-    ) -> bytes:
+    ) -> payloads.AckReply:
         """The ack's reply, with its committed transition (its ``seq``), once published."""
         committed = await committing
         mine = [e for e in committed if e.id == acked.id and e.state == "acknowledged"]
-        return payloads.AckReply(ok=True, alarm=mine[-1] if mine else acked).encode()
+        return payloads.AckReply(ok=True, alarm=mine[-1] if mine else acked)
 
     def _answer_forget(self, parameters: zenoh.Parameters) -> bytes | Awaitable[bytes]:
         """``fleet/forget?arm=<arm id>;by=<name>[;reason=<text>]``: a ForgetReply, ok or not;
@@ -215,16 +238,26 @@ class FleetQueries:
         makes the reply's ``warning``. The reply lists at most ``MAX_HISTORY_ROWS`` clears
         (``cleared_total``: all).
         """
-        arm = parameters.get("arm") or ""
         bulk = "offline" in parameters
+        reply = self._forget(
+            parameters.get("arm"), bulk, parameters.get("by"), parameters.get("reason")
+        )
+        return reply.encode() if isinstance(reply, payloads.ForgetReply) else _encoded(reply)
+
+    def _forget(
+        self, arm: str | None, bulk: bool, by: str | None, reason: str | None
+    ) -> payloads.ForgetReply | Awaitable[payloads.ForgetReply]:
+        """The forget of ``fleet/forget`` and :meth:`forget`: checked, then the engine's
+        steps; its reply at once (an unknown arm) or once committed."""
+        arm = arm or ""
         usage = (
             f"need arm (an arm id: 1..{MAX_ARM_ID_CHARS} of A-Z a-z 0-9 _ -) or offline "
             f"(every arm offline now), by (up to {MAX_ACKED_BY_CHARS} chars) and "
             f"optionally reason (up to {MAX_FORGET_REASON_CHARS})"
         )
         try:
-            by = _text_parameter(parameters, "by", MAX_ACKED_BY_CHARS) or "unknown"
-            reason = _text_parameter(parameters, "reason", MAX_FORGET_REASON_CHARS) or ""
+            by = _text(by, "by", MAX_ACKED_BY_CHARS) or "unknown"
+            reason = _text(reason, "reason", MAX_FORGET_REASON_CHARS) or ""
         except _BadQueryError as exc:
             raise _BadQueryError(f"{usage}: {exc}") from None
         if bulk == bool(arm) or (arm and not valid_arm_id(arm)):
@@ -235,7 +268,7 @@ class FleetQueries:
             try:
                 self._engine.forget(target, by=by, reason=reason)
             except UnknownArmError as exc:  # (a bulk forget's targets are known)
-                return payloads.ForgetReply(ok=False, arm=arm, error=str(exc)).encode()
+                return payloads.ForgetReply(ok=False, arm=arm, error=str(exc))
         return self._forget_reply(arm, targets, by, reason, self._flush())
 
     async def _forget_reply(
@@ -245,7 +278,7 @@ class FleetQueries:
         by: str,
         reason: str,
         committing: Awaitable[list[payloads.AlarmEvent]],
-    ) -> bytes:
+    ) -> payloads.ForgetReply:
         """The forget's reply once its clears are committed and published; then the arms'
         publishers go."""
         cleared = await committing
@@ -264,7 +297,7 @@ class FleetQueries:
                 "the journal did not take every clear: the arm's alarms come back from the "
                 "journal after a restart of the fleet service"
             )
-        reply = payloads.ForgetReply(
+        return payloads.ForgetReply(
             ok=True,
             arm=arm,
             arms=targets,
@@ -272,7 +305,6 @@ class FleetQueries:
             cleared_total=len(cleared),
             warning=warning,
         )
-        return reply.encode()
 
     def _answer_incident(self, parameters: zenoh.Parameters) -> Awaitable[bytes]:
         """``fleet/incident?id=<alarm id>``: the incident's MCAP file (at most
@@ -340,13 +372,13 @@ def _limit_parameter(parameters: zenoh.Parameters) -> int:
     return int(value)
 
 
-def _text_parameter(parameters: zenoh.Parameters, name: str, max_chars: int) -> str | None:
-    """A name or reason a person typed: printable, at most ``max_chars``; else refused.
+def _text(text: str | None, name: str, max_chars: int) -> str | None:
+    """A name or reason a person typed (parameter or argument ``name``): printable, at most
+    ``max_chars``; else refused.
 
     It is journaled, published and shown by the tools: a control character (an ANSI escape
     sequence in ``by``) would reach every operator's terminal as is.
     """
-    text = parameters.get(name)
     if not text:
         return None
     if len(text) > max_chars:
@@ -358,6 +390,10 @@ def _text_parameter(parameters: zenoh.Parameters, name: str, max_chars: int) -> 
 
 def _last_change(alarm: payloads.AlarmEvent) -> float:
     return max(t for t in (alarm.raised_at, alarm.acked_at, alarm.cleared_at) if t is not None)
+
+
+async def _encoded(reply: Awaitable[payloads.AckReply | payloads.ForgetReply]) -> bytes:
+    return (await reply).encode()
 
 
 def _json_list(items: list[Any]) -> bytes:

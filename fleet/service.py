@@ -32,7 +32,7 @@ import time
 from collections import Counter
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, Final, cast
+from typing import TYPE_CHECKING, Any, Final
 
 import zenoh
 from pydantic import ValidationError
@@ -228,14 +228,15 @@ class FleetService:
     async def _start_console(self, session: zenoh.Session) -> None:
         from fleet.console import Console, ConsoleError, Sources  # noqa: PLC0415
 
-        assert self._engine is not None
+        assert self._engine is not None and self._queries is not None
         engine = self._engine
         sources = Sources(
             fleet_id=self.config.fleet.id,
             key_prefix=self._prefix,
             arms=engine.arms,
             active=engine.active,
-            command=self._console_command,
+            ack=self._queries.ack,
+            forget=self._queries.forget,
             joints=lambda arm: asyncio.to_thread(self._latest_joints, session, arm),
         )
         try:
@@ -255,16 +256,6 @@ class FleetService:
         console, self._console = self._console, None
         if console is not None:
             await console.close()
-
-    async def _console_command(self, name: str, parameters: dict[str, str]) -> bytes:
-        """An ack or forget from the console, through the very handlers of ``fleet/ack``
-        and ``fleet/forget``; ValueError with the handler's message when it refuses.
-
-        The parameters are a dict, not a ``zenoh.Parameters`` made from text: a note with
-        ``;by=someone`` in it stays a note."""
-        assert self._queries is not None
-        body = self._queries.command(name, cast(zenoh.Parameters, parameters))
-        return body if isinstance(body, bytes) else await body
 
     def _latest_joints(self, session: zenoh.Session, arm: str) -> payloads.Joints | None:
         """On a thread: the gateway's latest joints sample of the arm (its queryable)."""

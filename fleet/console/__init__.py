@@ -27,7 +27,7 @@ from armada.runtime.errors import WebConfigError
 from armada.runtime.http import is_loopback
 from armada.runtime.webconfig import WebSecurity
 from fleet.config import ConsoleConfig
-from fleet.console.app import Sources, build_app
+from fleet.console.app import Pages, Sources, build_app
 from fleet.console.auth import Guard
 from fleet.console.journal_reader import JournalReader
 from fleet.console.live import LiveState
@@ -77,7 +77,8 @@ class Console:
             )
         self._guard = Guard(security, config.operators)
         self._reader = JournalReader(Path(str(journal_path)))
-        self._app = build_app(sources, self.live, self._guard, self._reader)
+        self._pages = Pages(sources, self.live, self._guard, self._reader)
+        self._app = build_app(self._pages)
         self._runner: web.AppRunner | None = None
         #: the bound port (``listen`` may ask for 0), once started
         self.port: int | None = None
@@ -134,7 +135,13 @@ class Console:
         runner, self._runner = self._runner, None
         if runner is not None:
             await runner.cleanup()
+        self._pages.close()
         self._reader.close()
+
+    @property
+    def renders(self) -> int:
+        """Pages rendered since the start (cached and shared pages are not)."""
+        return self._pages.renders
 
     # --- the service's notifications (event loop) ----------------------------------------
 

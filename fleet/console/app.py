@@ -12,22 +12,34 @@
 
 Every parameter is checked (unknown, repeated, too long or malformed: 400 and nothing
 done); an unknown arm or alarm is 404. Pages render from a snapshot taken on the loop
-(a few list copies) on a worker thread; journal reads run on the reader's own thread.
+(a few list copies) on the console's one render thread; journal reads run on the reader's
+own thread.
+
+Why one render thread, and one render per page and change: a render holds the GIL, and a
+thread that holds it keeps the loop (the alarm path) waiting up to the interpreter's
+switch interval (5 ms) each time the loop wants it back. Ten wall screens told of the same
+change asked for the same page at once; each missed the page cache (the first render was
+not done yet), and up to six renders ran on the default executor's threads side by side,
+the loop queueing behind each of them in turn. Now requests for a page (identity and URL)
+that is being rendered for the same state wait for that render, and renders run one at a
+time on a thread of their own, so the loop waits for at most one.
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
+import functools
 import logging
 import math
 import time
 from collections import OrderedDict
 from collections.abc import Awaitable, Callable, Mapping
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any, Final
+from typing import Any, Final, TypeVar
 
 import jinja2
 import orjson
@@ -69,7 +81,12 @@ PUSH_STATES: Final = frozenset(payloads.PushState.__args__)  # type: ignore[attr
 FLEET_STATES: Final = frozenset({"online", "offline", "alarmed", "quiet", *PUSH_STATES})
 SEVERITY_RANK: Final = {"critical": 2, "warning": 1}
 
-Command = Callable[[str, dict[str, str]], Awaitable[bytes]]
+#: (alarm id, by, note) -> the reply, as fleet/ack; ValueError when an argument is refused
+Ack = Callable[[str, str, str], Awaitable[payloads.AckReply]]
+#: (arm, by, reason) -> the reply, as fleet/forget?arm=; ValueError likewise
+Forget = Callable[[str, str, str], Awaitable[payloads.ForgetReply]]
+_PageKey = tuple[str | None, bool, str]
+_Reply = TypeVar("_Reply", payloads.AckReply, payloads.ForgetReply)
 Joints = Callable[[str], Awaitable[payloads.Joints | None]]
 
 
@@ -82,8 +99,10 @@ class Sources:
     #: the engine's arms and active alarms, as now (called on the loop)
     arms: Callable[[], list[ArmSummary]]
     active: Callable[[], list[AlarmEvent]]
-    #: ack / forget through the service's own handlers (as fleet/ack, fleet/forget)
-    command: Command
+    #: ack / forget through the service's own handlers (FleetQueries.ack, .forget: the
+    #: checks and steps of fleet/ack, fleet/forget)
+    ack: Ack
+    forget: Forget
     #: the arm's latest joints sample from its gateway, or None
     joints: Joints
 
@@ -93,11 +112,8 @@ class _BadParameterError(web.HTTPBadRequest):
         super().__init__(text=f"400 bad request: {message}\n")
 
 
-def build_app(
-    sources: Sources, live: LiveState, guard: Guard, reader: JournalReader
-) -> web.Application:
+def build_app(pages: Pages) -> web.Application:
     app = web.Application(client_max_size=MAX_BODY_BYTES, middlewares=[_security_headers])
-    pages = Pages(sources, live, guard, reader)
     app.router.add_get("/", pages.fleet)
     app.router.add_get("/alarms", pages.alarms)
     app.router.add_get("/alarms/{arm}/{alarm_id}", pages.alarm)
@@ -140,23 +156,33 @@ class Pages:
             undefined=jinja2.StrictUndefined,
             trim_blocks=True,
             lstrip_blocks=True,
+            auto_reload=False,  # shipped files: no stat of each template per page
         )
         self._templates.filters["when"] = _when
         self._templates.filters["ago"] = _ago
         self._templates.filters["number"] = _number
         self._templates.globals["site"] = sources.key_prefix or "default"
         #: (identity, operator, URL) -> (live changes, monotonic time, page)
-        self._pages: OrderedDict[tuple[str | None, bool, str], tuple[int, float, str]] = (
-            OrderedDict()
-        )
+        self._pages: OrderedDict[_PageKey, tuple[int, float, str]] = OrderedDict()
+        #: pages being built: (identity, operator, URL) -> (live changes, the build); at most
+        #: one entry per request in progress (an entry goes when its build ends)
+        self._building: dict[_PageKey, tuple[int, asyncio.Future[str]]] = {}
+        #: the one thread pages render on (see the module's docstring)
+        self._render_thread = ThreadPoolExecutor(1, thread_name_prefix="armada-console-render")
+        #: pages rendered since the start
+        self.renders = 0
+
+    def close(self) -> None:
+        self._render_thread.shutdown(wait=False, cancel_futures=True)
 
     # --- pages --------------------------------------------------------------------------
 
     async def fleet(self, request: web.Request) -> web.StreamResponse:
         identity = await self._who(request)
         query = _parameters(request, {"site", "state", "sort"})
-        if (cached := self._cached(request, identity)) is not None:
-            return cached
+        return await self._shared(request, identity, lambda: self._fleet(identity, query))
+
+    async def _fleet(self, identity: Identity, query: Mapping[str, str]) -> str:
         state = _choice(query, "state", FLEET_STATES)
         sort = _choice(query, "sort", {"worst", "name", "seen"}) or "worst"
         site = query.get("site") or None
@@ -166,7 +192,6 @@ class Pages:
         return await self._render(
             "fleet.html",
             identity,
-            cache=request.path_qs,
             rows=rows,
             total=len(arms),
             state=state or "",
@@ -181,8 +206,9 @@ class Pages:
         query = _parameters(
             request, {"arm", "kind", "site", "sort", "since", "until", "before", "limit"}
         )
-        if (cached := self._cached(request, identity)) is not None:
-            return cached
+        return await self._shared(request, identity, lambda: self._alarms(identity, query))
+
+    async def _alarms(self, identity: Identity, query: Mapping[str, str]) -> str:
         arm = _arm_parameter(query)
         kind = _choice(query, "kind", ALARM_KINDS)
         sort = _choice(query, "sort", {"severity", "time"}) or "severity"
@@ -211,7 +237,6 @@ class Pages:
         return await self._render(
             "alarms.html",
             identity,
-            cache=request.path_qs,
             active=active,
             history=history,
             history_error=history_error,
@@ -241,7 +266,7 @@ class Pages:
         means = (
             meaning(source, latest.code) if latest.kind in ("arm_error", "joint_error") else None
         )
-        return await self._render(
+        page = await self._render(
             "alarm.html",
             identity,
             alarm=latest,
@@ -252,6 +277,7 @@ class Pages:
             done=request.query.get("done", ""),
             live_key=f"arm:{arm}",
         )
+        return _page(page)
 
     async def arm(self, request: web.Request) -> web.StreamResponse:
         identity = await self._who(request)
@@ -268,7 +294,7 @@ class Pages:
         except JournalReadError:
             recent = []
         trend = live.trend if live is not None else ()
-        return await self._render(
+        page = await self._render(
             "arm.html",
             identity,
             arm=summary,
@@ -279,6 +305,7 @@ class Pages:
             done=request.query.get("done", ""),
             live_key=f"arm:{arm}",
         )
+        return _page(page)
 
     # --- actions ------------------------------------------------------------------------
 
@@ -287,10 +314,8 @@ class Pages:
         identity, form = await self._action(request, {"csrf", "note"})
         if not any(a.id == alarm_id and a.arm == arm for a in self._sources.active()):
             raise web.HTTPNotFound(text=f"404: arm {arm} has no active alarm {alarm_id}\n")
-        parameters = {"id": alarm_id, "by": identity.shown}
-        if note := form.get("note", "").strip():
-            parameters["note"] = note
-        reply = payloads.AckReply.decode(await self._command("ack", parameters))
+        note = form.get("note", "").strip()
+        reply = await _refused_as_400(self._sources.ack(alarm_id, identity.shown, note))
         if not reply.ok:
             raise web.HTTPConflict(text=f"409: {reply.error}\n")
         raise web.HTTPSeeOther(f"/alarms/{arm}/{alarm_id}?done=acknowledged")
@@ -300,10 +325,8 @@ class Pages:
         identity, form = await self._action(request, {"csrf", "reason"})
         if not any(a.arm == arm for a in self._sources.arms()):
             raise web.HTTPNotFound(text=f"404: no arm {arm} is watched\n")
-        parameters = {"arm": arm, "by": identity.shown}
-        if reason := form.get("reason", "").strip():
-            parameters["reason"] = reason
-        reply = payloads.ForgetReply.decode(await self._command("forget", parameters))
+        reason = form.get("reason", "").strip()
+        reply = await _refused_as_400(self._sources.forget(arm, identity.shown, reason))
         if not reply.ok:
             raise web.HTTPConflict(text=f"409: {reply.error}\n")
         self._live.forget(arm)
@@ -321,12 +344,6 @@ class Pages:
         if not self._guard.allowed(request, identity, form.get("csrf", "")):
             raise web.HTTPForbidden(text="403: only an operator may, from the console's page\n")
         return identity, form
-
-    async def _command(self, name: str, parameters: dict[str, str]) -> bytes:
-        try:
-            return await self._sources.command(name, parameters)
-        except ValueError as exc:  # the service's own check of the parameters
-            raise _BadParameterError(str(exc)) from exc
 
     # --- live ---------------------------------------------------------------------------
 
@@ -385,19 +402,42 @@ class Pages:
             )
         return identity
 
-    def _cached(self, request: web.Request, identity: Identity) -> web.Response | None:
-        found = self._pages.get((identity.name, identity.operator, request.path_qs))
-        if found is None:
-            return None
-        changes, made, body = found
-        if changes != self._live.changes or time.monotonic() - made > PAGE_CACHE_S:
-            return None
-        return _page(body)
-
-    async def _render(
-        self, name: str, identity: Identity, *, cache: str | None = None, **context: Any
+    async def _shared(
+        self, request: web.Request, identity: Identity, build: Callable[[], Awaitable[str]]
     ) -> web.Response:
+        """The page of this identity and URL for the state as now: the one rendered less
+        than PAGE_CACHE_S ago if nothing changed since, else the one being built for this
+        state (ten screens told of the same change wait for one render), else a new one."""
+        key = (identity.name, identity.operator, request.path_qs)
         changes = self._live.changes
+        found = self._pages.get(key)
+        if (
+            found is not None
+            and found[0] == changes
+            and time.monotonic() - found[1] <= PAGE_CACHE_S
+        ):
+            return _page(found[2])
+        building = self._building.get(key)
+        if building is None or building[0] != changes:
+            future = asyncio.ensure_future(build())
+            building = self._building[key] = (changes, future)
+            future.add_done_callback(functools.partial(self._built, key, changes))
+        # shielded: a browser that goes away does not cancel the render the others wait for
+        return _page(await asyncio.shield(building[1]))
+
+    def _built(self, key: _PageKey, changes: int, future: asyncio.Future[str]) -> None:
+        building = self._building.get(key)
+        if building is not None and building[1] is future:
+            del self._building[key]
+        if future.cancelled() or future.exception() is not None:
+            return  # (a bad parameter: each waiter got its 400; nothing kept)
+        self._pages[key] = (changes, time.monotonic(), future.result())
+        self._pages.move_to_end(key)
+        while len(self._pages) > PAGE_CACHE_ENTRIES:
+            self._pages.popitem(last=False)
+
+    async def _render(self, name: str, identity: Identity, **context: Any) -> str:
+        """The page, rendered on the render thread."""
         template = self._templates.get_template(name)
         context.update(
             me=identity,
@@ -406,16 +446,17 @@ class Pages:
             now=time.time(),
             live_clients=self._live.clients,
         )
-        body = await asyncio.to_thread(template.render, **context)
-        if cache is not None:
-            self._pages[(identity.name, identity.operator, cache)] = (
-                changes,
-                time.monotonic(),
-                body,
-            )
-            while len(self._pages) > PAGE_CACHE_ENTRIES:
-                self._pages.popitem(last=False)
-        return _page(body)
+        loop = asyncio.get_running_loop()
+        render = functools.partial(template.render, **context)
+        self.renders += 1
+        return await loop.run_in_executor(self._render_thread, render)
+
+
+async def _refused_as_400(reply: Awaitable[_Reply]) -> _Reply:
+    try:
+        return await reply
+    except ValueError as exc:  # the service's own check of the arguments
+        raise _BadParameterError(str(exc)) from exc
 
 
 def _page(body: str) -> web.Response:

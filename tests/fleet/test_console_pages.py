@@ -14,6 +14,7 @@ import asyncio
 import hashlib
 import re
 import statistics
+import threading
 import time
 from collections.abc import AsyncIterator, Callable
 from contextlib import asynccontextmanager
@@ -69,12 +70,16 @@ class FakeFleet:
             for i in range(1, arms + 1)
             if i % 4 == 0
         ]
-        self.commands: list[tuple[str, dict[str, str]]] = []
+        self.commands: list[tuple[str, str, str, str]] = []
 
-    async def command(self, name: str, parameters: dict[str, str]) -> bytes:
-        self.commands.append((name, parameters))
-        alarm = next(a for a in self.active if a.id == parameters.get("id"))
-        return payloads.AckReply(ok=True, alarm=alarm).encode()
+    async def ack(self, alarm_id: str, by: str, note: str) -> payloads.AckReply:
+        self.commands.append(("ack", alarm_id, by, note))
+        alarm = next(a for a in self.active if a.id == alarm_id)
+        return payloads.AckReply(ok=True, alarm=alarm)
+
+    async def forget(self, arm: str, by: str, reason: str) -> payloads.ForgetReply:
+        self.commands.append(("forget", arm, by, reason))
+        return payloads.ForgetReply(ok=True, arm=arm, arms=[arm])
 
     def sources(self) -> Sources:
         async def joints(arm: str) -> payloads.Joints | None:
@@ -85,7 +90,8 @@ class FakeFleet:
             key_prefix="",
             arms=lambda: self.arms,
             active=lambda: self.active,
-            command=self.command,
+            ack=self.ack,
+            forget=self.forget,
             joints=joints,
         )
 
@@ -216,7 +222,7 @@ def test_an_ack_needs_an_operator_a_token_and_the_console_origin(tmp_path: Path)
                 assert done.status_code == 303
             async with client(served, None) as anonymous:
                 assert (await anonymous.post(path + "/ack", data={"csrf": csrf})).status_code == 401
-        assert fleet.commands == [("ack", {"id": alarm.id, "by": "alice", "note": "on it"})]
+        assert fleet.commands == [("ack", alarm.id, "alice", "on it")]
 
     run(test)
 
@@ -253,6 +259,38 @@ def test_a_fleet_page_of_100_arms_renders_within_200_ms(tmp_path: Path) -> None:
                 times.append(time.perf_counter() - started)
                 assert answer.status_code == 200 and answer.text.count("data-arm=") == 100
             assert statistics.median(times) < RENDER_BOUND_S, times
+
+    run(test)
+
+
+def test_screens_told_of_one_change_share_one_render_on_one_thread(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Ten wall screens that refresh on the same notice cost one render, and renders never
+    run on more than one thread at a time (each would keep the alarm loop off the GIL)."""
+    # the ten answers may take over a second on a loaded machine: the cache outlives them
+    monkeypatch.setattr("fleet.console.app.PAGE_CACHE_S", 60.0)
+
+    async def test() -> None:
+        fleet = FakeFleet(100)
+        async with console(tmp_path, fleet) as served, client(served) as http:
+            await http.get("/")
+            for _ in range(3):
+                served.transition(fleet.active[0])  # a change: every screen asks again
+                before = served.renders
+                answers = await asyncio.gather(*(http.get("/") for _ in range(10)))
+                assert [a.status_code for a in answers] == [200] * 10
+                assert len({a.text for a in answers}) == 1
+                assert served.renders == before + 1
+            before = served.renders  # ten different pages at once: ten renders, one thread
+            paths = ["/?sort=name", "/alarms", *(f"/arms/arm{i}" for i in range(1, 9))]
+            answers = await asyncio.gather(*(http.get(path) for path in paths))
+            assert [a.status_code for a in answers] == [200] * 10
+            assert served.renders == before + 10
+            renderers = [t for t in threading.enumerate() if "console-render" in t.name]
+            assert len(renderers) == 1, renderers
+            bad = await asyncio.gather(*(http.get("/?state=exploded") for _ in range(3)))
+            assert [a.status_code for a in bad] == [400] * 3  # a shared build's 400, each
 
     run(test)
 

@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import asyncio
 import json
 import signal
 import time
-from collections.abc import Iterator
+from collections.abc import Awaitable, Iterator
 from datetime import UTC, datetime, timedelta, timezone
 from pathlib import Path
+from typing import TypeVar
 
 import pytest
 
@@ -22,6 +24,7 @@ from tests.support.fleet import (
     fleet_config,
     fleet_raw_config,
     query,
+    query_errors,
     zenoh_clients,
 )
 from tests.support.gateway import free_tcp_port
@@ -29,6 +32,8 @@ from tests.support.hostile_bus import answering, hostile_peer
 from tests.support.paths import REPO
 from tests.support.processes import ArmadaProcess, RouterProcess, router_process, run_armada
 from tests.support.waiting import wait_until
+
+T = TypeVar("T")
 
 # --- armada fleet ----------------------------------------------------------------------------
 
@@ -265,6 +270,53 @@ def test_alarms_and_ack_against_the_service(router: RouterProcess, service: Flee
         wait_until(lambda: alarms_cli(router, "--active"), what="c1's fault raised again")
         (anew,) = alarms_cli(router, "--active")
         assert (anew["arm"], anew["state"]) == ("c1", "raised") and anew["id"] != raised.id
+
+
+def test_the_typed_ack_and_forget_check_and_act_as_the_queryables(
+    router: RouterProcess, service: FleetService
+) -> None:
+    """FleetQueries.ack / .forget (the console's way in): the same checks, error texts and
+    steps as fleet/ack and fleet/forget, with arguments that are never parsed as text."""
+    queries, loop = service._queries, service._loop
+    assert queries is not None and loop is not None
+
+    def on_loop(step: Awaitable[T]) -> T:
+        async def run() -> T:
+            return await step
+
+        return asyncio.run_coroutine_threadsafe(run(), loop).result(10.0)
+
+    with (
+        zenoh_clients(router.endpoint) as (session,),
+        alarm_watcher(session) as watcher,
+        SyntheticArms(session, ["t1"], period_s=0.5) as arms,
+    ):
+        arms.set_errors("t1", 0x100D)
+        raised = watcher.wait_for("t1", "arm_error", "raised")
+        ack_key, forget_key = keys.fleet_ack_key(), keys.fleet_forget_key()
+        for by in ("\x1b[31malice", "a" * 65):  # refused alike, nothing acknowledged
+            with pytest.raises(ValueError, match="need id") as refused:
+                on_loop(queries.ack(raised.id, by))
+            _, errors = query_errors(session, ack_key, f"id={raised.id};by={by}")
+            assert errors == [str(refused.value)]
+        unknown = on_loop(queries.ack("no-such-alarm", "alice"))
+        assert not unknown.ok and "no-such-alarm" in (unknown.error or "")
+
+        reply = on_loop(queries.ack(raised.id, "alice", "on it; by=mallory"))
+        assert reply.ok and reply.alarm is not None and reply.alarm.seq  # once committed
+        acked = watcher.wait_for("t1", "arm_error", "acknowledged")
+        assert acked.acked_by == "alice"
+        assert (acked.detail or {})["ack_note"] == "on it; by=mallory"
+
+        with pytest.raises(ValueError, match="need arm") as refused:
+            on_loop(queries.forget("not an arm", "alice"))
+        _, errors = query_errors(session, forget_key, "arm=not an arm;by=alice")
+        assert errors == [str(refused.value)]
+        arms.set_errors("t1")  # (so that the fault is not raised anew after the forget)
+        forgot = on_loop(queries.forget("t1", "alice", "retired"))
+        assert forgot.ok and forgot.arms == ["t1"] and forgot.cleared_total == 1
+        cleared = watcher.wait_for("t1", "arm_error", "cleared")
+        assert (cleared.detail or {})["cleared_because"] == "arm forgotten by alice: retired"
 
 
 def test_a_late_cli_gets_the_state_from_the_queryable(
