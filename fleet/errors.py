@@ -96,5 +96,13 @@ class ConsoleError(FleetError):
     """The operator's console cannot start (listen address, web config)."""
 
 
+class LoginsRefusedError(FleetError):
+    """A console client failed to log in too often: 429, retry after ``retry_after_s``."""
+
+    def __init__(self, retry_after_s: int) -> None:
+        super().__init__(f"too many failed logins; retry in {retry_after_s} s")
+        self.retry_after_s = retry_after_s
+
+
 class JournalReadError(FleetError):
     """The console could not read the journal (the page says so; nothing else is affected)."""

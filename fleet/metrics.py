@@ -26,6 +26,8 @@ Metrics (all documented in docs/fleet.md, section Metrics):
                                                      failed, skipped
     armada_fleet_incident_files                      incident files on disk
     armada_fleet_incident_bytes                      their bytes
+    armada_fleet_console_logins_refused_total        console requests refused (429) after
+                                                     too many failed logins (console on)
 
 With a ``[zenoh] key_prefix``, every per-arm family also carries ``key_prefix`` (the site
 the arm's id is unique in, as on the fleet service's Alertmanager alerts); without one the
@@ -77,6 +79,8 @@ class FleetSnapshot:
     samples_missed: Mapping[str, int] = field(default_factory=dict)
     #: the incident captures' outcomes and the incident directory (fleet/incidents.py)
     incidents: IncidentStats | None = None
+    #: console requests refused (429) after too many failed logins; None: no console
+    console_logins_refused: int | None = None
 
 
 class FleetCollector(Collector):
@@ -184,6 +188,12 @@ def _families(s: FleetSnapshot) -> Iterator[Metric]:
         yield from _alertmanager_families(s.alertmanager)
     if s.incidents is not None:
         yield from _incident_families(s.incidents)
+    if s.console_logins_refused is not None:
+        yield _counter(
+            "armada_fleet_console_logins_refused",
+            "Console requests refused (429) because their client failed to log in too often",
+            s.console_logins_refused,
+        )
 
 
 def _incident_families(i: IncidentStats) -> Iterator[Metric]:

@@ -611,6 +611,7 @@ class FleetService:
             duplicate_services=self._presence.others,
             samples_missed=dict(self.samples_missed),
             incidents=None if self._incidents is None else self._incidents.counts(),
+            console_logins_refused=None if self._console is None else self._console.logins_refused,
         )
 
 

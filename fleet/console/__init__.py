@@ -18,6 +18,8 @@ started and stopped on the service's loop, without a second server's signal hand
 from __future__ import annotations
 
 import logging
+import time
+from collections.abc import Callable
 from typing import Final
 
 from aiohttp import web
@@ -28,7 +30,7 @@ from armada.runtime.http import is_loopback
 from armada.runtime.webconfig import WebSecurity
 from fleet.config import ConsoleConfig
 from fleet.console.app import Pages, Sources, build_app
-from fleet.console.auth import Guard
+from fleet.console.auth import Guard, LoginLimiter
 from fleet.console.journal_reader import JournalReader
 from fleet.console.live import LiveState
 from fleet.errors import ConsoleError
@@ -55,7 +57,9 @@ class Console:
         journal_path: object,
         sources: Sources,
         metrics_web_config: object = None,
+        clock: Callable[[], float] = time.monotonic,
     ) -> None:
+        """``clock``: the failed-login limiter's (monotonic seconds)."""
         from pathlib import Path  # noqa: PLC0415
 
         self.config = config
@@ -75,7 +79,7 @@ class Console:
                 "certificates: everyone is anonymous, nobody can acknowledge",
                 security.config.path,
             )
-        self._guard = Guard(security, config.operators)
+        self._guard = Guard(security, config.operators, logins=LoginLimiter(clock=clock))
         self._reader = JournalReader(Path(str(journal_path)))
         self._pages = Pages(sources, self.live, self._guard, self._reader)
         self._app = build_app(self._pages)
@@ -137,6 +141,11 @@ class Console:
             await runner.cleanup()
         self._pages.close()
         self._reader.close()
+
+    @property
+    def logins_refused(self) -> int:
+        """Requests refused (429) since the start: their client failed to log in too often."""
+        return self._guard.logins.refused
 
     @property
     def renders(self) -> int:

@@ -56,7 +56,7 @@ from fleet.console.journal_reader import (
     JournalReader,
 )
 from fleet.console.live import COALESCE_S, MIN_NOTICE_INTERVAL_S, LiveState
-from fleet.errors import JournalReadError
+from fleet.errors import JournalReadError, LoginsRefusedError
 
 _logger = logging.getLogger(__name__)
 
@@ -394,7 +394,12 @@ class Pages:
         return self._sources.key_prefix or "default"
 
     async def _who(self, request: web.Request) -> Identity:
-        identity = await self._guard.identify(request)
+        try:
+            identity = await self._guard.identify(request)
+        except LoginsRefusedError as exc:
+            raise web.HTTPTooManyRequests(
+                text=f"429: {exc}\n", headers={"Retry-After": str(exc.retry_after_s)}
+            ) from None
         if identity is None:
             raise web.HTTPUnauthorized(
                 text="401: log in (basic auth)\n",

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import asyncio
 import hashlib
+import logging
 import re
 import statistics
 import threading
@@ -29,6 +30,13 @@ from armada.contract.payloads import AlarmEvent, ArmSummary
 from fleet.config import parse_fleet_config
 from fleet.console import Console, Sources
 from fleet.console.app import HERE, MAX_BODY_BYTES
+from fleet.console.auth import (
+    LOGIN_LOCKOUT_S,
+    LOGIN_WINDOW_S,
+    MAX_FAILED_LOGINS,
+    LoginLimiter,
+)
+from fleet.errors import LoginsRefusedError
 from fleet.journal import Journal
 from tests.support.console import OPERATOR, READER, web_config
 
@@ -97,7 +105,12 @@ class FakeFleet:
 
 
 @asynccontextmanager
-async def console(tmp_path: Path, fleet: FakeFleet, **section: Any) -> AsyncIterator[Console]:
+async def console(
+    tmp_path: Path,
+    fleet: FakeFleet,
+    clock: Callable[[], float] = time.monotonic,
+    **section: Any,
+) -> AsyncIterator[Console]:
     journal = Journal.open(tmp_path / "journal.sqlite3")
     raw = {
         "journal": {"path": str(tmp_path / "journal.sqlite3")},
@@ -110,7 +123,9 @@ async def console(tmp_path: Path, fleet: FakeFleet, **section: Any) -> AsyncIter
         },
     }
     config = parse_fleet_config(raw, "<test>")
-    served = Console(config.console, journal_path=journal.path, sources=fleet.sources())
+    served = Console(
+        config.console, journal_path=journal.path, sources=fleet.sources(), clock=clock
+    )
     await served.start()
     try:
         yield served
@@ -293,6 +308,66 @@ def test_screens_told_of_one_change_share_one_render_on_one_thread(
             assert [a.status_code for a in bad] == [400] * 3  # a shared build's 400, each
 
     run(test)
+
+
+def test_repeated_failed_logins_get_429_until_the_lockout_ends(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """From one client (every client here is 127.0.0.1): requests without credentials are
+    no failure; MAX_FAILED_LOGINS wrong passwords, then every request is 429 with
+    Retry-After, a right password too, and counted; after the lockout a right login works
+    and a wrong one counts anew. The refusal and its end are logged once each."""
+    now = [1000.0]
+    caplog.set_level(logging.INFO, logger="fleet.console.auth")
+
+    async def test() -> None:
+        async with (
+            console(tmp_path, FakeFleet(), clock=lambda: now[0]) as served,
+            client(served, None) as anonymous,
+            client(served, ("alice", "not-her-password")) as wrong,
+            client(served, ("mallory", "guess")) as unknown,
+            client(served) as right,
+        ):
+            for _ in range(2 * MAX_FAILED_LOGINS):  # a browser's first requests
+                assert (await anonymous.get("/")).status_code == 401
+            for attempt in range(MAX_FAILED_LOGINS):
+                assert (await (wrong if attempt % 2 else unknown).get("/")).status_code == 401
+            for who in (wrong, right, anonymous):  # the right password too: nothing checked
+                refused = await who.get("/events")
+                assert refused.status_code == 429, refused.text
+                assert refused.headers["Retry-After"] == str(int(LOGIN_LOCKOUT_S))
+            assert served.logins_refused == 3
+            now[0] += LOGIN_LOCKOUT_S - 0.5
+            refused = await right.get("/")
+            assert (refused.status_code, refused.headers["Retry-After"]) == (429, "1")
+            now[0] += 1.0
+            assert (await right.get("/")).status_code == 200
+            for _ in range(MAX_FAILED_LOGINS - 1):  # counted anew: not refused yet
+                assert (await wrong.get("/")).status_code == 401
+            assert (await right.get("/")).status_code == 200  # and a good login clears them
+            for _ in range(MAX_FAILED_LOGINS - 1):
+                assert (await wrong.get("/")).status_code == 401
+            assert served.logins_refused == 4
+
+    run(test)
+    said = [r.getMessage() for r in caplog.records if r.name == "fleet.console.auth"]
+    assert len([m for m in said if "refusing it" in m]) == 1, said
+    assert len([m for m in said if "may log in again" in m]) == 1, said
+
+
+def test_the_failed_login_table_is_bounded() -> None:
+    now = [0.0]
+    limiter = LoginLimiter(max_failures=2, max_clients=3, clock=lambda: now[0])
+    for index in range(10):
+        limiter.failed(f"10.0.0.{index}")
+        limiter.failed(f"10.0.0.{index}")  # each refused, the oldest forgotten beyond 3
+        assert limiter.clients == min(index + 1, 3)
+    with pytest.raises(LoginsRefusedError):
+        limiter.check("10.0.0.9")
+    limiter.check("10.0.0.0")  # forgotten: may try again
+    now[0] = LOGIN_LOCKOUT_S + LOGIN_WINDOW_S  # every window and refusal over: all go
+    limiter.check("10.0.0.9")
+    assert limiter.clients == 0
 
 
 def test_the_vendored_htmx_is_the_pinned_one() -> None:

@@ -99,12 +99,18 @@ def test_without_a_key_prefix_the_per_arm_series_have_no_prefix_label() -> None:
     assert samples(text)[("armada_fleet_arm_watched", (("arm", "arm1"),))] == 1
 
 
+def test_console_login_refusals_are_counted_only_with_a_console() -> None:
+    assert "console" not in exposition(snapshot())
+    with_console = dataclasses.replace(snapshot(), console_logins_refused=3)
+    assert samples(exposition(with_console))[("armada_fleet_console_logins_refused_total", ())] == 3
+
+
 def test_the_exposition_passes_promtool() -> None:
     promtool = require_tool("promtool")
     for prefix in ("", "hall-a"):
         done = subprocess.run(
             [promtool, "check", "metrics"],
-            input=exposition(snapshot(prefix)),
+            input=exposition(dataclasses.replace(snapshot(prefix), console_logins_refused=1)),
             capture_output=True,
             text=True,
             timeout=30,
