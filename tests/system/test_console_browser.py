@@ -73,9 +73,20 @@ def page_as(chromium: Any, stack: ConsoleStack, who: tuple[str, str], **options:
     return context.new_page()
 
 
-def shot(page: Any, name: str) -> Path:
-    """A screenshot of the test stack's page (docs/img's are the demo's: see below)."""
-    path = screenshot_dir() / f"stack-{name}.png"
+def open_page(
+    chromium: Any, stack: ConsoleStack, who: tuple[str, str], path: str, **options: Any
+) -> Any:
+    """A new page of ``who`` on ``path``, once its live stream is connected."""
+    page = page_as(chromium, stack, who, **options)
+    page.goto(stack.url + path)
+    wait_live(page)
+    return page
+
+
+def shot(page: Any, name: str, prefix: str = "stack") -> Path:
+    """A screenshot: the test stack's (``stack-*``), or the demo's (``console-*``: those of
+    docs/console.md, see the last test)."""
+    path = screenshot_dir() / f"{prefix}-{name}.png"
     page.screenshot(path=str(path), full_page=False)
     return path
 
@@ -84,13 +95,33 @@ def wait_live(page: Any) -> None:
     page.wait_for_selector("#live-status.ok", timeout=15_000)
 
 
+def wait_critical(page: Any, selector: str = "#active tr.critical", timeout_s: float = 15) -> Any:
+    """The first critical row the page shows (live: no reload)."""
+    return page.wait_for_selector(selector, timeout=timeout_s * 1000)
+
+
+def wait_trend(page: Any, what: str) -> None:
+    """Reloads the arm page until its joints show a temperature trend (two samples)."""
+    wait_until(
+        lambda: (page.reload() or True) and page.query_selector("#joints svg.spark") is not None,
+        20,
+        what,
+    )
+
+
+def journaled(stack: ConsoleStack, arm: str, alarm_id: str, state: str) -> list[dict[str, Any]]:
+    """The journal's transitions of one alarm in one state, as ``armada alarms`` shows them."""
+    done = run_armada("alarms", "--arm", arm, "--json", "--connect", stack.router.endpoint)
+    assert done.returncode == 0, done.stderr
+    history: list[dict[str, Any]] = json.loads(done.stdout)
+    return [e for e in history if e["id"] == alarm_id and e["state"] == state]
+
+
 def test_the_fleet_page_lists_every_arm(
     stack: tuple[ConsoleStack, Alertmanager], chromium: Any
 ) -> None:
     console, _ = stack
-    page = page_as(chromium, console, OPERATOR)
-    page.goto(console.url + "/")
-    wait_live(page)
+    page = open_page(chromium, console, OPERATOR, "/")
     shown = page.eval_on_selector_all(
         "#fleet tbody tr[data-arm]", "rows => rows.map(r => r.dataset.arm)"
     )
@@ -103,21 +134,17 @@ def test_a_fault_shows_on_an_open_page_within_a_second_and_an_operator_acks_it(
     stack: tuple[ConsoleStack, Alertmanager], chromium: Any
 ) -> None:
     console, manager = stack
-    page = page_as(chromium, console, OPERATOR)
-    page.goto(console.url + "/alarms")
-    wait_live(page)
+    page = open_page(chromium, console, OPERATOR, "/alarms")
     page.evaluate("window.__loaded = performance.timeOrigin")  # a reload would lose it
     console.inject("arm2", "arm_err", code=0x100D)
-    row = page.wait_for_selector("#active tr.critical", timeout=15_000)
+    row = wait_critical(page)
     shown_at = time.time()
     alarm = console.wait_alarm("arm2", "arm_error")
     assert shown_at - alarm["raised_at"] < LIVE_BOUND_S, "the page showed it late"
     assert page.evaluate("window.__loaded") is not None, "the page was reloaded"
     assert "arm2" in row.inner_text() and "critical" in row.inner_text()
 
-    fleet = page_as(chromium, console, OPERATOR)
-    fleet.goto(console.url + "/")
-    wait_live(fleet)
+    fleet = open_page(chromium, console, OPERATOR, "/")
     assert fleet.eval_on_selector("#fleet tbody tr", "r => r.dataset.arm") == "arm2"  # worst first
     shot(fleet, "fleet")
     fleet.context.close()
@@ -133,13 +160,10 @@ def test_a_fault_shows_on_an_open_page_within_a_second_and_an_operator_acks_it(
     shot(page, "alarm")
 
     # the journal, armada alarms and Alertmanager say who, as for `armada ack`
-    endpoint = console.router.endpoint
-    journaled = json.loads(
-        run_armada("alarms", "--arm", "arm2", "--json", "--connect", endpoint).stdout
-    )
-    acks = [e for e in journaled if e["id"] == alarm["id"] and e["state"] == "acknowledged"]
+    acks = journaled(console, "arm2", alarm["id"], "acknowledged")
     assert len(acks) == 1 and acks[0]["acked_by"] == "alice" and acks[0]["seq"] > 0
     assert acks[0]["detail"]["ack_note"] == "checking the cell; by=mallory"
+    endpoint = console.router.endpoint
     table = run_armada("alarms", "--active", "--arm", "arm2", "--connect", endpoint).stdout
     assert "acknowledged by alice" in table
     wait_until(
@@ -199,11 +223,7 @@ def test_an_operator_acknowledges_on_the_arm_page_and_forgets_the_arm(
     page.wait_for_url(lambda url: "done=forgot" in url)
     cleared = [a for a in console.active("arm3") if a["id"] == alarm["id"]]
     assert cleared == []
-    endpoint = console.router.endpoint
-    history = json.loads(
-        run_armada("alarms", "--arm", "arm3", "--json", "--connect", endpoint).stdout
-    )
-    mine = [e for e in history if e["id"] == alarm["id"] and e["state"] == "cleared"]
+    mine = journaled(console, "arm3", alarm["id"], "cleared")
     assert mine and mine[-1]["detail"]["forgotten_by"] == "alice"
     assert "moved to cell 4" in mine[-1]["detail"]["cleared_because"]
     page.context.close()
@@ -229,18 +249,12 @@ def test_the_arm_page_shows_link_and_joints(
     stack: tuple[ConsoleStack, Alertmanager], chromium: Any
 ) -> None:
     console, _ = stack
-    page = page_as(chromium, console, OPERATOR)
-    page.goto(console.url + "/arms/arm1")
-    wait_live(page)
+    page = open_page(chromium, console, OPERATOR, "/arms/arm1")
     assert "streaming" in page.inner_text("#link")
     joints = page.query_selector_all("#joints tbody tr")
     assert len(joints) >= 6
     assert "°C" in joints[0].inner_text() and "mA" in joints[0].inner_text()
-    wait_until(
-        lambda: (page.reload() or True) and page.query_selector("#joints svg.spark") is not None,
-        20,
-        "a temperature trend",
-    )
+    wait_trend(page, "a temperature trend")
     assert page.query_selector("form#forget button") is not None
     shot(page, "arm")
     page.context.close()
@@ -250,15 +264,13 @@ def test_the_live_stream_reconnects_after_the_service_restarts(
     stack: tuple[ConsoleStack, Alertmanager], chromium: Any
 ) -> None:
     console, _ = stack
-    page = page_as(chromium, console, OPERATOR)
-    page.goto(console.url + "/alarms?arm=arm1")
-    wait_live(page)
+    page = open_page(chromium, console, OPERATOR, "/alarms?arm=arm1")
     page.evaluate("window.__loaded = 1")
     console.restart_fleet()
     wait_until(lambda: "arm1" in _arms(console), 20, "arm1 back at the restarted service")
     wait_live(page)
     console.inject("arm1", "arm_err", code=0x1007)
-    page.wait_for_selector("#active tr.critical", timeout=15_000)
+    wait_critical(page)
     assert page.evaluate("window.__loaded") == 1, "the page was reloaded"
     page.context.close()
 
@@ -291,20 +303,16 @@ def test_the_demo_serves_its_console_and_the_docs_screenshots_come_from_it(chrom
         )
         assert "operator (operator)" in page.inner_text("#who")
         wait_live(page)
-        row = page.wait_for_selector("#fleet tr[data-arm=arm2].critical", timeout=30_000)
+        row = wait_critical(page, "#fleet tr[data-arm=arm2].critical", timeout_s=30)
         assert "critical" in row.inner_text()
-        shot_docs(page, "fleet")
+        shot(page, "fleet", "console")
         page.goto(url + "/alarms?arm=arm2")
         page.click("#active tr.critical a[href^='/alarms/']")
         page.wait_for_selector("#meaning")
-        shot_docs(page, "alarm")
+        shot(page, "alarm", "console")
         page.goto(url + "/arms/arm1")
-        wait_until(
-            lambda: (page.reload() or True) and page.query_selector("#joints svg.spark"),
-            20,
-            "arm1's temperature trend",
-        )
-        shot_docs(page, "arm")
+        wait_trend(page, "arm1's temperature trend")
+        shot(page, "arm", "console")
         phone = chromium.new_context(
             http_credentials={"username": "viewer", "password": "demo"},
             viewport=PHONE,
@@ -313,7 +321,7 @@ def test_the_demo_serves_its_console_and_the_docs_screenshots_come_from_it(chrom
         ).new_page()
         phone.goto(url + "/")
         assert "viewer (read-only)" in phone.inner_text("#who")
-        shot_docs(phone, "fleet-phone")
+        shot(phone, "fleet-phone", "console")
         phone.context.close()
         context.close()
     finally:
@@ -330,9 +338,3 @@ def _opens(page: Any, url: str, proc: subprocess.Popen[str]) -> bool:
     except Exception:  # the console is not listening yet
         time.sleep(0.5)
         return False
-
-
-def shot_docs(page: Any, name: str) -> Path:
-    path = screenshot_dir() / f"console-{name}.png"
-    page.screenshot(path=str(path), full_page=False)
-    return path
