@@ -17,12 +17,15 @@ own thread.
 
 Why one render thread, and one render per page and change: a render holds the GIL, and a
 thread that holds it keeps the loop (the alarm path) waiting up to the interpreter's
-switch interval (5 ms) each time the loop wants it back. Ten wall screens told of the same
-change asked for the same page at once; each missed the page cache (the first render was
-not done yet), and up to six renders ran on the default executor's threads side by side,
-the loop queueing behind each of them in turn. Now requests for a page (identity and URL)
-that is being rendered for the same state wait for that render, and renders run one at a
-time on a thread of their own, so the loop waits for at most one.
+switch interval (5 ms) each time the loop wants it back. Screens told of the same change
+ask for the same page at about the same time; those that came while the first render ran
+missed the page cache and rendered it again, on the default executor's threads side by
+side (a profile of the service with 10 consoles saw renders on six of them). Now requests
+for a page (identity and URL) that is being rendered for the same state wait for that
+render, and renders run one at a time on a thread of their own, so the loop waits for at
+most one (docs/benchmarks.md, "Where the time goes with consoles open": the renders were
+about 2 a second for 10 screens before, 15-20 % fewer now; what 10 screens cost the loop is
+mostly serving their requests).
 """
 
 from __future__ import annotations
@@ -107,6 +110,22 @@ class Sources:
     joints: Joints
 
 
+@dataclass(frozen=True)
+class _AlarmsQuery:
+    """The alarms page's parameters, checked."""
+
+    arm: str | None
+    kind: str | None
+    sort: str
+    site: str | None
+    since: float | None
+    until: float | None
+    before: int | None
+    limit: int
+    shown_since: str
+    shown_until: str
+
+
 class _BadParameterError(web.HTTPBadRequest):
     def __init__(self, message: str) -> None:
         super().__init__(text=f"400 bad request: {message}\n")
@@ -180,12 +199,16 @@ class Pages:
     async def fleet(self, request: web.Request) -> web.StreamResponse:
         identity = await self._who(request)
         query = _parameters(request, {"site", "state", "sort"})
-        return await self._shared(request, identity, lambda: self._fleet(identity, query))
-
-    async def _fleet(self, identity: Identity, query: Mapping[str, str]) -> str:
         state = _choice(query, "state", FLEET_STATES)
         sort = _choice(query, "sort", {"worst", "name", "seen"}) or "worst"
         site = query.get("site") or None
+        return await self._shared(
+            request, identity, lambda: self._fleet(identity, state, sort, site)
+        )
+
+    async def _fleet(
+        self, identity: Identity, state: str | None, sort: str, site: str | None
+    ) -> str:
         arms, active = self._sources.arms(), self._sources.active()
         rows = fleet_rows(arms, active, self._live, site=site, mine=self._site, state=state)
         rows = sort_rows(rows, sort)
@@ -206,16 +229,23 @@ class Pages:
         query = _parameters(
             request, {"arm", "kind", "site", "sort", "since", "until", "before", "limit"}
         )
-        return await self._shared(request, identity, lambda: self._alarms(identity, query))
+        asked = _AlarmsQuery(
+            arm=_arm_parameter(query),
+            kind=_choice(query, "kind", ALARM_KINDS),
+            sort=_choice(query, "sort", {"severity", "time"}) or "severity",
+            site=query.get("site") or None,
+            since=_time(query, "since"),
+            until=_time(query, "until"),
+            before=_whole(query, "before", 1, 2**62),
+            limit=_whole(query, "limit", 1, MAX_PAGE_ROWS) or 50,
+            shown_since=query.get("since", ""),
+            shown_until=query.get("until", ""),
+        )
+        return await self._shared(request, identity, lambda: self._alarms(identity, asked))
 
-    async def _alarms(self, identity: Identity, query: Mapping[str, str]) -> str:
-        arm = _arm_parameter(query)
-        kind = _choice(query, "kind", ALARM_KINDS)
-        sort = _choice(query, "sort", {"severity", "time"}) or "severity"
-        site = query.get("site") or None
-        since, until = _time(query, "since"), _time(query, "until")
-        before = _whole(query, "before", 1, 2**62)
-        limit = _whole(query, "limit", 1, MAX_PAGE_ROWS) or 50
+    async def _alarms(self, identity: Identity, asked: _AlarmsQuery) -> str:
+        arm, kind, sort, site = asked.arm, asked.kind, asked.sort, asked.site
+        since, until, before, limit = asked.since, asked.until, asked.before, asked.limit
         active = [
             a
             for a in self._sources.active()
@@ -242,7 +272,7 @@ class Pages:
             history_error=history_error,
             more=more,
             filters={"arm": arm or "", "kind": kind or "", "site": site or "", "sort": sort},
-            range={"since": query.get("since", ""), "until": query.get("until", "")},
+            range={"since": asked.shown_since, "until": asked.shown_until},
             limit=limit,
             kinds=sorted(ALARM_KINDS),
             live_key="alarms",
@@ -412,7 +442,11 @@ class Pages:
     ) -> web.Response:
         """The page of this identity and URL for the state as now: the one rendered less
         than PAGE_CACHE_S ago if nothing changed since, else the one being built for this
-        state (ten screens told of the same change wait for one render), else a new one."""
+        state (ten screens told of the same change wait for one render), else a new one.
+
+        ``build`` is called with the parameters already checked: it raises no HTTP error
+        (aiohttp answers a raised HTTPException by sending that very object, which one
+        build shared by several requests must not be)."""
         key = (identity.name, identity.operator, request.path_qs)
         changes = self._live.changes
         found = self._pages.get(key)
@@ -435,7 +469,7 @@ class Pages:
         if building is not None and building[1] is future:
             del self._building[key]
         if future.cancelled() or future.exception() is not None:
-            return  # (a bad parameter: each waiter got its 400; nothing kept)
+            return  # (each waiter got the error; nothing kept)
         self._pages[key] = (changes, time.monotonic(), future.result())
         self._pages.move_to_end(key)
         while len(self._pages) > PAGE_CACHE_ENTRIES:
