@@ -31,13 +31,14 @@ mostly serving their requests).
 from __future__ import annotations
 
 import asyncio
+import concurrent.futures
 import contextlib
 import functools
 import logging
 import math
 import time
 from collections import OrderedDict
-from collections.abc import Awaitable, Callable, Mapping
+from collections.abc import Awaitable, Callable, Coroutine, Mapping
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from datetime import UTC, datetime
@@ -85,9 +86,9 @@ FLEET_STATES: Final = frozenset({"online", "offline", "alarmed", "quiet", *PUSH_
 SEVERITY_RANK: Final = {"critical": 2, "warning": 1}
 
 #: (alarm id, by, note) -> the reply, as fleet/ack; ValueError when an argument is refused
-Ack = Callable[[str, str, str], Awaitable[payloads.AckReply]]
+Ack = Callable[[str, str, str], Coroutine[Any, Any, payloads.AckReply]]
 #: (arm, by, reason) -> the reply, as fleet/forget?arm=; ValueError likewise
-Forget = Callable[[str, str, str], Awaitable[payloads.ForgetReply]]
+Forget = Callable[[str, str, str], Coroutine[Any, Any, payloads.ForgetReply]]
 _PageKey = tuple[str | None, bool, str]
 _Reply = TypeVar("_Reply", payloads.AckReply, payloads.ForgetReply)
 Joints = Callable[[str], Awaitable[payloads.Joints | None]]
@@ -190,6 +191,8 @@ class Pages:
         self._render_thread = ThreadPoolExecutor(1, thread_name_prefix="armada-console-render")
         #: pages rendered since the start
         self.renders = 0
+        #: the service's loop, where its state is read and its commands run (None: this one)
+        self.service_loop: asyncio.AbstractEventLoop | None = None
 
     def close(self) -> None:
         self._render_thread.shutdown(wait=False, cancel_futures=True)
@@ -209,7 +212,7 @@ class Pages:
     async def _fleet(
         self, identity: Identity, state: str | None, sort: str, site: str | None
     ) -> str:
-        arms, active = self._sources.arms(), self._sources.active()
+        arms, active = await self._state()
         rows = fleet_rows(arms, active, self._live, site=site, mine=self._site, state=state)
         rows = sort_rows(rows, sort)
         return await self._render(
@@ -248,7 +251,7 @@ class Pages:
         since, until, before, limit = asked.since, asked.until, asked.before, asked.limit
         active = [
             a
-            for a in self._sources.active()
+            for a in (await self._state())[1]
             if (arm is None or a.arm == arm)
             and (kind is None or a.kind == kind)
             and (site is None or site == self._site)
@@ -283,7 +286,7 @@ class Pages:
         _parameters(request, {"done"})
         arm, alarm_id = _arm_path(request), _alarm_path(request)
         current = next(
-            (a for a in self._sources.active() if a.id == alarm_id and a.arm == arm), None
+            (a for a in (await self._state())[1] if a.id == alarm_id and a.arm == arm), None
         )
         try:
             timeline = await self._reader.timeline(arm, alarm_id)
@@ -313,10 +316,11 @@ class Pages:
         identity = await self._who(request)
         _parameters(request, {"done"})
         arm = _arm_path(request)
-        summary = next((a for a in self._sources.arms() if a.arm == arm), None)
+        arms, everything = await self._state()
+        summary = next((a for a in arms if a.arm == arm), None)
         if summary is None:
             raise web.HTTPNotFound(text=f"404: no arm {arm} is watched\n")
-        active = sort_alarms([a for a in self._sources.active() if a.arm == arm], "severity")
+        active = sort_alarms([a for a in everything if a.arm == arm], "severity")
         live = self._live.arm(arm)
         joints = await self._sources.joints(arm)
         try:
@@ -342,10 +346,12 @@ class Pages:
     async def ack(self, request: web.Request) -> web.StreamResponse:
         arm, alarm_id = _arm_path(request), _alarm_path(request)
         identity, form = await self._action(request, {"csrf", "note"})
-        if not any(a.id == alarm_id and a.arm == arm for a in self._sources.active()):
+        if not any(a.id == alarm_id and a.arm == arm for a in (await self._state())[1]):
             raise web.HTTPNotFound(text=f"404: arm {arm} has no active alarm {alarm_id}\n")
         note = form.get("note", "").strip()
-        reply = await _refused_as_400(self._sources.ack(alarm_id, identity.shown, note))
+        reply = await _refused_as_400(
+            self._on_service(self._sources.ack(alarm_id, identity.shown, note))
+        )
         if not reply.ok:
             raise web.HTTPConflict(text=f"409: {reply.error}\n")
         raise web.HTTPSeeOther(f"/alarms/{arm}/{alarm_id}?done=acknowledged")
@@ -353,10 +359,12 @@ class Pages:
     async def forget(self, request: web.Request) -> web.StreamResponse:
         arm = _arm_path(request)
         identity, form = await self._action(request, {"csrf", "reason"})
-        if not any(a.arm == arm for a in self._sources.arms()):
+        if not any(a.arm == arm for a in (await self._state())[0]):
             raise web.HTTPNotFound(text=f"404: no arm {arm} is watched\n")
         reason = form.get("reason", "").strip()
-        reply = await _refused_as_400(self._sources.forget(arm, identity.shown, reason))
+        reply = await _refused_as_400(
+            self._on_service(self._sources.forget(arm, identity.shown, reason))
+        )
         if not reply.ok:
             raise web.HTTPConflict(text=f"409: {reply.error}\n")
         self._live.forget(arm)
@@ -418,6 +426,31 @@ class Pages:
         return response
 
     # --- inside -------------------------------------------------------------------------
+
+    async def _state(self) -> tuple[list[ArmSummary], list[AlarmEvent]]:
+        """The engine's arms and active alarms as now, taken on the service's loop."""
+        loop = self.service_loop
+        if loop is None or loop is asyncio.get_running_loop():
+            return self._sources.arms(), self._sources.active()
+        taken: concurrent.futures.Future[tuple[list[ArmSummary], list[AlarmEvent]]] = (
+            concurrent.futures.Future()
+        )
+
+        def take() -> None:
+            try:
+                taken.set_result((self._sources.arms(), self._sources.active()))
+            except Exception as exc:
+                taken.set_exception(exc)
+
+        loop.call_soon_threadsafe(take)
+        return await asyncio.wrap_future(taken)
+
+    async def _on_service(self, step: Coroutine[Any, Any, _Reply]) -> _Reply:
+        """An ack or forget, run on the service's loop (its engine and outbox live there)."""
+        loop = self.service_loop
+        if loop is None or loop is asyncio.get_running_loop():
+            return await step
+        return await asyncio.wrap_future(asyncio.run_coroutine_threadsafe(step, loop))
 
     @property
     def _site(self) -> str:

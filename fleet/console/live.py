@@ -59,7 +59,8 @@ class Subscriber:
 
 
 class LiveState:
-    """The console's view of the stream and its subscribers (event loop thread only)."""
+    """The console's view of the stream and its subscribers (the console's loop only: the
+    service hands its samples and transitions over, ``Console.sample``)."""
 
     def __init__(self, *, max_clients: int) -> None:
         self.max_clients = max_clients

@@ -11,6 +11,7 @@ path through the service is tests/test_console_browser.py's.
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import hashlib
 import logging
 import re
@@ -109,6 +110,7 @@ async def console(
     tmp_path: Path,
     fleet: FakeFleet,
     clock: Callable[[], float] = time.monotonic,
+    sources: Sources | None = None,
     **section: Any,
 ) -> AsyncIterator[Console]:
     journal = Journal.open(tmp_path / "journal.sqlite3")
@@ -124,7 +126,10 @@ async def console(
     }
     config = parse_fleet_config(raw, "<test>")
     served = Console(
-        config.console, journal_path=journal.path, sources=fleet.sources(), clock=clock
+        config.console,
+        journal_path=journal.path,
+        sources=sources or fleet.sources(),
+        clock=clock,
     )
     await served.start()
     try:
@@ -368,6 +373,43 @@ def test_the_failed_login_table_is_bounded() -> None:
     now[0] = LOGIN_LOCKOUT_S + LOGIN_WINDOW_S  # every window and refusal over: all go
     limiter.check("10.0.0.9")
     assert limiter.clients == 0
+
+
+def test_the_console_serves_off_the_service_loop(tmp_path: Path) -> None:
+    """While the service's loop (the alarm path) is busy, the console still answers what
+    needs nothing of the service; the service's state is read on the service's loop."""
+    fleet = FakeFleet()
+    service_thread = threading.current_thread()
+    seen: list[threading.Thread] = []
+
+    def fleet_arms() -> list[ArmSummary]:
+        seen.append(threading.current_thread())
+        return fleet.arms
+
+    sources = dataclasses.replace(fleet.sources(), arms=fleet_arms)
+
+    async def test() -> None:
+        async with console(tmp_path, fleet, sources=sources) as served:
+            answered: list[float] = []
+
+            def fetch() -> None:
+                got = httpx.get(served.url + "static/console.css", timeout=5.0)
+                assert got.status_code == 200
+                answered.append(time.monotonic())
+
+            fetcher = threading.Thread(target=fetch)
+            blocked_until = time.monotonic() + 1.0
+            fetcher.start()
+            time.sleep(1.0)  # the service's loop does nothing else for a second
+            fetcher.join(5.0)
+            assert answered and answered[0] < blocked_until, "served only once the loop was free"
+            async with client(served) as http:
+                assert (await http.get("/")).status_code == 200
+            assert seen and all(t is service_thread for t in seen)
+            assert any(t.name == "armada-console" for t in threading.enumerate())
+        assert not any(t.name == "armada-console" for t in threading.enumerate())
+
+    run(test)
 
 
 def test_the_vendored_htmx_is_the_pinned_one() -> None:
