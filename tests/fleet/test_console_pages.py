@@ -15,6 +15,7 @@ import dataclasses
 import hashlib
 import logging
 import re
+import socket
 import statistics
 import threading
 import time
@@ -37,7 +38,7 @@ from fleet.console.auth import (
     MAX_FAILED_LOGINS,
     LoginLimiter,
 )
-from fleet.errors import LoginsRefusedError
+from fleet.errors import ConsoleError, LoginsRefusedError
 from fleet.journal import Journal
 from tests.support.console import OPERATOR, READER, web_config
 
@@ -410,6 +411,24 @@ def test_the_console_serves_off_the_service_loop(tmp_path: Path) -> None:
         assert not any(t.name == "armada-console" for t in threading.enumerate())
 
     run(test)
+
+
+def test_a_console_that_cannot_listen_says_so_and_leaves_no_thread(tmp_path: Path) -> None:
+    taken = socket.socket()
+    taken.bind(("127.0.0.1", 0))
+    taken.listen()
+    port = taken.getsockname()[1]
+
+    async def test() -> None:
+        with pytest.raises(ConsoleError, match=f"cannot listen on 127.0.0.1:{port}"):
+            async with console(tmp_path, FakeFleet(), listen=f"127.0.0.1:{port}"):
+                pass
+        assert not any(t.name == "armada-console" for t in threading.enumerate())
+
+    try:
+        run(test)
+    finally:
+        taken.close()
 
 
 def test_the_vendored_htmx_is_the_pinned_one() -> None:
