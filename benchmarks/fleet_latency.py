@@ -69,6 +69,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import math
 import os
 import queue
 import random
@@ -582,6 +583,15 @@ class BurstVariant:
     procs: list[Proc]
     ms: dict[int, list[float]] = field(default_factory=dict)
     missing: dict[int, int] = field(default_factory=dict)
+    #: the fleet process's CPU (user + system) per burst, from its send to its clears
+    cpu_ms: dict[int, list[float]] = field(default_factory=dict)
+    #: the fleet process's CPU over the counted rounds (heartbeats, captures and all)
+    cpu_s: float = 0.0
+    wall_s: float = 0.0
+
+    @property
+    def fleet_pid(self) -> int:
+        return self.procs[1].pid
 
 
 def start_burst_variant(name: str, src: Path, workdir: Path) -> BurstVariant:
@@ -829,6 +839,7 @@ def _burst_rounds(variants: list[BurstVariant], sizes: list[int], args: argparse
             )
             variant.missing.clear()
             time.sleep(1.0)
+        started = {v.name: (cpu_seconds(v.fleet_pid), time.monotonic()) for v in variants}
         for size in sizes:
             for round_ in range(args.burst_rounds):
                 order = variants if round_ % 2 == 0 else variants[::-1]
@@ -841,9 +852,14 @@ def _burst_rounds(variants: list[BurstVariant], sizes: list[int], args: argparse
                         flush=True,
                     )
                     time.sleep(1.0)  # the clears' commits done: the next burst from quiet
+        for variant in variants:
+            cpu_start, wall_start = started[variant.name]
+            variant.cpu_s = cpu_seconds(variant.fleet_pid) - cpu_start
+            variant.wall_s = time.monotonic() - wall_start
 
 
 def _one_burst(variant: BurstVariant, gateway: BurstGateway, arms: list[str], code: int) -> None:
+    cpu_before = cpu_seconds(variant.fleet_pid)
     sent = gateway.burst(arms, code)
     _wait(lambda: all(gateway.latency_ms(k) is not None for k in sent), 30, variant.procs)
     found = [ms for k in sent if (ms := gateway.latency_ms(k)) is not None]
@@ -851,6 +867,8 @@ def _one_burst(variant: BurstVariant, gateway: BurstGateway, arms: list[str], co
     variant.missing[len(arms)] = variant.missing.get(len(arms), 0) + len(sent) - len(found)
     gateway.clear(arms)
     _wait(lambda: all(k in gateway.cleared for k in sent), 30, variant.procs)
+    cpu_ms = (cpu_seconds(variant.fleet_pid) - cpu_before) * 1e3
+    variant.cpu_ms.setdefault(len(arms), []).append(cpu_ms)
 
 
 def _stats_text(values: list[float]) -> str:
@@ -860,20 +878,27 @@ def _stats_text(values: list[float]) -> str:
 
 def burst_markdown(variants: list[BurstVariant], sizes: list[int], args: argparse.Namespace) -> str:
     out = [
-        "| burst (arms raising at once) | code | alarms | p50 | p99 | max | missing |",
-        "|---:|---|---:|---:|---:|---:|---:|",
+        "| burst (arms raising at once) | code | alarms | p50 | p99 | max | missing "
+        "| fleet CPU per burst (median) |",
+        "|---:|---|---:|---:|---:|---:|---:|---:|",
     ]
     for size in sizes:
         for variant in variants:
             values = variant.ms.get(size, [])
             p50, p99, top = stats(values)
+            cpu = sorted(variant.cpu_ms.get(size, [])) or [math.nan]
             out.append(
                 f"| {size} | {variant.name} | {len(values)} | {p50:.1f} ms | {p99:.1f} ms "
-                f"| {top:.1f} ms | {variant.missing.get(size, 0)} |"
+                f"| {top:.1f} ms | {variant.missing.get(size, 0)} | {cpu[len(cpu) // 2]:.0f} ms |"
             )
     out.append(
         f"\n{args.burst_rounds} bursts per size and code, alternated; errors sample ts to "
-        f"the raised event; {os.cpu_count()} CPUs; Python {sys.version.split()[0]}"
+        f"the raised event; {os.cpu_count()} CPUs; Python {sys.version.split()[0]}. Fleet CPU: "
+        "the service's user + system time from a burst's send to its clears (the heartbeats "
+        "of every arm in that time included). Over the counted rounds: "
+        + "; ".join(
+            f"{v.name} {100 * v.cpu_s / v.wall_s:.1f} % of a core" for v in variants if v.wall_s
+        )
     )
     return "\n".join(out) + "\n"
 

@@ -7,6 +7,7 @@ vendor's, as the gateway's error entries carry them (``armada.contract.protocol.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -62,6 +63,7 @@ def event_key(event: AlarmEvent) -> Key:
     )
 
 
+@functools.lru_cache(maxsize=256)  # kinds x MAX_JOINTS x severities: a few dozen keys
 def joint_key(kind: AlarmKind, joint: int, severity: Severity = "warning") -> Key:
     return condition_key(kind, severity=severity, code=None, joint=joint, detail=None)
 

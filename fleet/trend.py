@@ -9,9 +9,16 @@ window of prediction, never prediction for good. NaN and Inf are refused at deco
 :class:`ThermalTrend` per arm keeps, per joint, the finite samples of the last ``window_s``
 seconds, at most :data:`MAX_SAMPLES` of them, and fits ``temperature = a + b * t``.
 
-The work is bounded per sample: a payload has at most ``armada.contract.payloads`` ``MAX_JOINTS``
-joints (a longer one is refused at decode), and a joint's line is fitted again only when
-its samples changed, so one sample costs at most ``MAX_JOINTS x MAX_SAMPLES`` steps.
+The work is bounded per sample, and small: a payload has at most ``armada.contract.payloads``
+``MAX_JOINTS`` joints (a longer one is refused at decode); each joint keeps the sums of its
+line (n, sum t, sum y, sum t*t, sum t*y, with t from an anchor) as samples come and go, so
+a fit costs a few operations plus the samples of the last RECENT_S, not the whole window.
+The sums are computed again from the samples (anchor: the oldest) once the anchor is
+REANCHOR_WINDOWS windows old, which bounds the rounding that adding and removing
+accumulates; that is one pass over a joint's samples per REANCHOR_WINDOWS windows.
+(Refitting the whole window for every sample cost about 0.2 ms per thermal sample of a
+7-joint arm: 200 arms' samples arriving together held the loop for 40 ms, and a burst of
+alarms behind them waited; ``docs/benchmarks.md``, "Bursts".)
 """
 
 from __future__ import annotations
@@ -34,6 +41,8 @@ MIN_SPAN_S: Final = 8.0
 #: The newest samples over this long must be rising too: a joint that has turned and
 #: cools is not predicted to overheat because the older part of the window rose.
 RECENT_S: Final = 6.0
+#: The sums of a joint are computed afresh once their anchor is this many windows old.
+REANCHOR_WINDOWS: Final = 4
 
 
 @dataclass(frozen=True, slots=True)
@@ -67,13 +76,66 @@ class Fit:
         return (threshold_c - now_c) / self.rate_c_per_s
 
 
+class _Series:
+    """One joint's kept samples, oldest first, and the sums of their line."""
+
+    __slots__ = ("anchor", "samples", "st", "stt", "sty", "sy")
+
+    def __init__(self) -> None:
+        self.samples: deque[tuple[float, float]] = deque()
+        self.anchor = 0.0
+        self.st = self.sy = self.stt = self.sty = 0.0
+
+    def append(self, t: float, y: float) -> None:
+        if not self.samples:
+            self.anchor = t
+        self.samples.append((t, y))
+        dt = t - self.anchor
+        self.st += dt
+        self.sy += y
+        self.stt += dt * dt
+        self.sty += dt * y
+
+    def popleft(self) -> None:
+        t, y = self.samples.popleft()
+        if not self.samples:
+            self.st = self.sy = self.stt = self.sty = 0.0
+            return
+        dt = t - self.anchor
+        self.st -= dt
+        self.sy -= y
+        self.stt -= dt * dt
+        self.sty -= dt * y
+
+    def reanchor(self) -> None:
+        """The sums again from the samples, with the oldest as anchor."""
+        self.anchor = self.samples[0][0] if self.samples else 0.0
+        self.st = self.sy = self.stt = self.sty = 0.0
+        for t, y in self.samples:
+            dt = t - self.anchor
+            self.st += dt
+            self.sy += y
+            self.stt += dt * dt
+            self.sty += dt * y
+
+    def line(self) -> tuple[float, float] | None:
+        """(rate, value at the anchor) of the line through the samples."""
+        n = len(self.samples)
+        denominator = n * self.stt - self.st * self.st
+        if denominator <= 0:
+            return None
+        rate = (n * self.sty - self.st * self.sy) / denominator
+        return rate, (self.sy - rate * self.st) / n
+
+
 class ThermalTrend:
     """The last ``window_s`` of one arm's joint temperatures, fitted per joint."""
 
     def __init__(self, *, window_s: float) -> None:
         self.window_s = window_s
         self._min_step_s = window_s / MAX_SAMPLES
-        self._joints: list[deque[tuple[float, float]]] = []
+        self._reanchor_after_s = window_s * REANCHOR_WINDOWS
+        self._joints: list[_Series] = []
         #: ``ts`` of the last sample added (kept or skipped): None before the first
         self._last_ts: float | None = None
         #: the fit of each joint since its samples last changed (absent: fit again)
@@ -90,18 +152,23 @@ class ThermalTrend:
             self.clear()
         self._last_ts = ts
         if len(temperature_c) != len(self._joints):
-            self._joints = [deque(maxlen=MAX_SAMPLES) for _ in temperature_c]
+            self._joints = [_Series() for _ in temperature_c]
             self._fits.clear()
         oldest = ts - self.window_s
         for joint, (series, value) in enumerate(zip(self._joints, temperature_c, strict=True), 1):
+            samples = series.samples
             changed = False
-            while series and series[0][0] < oldest:
+            while samples and samples[0][0] < oldest:
                 series.popleft()
                 changed = True
-            if not (series and ts - series[-1][0] < self._min_step_s) and math.isfinite(value):
-                series.append((ts, value))
+            if not (samples and ts - samples[-1][0] < self._min_step_s) and math.isfinite(value):
+                if len(samples) >= MAX_SAMPLES:
+                    series.popleft()
+                series.append(ts, value)
                 changed = True
             if changed:
+                if samples and ts - series.anchor > self._reanchor_after_s:
+                    series.reanchor()
                 self._fits.pop(joint, None)
 
     def fit(self, joint: int) -> Fit | None:
@@ -112,25 +179,31 @@ class ThermalTrend:
             self._fits[joint] = self._fit(self._joints[joint - 1])
         return self._fits[joint]
 
-    def _fit(self, series: deque[tuple[float, float]]) -> Fit | None:
-        n = len(series)
+    def _fit(self, series: _Series) -> Fit | None:
+        samples = series.samples
+        n = len(samples)
         if n < MIN_SAMPLES:
             return None
-        t0, t_last = series[0][0], series[-1][0]
-        if t_last - t0 < min(self.window_s * MIN_SPAN_FRACTION, MIN_SPAN_S):
+        t_last = samples[-1][0]
+        if t_last - samples[0][0] < min(self.window_s * MIN_SPAN_FRACTION, MIN_SPAN_S):
             return None
-        line = _least_squares(series)
+        line = series.line()
         if line is None or not all(math.isfinite(v) for v in line):
             return None  # e.g. times so large that their squares overflow
-        rate, intercept = line
-        recent = [(t, y) for t, y in series if t >= t_last - RECENT_S]
+        rate, at_anchor = line
+        recent: list[tuple[float, float]] = []
+        for sample in reversed(samples):  # the newest RECENT_S only, newest first
+            if sample[0] < t_last - RECENT_S:
+                break
+            recent.append(sample)
+        recent.reverse()
         recent_line = _least_squares(recent) if len(recent) >= 3 else None
         return Fit(
             rate,
-            intercept + rate * (t_last - t0),
+            at_anchor + rate * (t_last - series.anchor),
             t_last,
             n,
-            latest_c=series[-1][1],
+            latest_c=samples[-1][1],
             recent_rate_c_per_s=None if recent_line is None else recent_line[0],
         )
 

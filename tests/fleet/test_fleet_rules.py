@@ -11,6 +11,7 @@ from __future__ import annotations
 import copy
 import json
 import math
+import random
 import time
 from collections.abc import Callable, Iterable
 from typing import Any
@@ -31,7 +32,7 @@ from fleet.conditions import HELD_KINDS
 from fleet.config import RulesConfig, parse_fleet_config
 from fleet.errors import UnknownAlarmError, UnknownArmError
 from fleet.rules import MAX_ALARMS_PER_ARM, MAX_ARMS, AlarmEngine
-from fleet.trend import MAX_SAMPLES, ThermalTrend
+from fleet.trend import MAX_SAMPLES, ThermalTrend, _least_squares
 from gateway.monitor import ArmMonitor, link_body
 from tests.support.paths import DATA
 
@@ -1039,6 +1040,35 @@ def test_the_fit_waits_for_a_few_seconds_of_samples_and_thins_a_fast_feed() -> N
     fit = trend.fit(1)
     assert fit is not None and fit.samples <= MAX_SAMPLES
     assert fit.rate_c_per_s == pytest.approx(0.1)
+
+
+def test_the_kept_sums_fit_what_a_fresh_fit_of_the_samples_gives() -> None:
+    """The sums are kept as samples come and go (and re-anchored): after hours of a noisy,
+    gappy feed at changing rates, every fit is the one computed afresh from the samples."""
+    rng = random.Random(7)
+    trend = ThermalTrend(window_s=60.0)
+    ts, checked = 1.7e9, 0
+    for step in range(20_000):
+        ts += rng.choice([0.05, 0.5, 1.0, 3.0])  # faster than window / MAX_SAMPLES, too
+        values = [40 + 10 * math.sin(step / 500 + j) + rng.gauss(0, 0.3) for j in range(3)]
+        if rng.random() < 0.05:
+            values[1] = math.nan  # a gap in joint 2
+        trend.add(ts, values)
+        if step % 97:
+            continue
+        for joint in (1, 2, 3):
+            fit = trend.fit(joint)
+            series = list(trend._joints[joint - 1].samples)
+            line = _least_squares(series) if len(series) >= 2 else None
+            if fit is None:
+                continue
+            assert line is not None
+            rate, at_first = line
+            assert fit.rate_c_per_s == pytest.approx(rate, rel=1e-6, abs=1e-9)
+            at_last = at_first + rate * (series[-1][0] - series[0][0])
+            assert fit.fitted_c == pytest.approx(at_last, rel=1e-9, abs=1e-6)
+            checked += 1
+    assert checked > 300
 
 
 def test_a_trend_starts_afresh_when_the_gateways_time_steps_back() -> None:
