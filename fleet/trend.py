@@ -12,7 +12,8 @@ seconds, at most :data:`MAX_SAMPLES` of them, and fits ``temperature = a + b * t
 The work is bounded per sample, and small: a payload has at most ``armada.contract.payloads``
 ``MAX_JOINTS`` joints (a longer one is refused at decode); each joint keeps the sums of its
 line (n, sum t, sum y, sum t*t, sum t*y, with t from an anchor) as samples come and go, so
-a fit costs a few operations plus the samples of the last RECENT_S, not the whole window.
+a fit costs a few operations, not a pass over the window (the newest RECENT_S keep sums of
+their own the same way).
 The sums are computed again from the samples (anchor: the oldest) once the anchor is
 REANCHOR_WINDOWS windows old, which bounds the rounding that adding and removing
 accumulates; that is one pass over a joint's samples per REANCHOR_WINDOWS windows.
@@ -136,6 +137,8 @@ class ThermalTrend:
         self._min_step_s = window_s / MAX_SAMPLES
         self._reanchor_after_s = window_s * REANCHOR_WINDOWS
         self._joints: list[_Series] = []
+        #: per joint, its samples of the newest RECENT_S (and their sums)
+        self._recent: list[_Series] = []
         #: ``ts`` of the last sample added (kept or skipped): None before the first
         self._last_ts: float | None = None
         #: the fit of each joint since its samples last changed (absent: fit again)
@@ -153,9 +156,12 @@ class ThermalTrend:
         self._last_ts = ts
         if len(temperature_c) != len(self._joints):
             self._joints = [_Series() for _ in temperature_c]
+            self._recent = [_Series() for _ in temperature_c]
             self._fits.clear()
         oldest = ts - self.window_s
-        for joint, (series, value) in enumerate(zip(self._joints, temperature_c, strict=True), 1):
+        for joint, (series, recent, value) in enumerate(
+            zip(self._joints, self._recent, temperature_c, strict=True), 1
+        ):
             samples = series.samples
             changed = False
             while samples and samples[0][0] < oldest:
@@ -165,10 +171,15 @@ class ThermalTrend:
                 if len(samples) >= MAX_SAMPLES:
                     series.popleft()
                 series.append(ts, value)
+                recent.append(ts, value)
                 changed = True
             if changed:
-                if samples and ts - series.anchor > self._reanchor_after_s:
-                    series.reanchor()
+                newest = samples[-1][0] if samples else ts
+                while recent.samples and (recent.samples[0][0] < newest - RECENT_S or not samples):
+                    recent.popleft()
+                for kept in (series, recent):
+                    if kept.samples and ts - kept.anchor > self._reanchor_after_s:
+                        kept.reanchor()
                 self._fits.pop(joint, None)
 
     def fit(self, joint: int) -> Fit | None:
@@ -176,10 +187,10 @@ class ThermalTrend:
         if not 1 <= joint <= len(self._joints):
             return None
         if joint not in self._fits:
-            self._fits[joint] = self._fit(self._joints[joint - 1])
+            self._fits[joint] = self._fit(self._joints[joint - 1], self._recent[joint - 1])
         return self._fits[joint]
 
-    def _fit(self, series: _Series) -> Fit | None:
+    def _fit(self, series: _Series, recent: _Series) -> Fit | None:
         samples = series.samples
         n = len(samples)
         if n < MIN_SAMPLES:
@@ -191,13 +202,7 @@ class ThermalTrend:
         if line is None or not all(math.isfinite(v) for v in line):
             return None  # e.g. times so large that their squares overflow
         rate, at_anchor = line
-        recent: list[tuple[float, float]] = []
-        for sample in reversed(samples):  # the newest RECENT_S only, newest first
-            if sample[0] < t_last - RECENT_S:
-                break
-            recent.append(sample)
-        recent.reverse()
-        recent_line = _least_squares(recent) if len(recent) >= 3 else None
+        recent_line = recent.line() if len(recent.samples) >= 3 else None
         return Fit(
             rate,
             at_anchor + rate * (t_last - series.anchor),
@@ -209,23 +214,6 @@ class ThermalTrend:
 
     def clear(self) -> None:
         self._joints = []
+        self._recent = []
         self._fits.clear()
         self._last_ts = None
-
-
-def _least_squares(series: Sequence[tuple[float, float]]) -> tuple[float, float] | None:
-    """(rate, value at the first sample) of the line through ``series``."""
-    n = len(series)
-    t0 = series[0][0]
-    sum_t = sum_y = sum_tt = sum_ty = 0.0
-    for t, y in series:
-        dt = t - t0
-        sum_t += dt
-        sum_y += y
-        sum_tt += dt * dt
-        sum_ty += dt * y
-    denominator = n * sum_tt - sum_t * sum_t
-    if denominator <= 0:
-        return None
-    rate = (n * sum_ty - sum_t * sum_y) / denominator
-    return rate, (sum_y - rate * sum_t) / n

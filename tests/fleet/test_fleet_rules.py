@@ -32,7 +32,7 @@ from fleet.conditions import HELD_KINDS
 from fleet.config import RulesConfig, parse_fleet_config
 from fleet.errors import UnknownAlarmError, UnknownArmError
 from fleet.rules import MAX_ALARMS_PER_ARM, MAX_ARMS, AlarmEngine
-from fleet.trend import MAX_SAMPLES, ThermalTrend, _least_squares
+from fleet.trend import MAX_SAMPLES, RECENT_S, ThermalTrend
 from gateway.monitor import ArmMonitor, link_body
 from tests.support.paths import DATA
 
@@ -1067,8 +1067,28 @@ def test_the_kept_sums_fit_what_a_fresh_fit_of_the_samples_gives() -> None:
             assert fit.rate_c_per_s == pytest.approx(rate, rel=1e-6, abs=1e-9)
             at_last = at_first + rate * (series[-1][0] - series[0][0])
             assert fit.fitted_c == pytest.approx(at_last, rel=1e-9, abs=1e-6)
+            recent = [(t, y) for t, y in series if t >= series[-1][0] - RECENT_S]
+            recent_line = _least_squares(recent) if len(recent) >= 3 else None
+            if recent_line is None:
+                assert fit.recent_rate_c_per_s is None
+            else:
+                assert fit.recent_rate_c_per_s == pytest.approx(recent_line[0], abs=1e-6)
             checked += 1
     assert checked > 300
+
+
+def _least_squares(series: list[tuple[float, float]]) -> tuple[float, float] | None:
+    """(rate, value at the first sample): the line computed afresh, as a reference."""
+    n, t0 = len(series), series[0][0]
+    sum_t = sum(t - t0 for t, _ in series)
+    sum_y = sum(y for _, y in series)
+    sum_tt = sum((t - t0) ** 2 for t, _ in series)
+    sum_ty = sum((t - t0) * y for t, y in series)
+    denominator = n * sum_tt - sum_t * sum_t
+    if denominator <= 0:
+        return None
+    rate = (n * sum_ty - sum_t * sum_y) / denominator
+    return rate, (sum_y - rate * sum_t) / n
 
 
 def test_a_trend_starts_afresh_when_the_gateways_time_steps_back() -> None:
