@@ -303,6 +303,14 @@ class AlarmEngine:
         found = [self._view(arm, a) for arm in self._arms.values() for a in arm.alarms.values()]
         return sorted(found, key=lambda e: (e.raised_at, e.id))
 
+    def alarm(self, alarm_id: str) -> AlarmEvent | None:
+        """One active alarm as it is now (as in :meth:`active`), or None."""
+        found = self._by_id.get(alarm_id)
+        if found is None:
+            return None
+        arm = self._arms[found[0]]
+        return self._view(arm, arm.alarms[found[1]])
+
     def arms(self) -> list[ArmSummary]:
         return [
             ArmSummary(

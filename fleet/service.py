@@ -535,9 +535,9 @@ class FleetService:
         """An incident was written (or failed): Alertmanager's annotations say so."""
         if self._notifier is None or self._engine is None or self._incidents is None:
             return
-        for alarm in self._engine.active():
-            if alarm.id == alarm_id:
-                self._notifier.update(self._incidents.decorate(alarm))
+        alarm = self._engine.alarm(alarm_id)  # (a storm of 200 captures ending together
+        if alarm is not None:  # looked each up in all 200 active: 40,000 views on the loop)
+            self._notifier.update(self._incidents.decorate(alarm))
 
     def _journal_failed(self, exc: JournalError) -> None:
         self._health.journal_write_errors += 1

@@ -559,6 +559,13 @@ def test_data_while_the_token_is_withdrawn_changes_no_held_alarm() -> None:
     site.arm().set(arm_err=0, arm_current_status="idle")
     assert site.run(10) == []
     assert {e.id for e in site.engine.active() if e.held} == {e.id for e in raised}
+    # one alarm looked up by id is the view active() gives (held too)
+    assert all(site.engine.alarm(e.id) == e for e in site.engine.active())
+    site.engine.on_alive("arm1", True)
+    site.run(10)
+    cleared = [e for e in site.drain() + site.events if e.state == "cleared"]
+    assert cleared and all(site.engine.alarm(e.id) is None for e in cleared)
+    assert site.engine.alarm("no-such-alarm") is None
 
 
 def test_an_offline_arm_whose_conditions_remain_raises_nothing_again() -> None:
