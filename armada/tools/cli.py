@@ -16,6 +16,7 @@ from collections.abc import Sequence
 from typing import Any
 
 from armada import __version__
+from armada.runtime import logs
 
 #: subcommand -> (module with add_arguments/run, one-line help)
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
@@ -78,14 +79,13 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    logging.basicConfig(
-        level=args.log_level,
-        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
-        stream=sys.stderr,
-    )
+    logs.start(args.log_level)  # written on a thread of its own (armada.runtime.logs)
     # httpx logs every request at INFO: one line per Alertmanager POST and status probe
     logging.getLogger("httpx").setLevel(max(logging.WARNING, logging.getLogger().level))
-    code: int = _program(args._module).run(args)
+    try:
+        code: int = _program(args._module).run(args)
+    finally:
+        logs.stop()
     return code
 
 

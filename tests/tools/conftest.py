@@ -8,6 +8,7 @@ import pytest
 from tests.support import tiers
 
 UNIT: dict[str, tiers.Tier] = {
+    "test_logs.py": "unit",
     "test_zclient.py": "unit",
 }
 
