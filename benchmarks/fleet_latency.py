@@ -20,6 +20,11 @@ a receiver that notifies no one), so that its CPU is that of a complete service
 
 Latency of one new error code, from the datagram that carries it:
 
+* **t_send** (the first column): the simulator's send time of that datagram (its send log,
+  ``harness.SendTimes``), found by the errors sample's ``seq`` (the gateway's count of the
+  arm's datagrams) on the arms whose every datagram the gateway accepted (checked at the
+  end of the case against ``armada_udp_datagrams_total``, the push stopped): what an
+  operator waits for, from the controller's send to the event, socket queues included.
 * **t0**: the gateway's receive stamp (``ts``) of the first ``arm/<id>/errors`` sample that
   carries the code (``errors`` is published at once on a change, so that sample comes from
   the first datagram with the code). Loopback transit and kernel-queue time before the
@@ -73,6 +78,7 @@ import math
 import os
 import queue
 import random
+import re
 import shutil
 import socket
 import subprocess
@@ -80,6 +86,7 @@ import sys
 import tempfile
 import threading
 import time
+import urllib.request
 from collections.abc import Iterator, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -90,8 +97,11 @@ from harness import (
     STARTUP_TIMEOUT_S,
     Proc,
     Prometheus,
+    SendTimes,
     Sim,
     alertmanager_command,
+    arm_id,
+    arm_index,
     cpu_seconds,
     free_ports,
     machine_pct,
@@ -181,6 +191,9 @@ class Seen:
     """First sightings, keyed by (arm, code); callbacks only queue, one thread files them."""
 
     first_errors_ts: dict[tuple[str, int], float] = field(default_factory=dict)
+    #: that sample's ``seq``: the gateway's count of the arm's datagrams, which pairs with
+    #: the simulator's send log where the gateway read every datagram sent
+    first_errors_seq: dict[tuple[str, int], int] = field(default_factory=dict)
     #: when this script received that first errors sample
     first_errors_rx: dict[tuple[str, int], float] = field(default_factory=dict)
     raised_at_rx: dict[tuple[str, int], float] = field(default_factory=dict)
@@ -250,6 +263,7 @@ class Watcher:
                             key = (errors.arm, entry.code)
                             if key not in self.seen.first_errors_ts:
                                 self.seen.first_errors_ts[key] = errors.ts
+                                self.seen.first_errors_seq[key] = errors.seq
                                 self.seen.first_errors_rx[key] = rx
                     continue
                 event = payloads.AlarmEvent.decode(body)
@@ -286,6 +300,24 @@ class Watcher:
     def raised_rx(self, key: tuple[str, int]) -> float | None:
         with self.lock:
             return self.seen.raised_at_rx.get(key)
+
+    def from_send_s(
+        self, key: tuple[str, int], send_times: SendTimes, paired: set[int]
+    ) -> float | None:
+        """From the controller's send of the first datagram with the code to the raised
+        event here (None: the arm is not paired, or the send is not in the log)."""
+        with self.lock:
+            seq = self.seen.first_errors_seq.get(key)
+            rx = self.seen.raised_at_rx.get(key)
+        arm = arm_index(key[0])
+        if (
+            seq is None
+            or rx is None
+            or arm not in paired
+            or not 0 < seq <= len(send_times.arms[arm])
+        ):
+            return None
+        return rx - send_times.arms[arm][seq - 1]
 
     def t0(self, key: tuple[str, int]) -> float | None:
         with self.lock:
@@ -327,12 +359,17 @@ class FleetPhase:
     missing: int
     #: codes replaced by the next one before a datagram carried them (a starved simulator)
     never_on_stream: int
+    keys: list[tuple[str, int]] = field(default_factory=list)
 
 
 @dataclass
 class Result:
     arms: int
     fleet_ms: list[float]
+    #: the fleet phase from the controller's send (the simulator's log, paired by seq)
+    fleet_from_send_ms: list[float]
+    #: arms whose every datagram the gateway read (their seq pairs with the send log)
+    arms_paired: int
     fleet_from_inject_ms: list[float]
     #: the gateway's errors sample as this script (a peer of the fleet service) gets it
     fleet_errors_ms: list[float]
@@ -376,6 +413,7 @@ class Case:
     def start(self) -> tuple[str, Prometheus]:
         udp_ports = free_ports(socket.SOCK_DGRAM, self.arms)
         router_port, gateway_metrics, fleet_metrics, am_port = free_ports(socket.SOCK_STREAM, 4)
+        self.gateway_metrics = gateway_metrics
         router = f"tcp/{_HOST}:{router_port}"
         alertmanager = None
         if self.args.alertmanager:
@@ -466,9 +504,13 @@ class Case:
         rule_ms, rule_fleet_ms, rule_missing = self._rule_phase(watcher, prometheus)
         for proc in self.procs:
             proc.check_alive()
+        send_times, paired = self._send_log()
+        from_send = [watcher.from_send_s(key, send_times, paired) for key in fleet.keys]
         return Result(
             arms=self.arms,
             fleet_ms=fleet.ms,
+            fleet_from_send_ms=[v * 1e3 for v in from_send if v is not None],
+            arms_paired=len(paired),
             fleet_from_inject_ms=fleet.from_inject_ms,
             fleet_errors_ms=fleet.errors_ms,
             fleet_in_ms=fleet.in_ms,
@@ -486,6 +528,25 @@ class Case:
             others_busy_pct=alarming.machine_pct(quiet) - alarming.pct(quiet, "ours_s"),
             fleet_rss_mb=rss_mb(fleet_pid),
         )
+
+    def _send_log(self) -> tuple[SendTimes, set[int]]:
+        """The simulator's send times, and the arms whose every datagram the gateway
+        accepted (``armada_udp_datagrams_total`` equal to the sends, once the push is
+        stopped): on those, the gateway's ``seq`` n is the n-th datagram sent. Last in a
+        case: the arms go silent."""
+        assert self.sim is not None
+        self.sim.stop_push()
+        time.sleep(0.5)  # the last datagrams read
+        sent = self.sim.sent()
+        url = f"http://{_HOST}:{self.gateway_metrics}/metrics"
+        with urllib.request.urlopen(url, timeout=10) as reply:
+            text = reply.read().decode()
+        accepted = {
+            m[1]: float(m[2])
+            for m in re.finditer(r'^armada_udp_datagrams_total\{arm="([^"]+)"\} (\S+)$', text, re.M)
+        }
+        paired = {i for i, n in enumerate(sent) if accepted.get(arm_id(i)) == n}
+        return self.sim.send_times(self.workdir / "send-times.bin"), paired
 
     def _fleet_phase(self, watcher: Watcher) -> FleetPhase:
         """``--samples`` new codes at ``--rate`` per second on random arms."""
@@ -518,6 +579,7 @@ class Case:
                 1 for key, _ in injected if watcher.t0(key) and watcher.raised_rx(key) is None
             ),
             never_on_stream=sum(1 for key, _ in injected if watcher.t0(key) is None),
+            keys=[key for key, _ in injected],
         )
 
     def _rule_phase(
@@ -912,7 +974,11 @@ def lines(result: Result) -> list[str]:
     in50, in99, _ = stats(result.fleet_in_ms)
     out50, out99, _ = stats(result.fleet_out_ms)
     r50, r99, rmax = stats(result.rule_ms)
+    s50, s99, smax = stats(result.fleet_from_send_ms)
     return [
+        f"arms {result.arms:3d}  from the controller's send: n {len(result.fleet_from_send_ms)}"
+        f" ({result.arms_paired} of {result.arms} arms paired)  p50 {s50:6.1f} ms  p99 "
+        f"{s99:6.1f} ms  max {smax:6.1f} ms",
         f"arms {result.arms:3d}  fleet path: n {len(result.fleet_ms)} (missing "
         f"{result.fleet_missing}; {result.fleet_never_on_stream} codes never on the stream)  "
         f"p50 {f50:6.1f} ms  "
@@ -947,6 +1013,13 @@ def markdown(results: list[Result], args: argparse.Namespace) -> str:
     interval = f"{args.prom_interval:g}"
     for r in results:
         out += [
+            row(
+                f"fleet service: controller's send to alarm event ({r.arms_paired} arms paired)",
+                r.arms,
+                r.fleet_from_send_ms,
+                1,
+                "ms",
+            ),
             row("fleet service: datagram to alarm event", r.arms, r.fleet_ms, 1, "ms"),
             row("... datagram to the engine's raised_at", r.arms, r.fleet_in_ms, 1, "ms"),
             row(
