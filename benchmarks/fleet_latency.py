@@ -633,6 +633,7 @@ class Case:
 BURST_CLEAR_AFTER_S = 0.2
 #: How often the synthetic gateway publishes every arm's keys (as the gateway: once a second).
 BURST_HEARTBEAT_S = 1.0
+BURST_HEARTBEAT_SLICES = 10
 BURST_FIRST_CODE = 0x7101
 
 
@@ -774,10 +775,16 @@ class BurstGateway:
     def _heartbeat(self) -> None:
         from armada.contract import keys
 
-        while not self._stop.wait(BURST_HEARTBEAT_S):
-            for arm in self.arms:
+        # as the gateway does (gateway/app.py PERIODIC_SLICES): each arm once a second, a
+        # tenth of the arms every 0.1 s. All 200 arms' 800 samples at once (an earlier
+        # version) made a wave that a burst met or missed depending on its phase: the two
+        # trees of an A/A run differed by 60 ms at the median.
+        tick = 0
+        while not self._stop.wait(BURST_HEARTBEAT_S / BURST_HEARTBEAT_SLICES):
+            for arm in self.arms[tick % BURST_HEARTBEAT_SLICES :: BURST_HEARTBEAT_SLICES]:
                 for name in keys.EVENT_KEYS:
                     self.put(arm, name)
+            tick += 1
 
     def burst(self, arms: list[str], code: int) -> list[tuple[str, int]]:
         """These arms report ``code`` now, back to back (one datagram cycle)."""
