@@ -74,7 +74,7 @@ def test_a_stderr_that_does_not_drain_never_blocks_the_caller_and_the_loss_is_sa
     assert 80 <= dropped <= 90
     stream.gate.set()
     deadline = time.monotonic() + 10
-    while handler.queue.qsize() and time.monotonic() < deadline:  # type: ignore[attr-defined]
+    while handler.queue.qsize() and time.monotonic() < deadline:
         time.sleep(0.01)
     log.warning("after")
     logs.stop()
