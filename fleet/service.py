@@ -220,6 +220,9 @@ class FleetService:
             )
             self.ready.set()
             await self._serve()
+            # stopping: nothing more is taken in (the drain waits up to MARK_AFTER_S for the
+            # marks, and a clear_after that ran out meanwhile was a next run's transition)
+            self._serving = False
             await self._outbox.drain()  # what the engine made is published before we go
         _logger.info("fleet %s stopped", cfg.fleet.id)
 

@@ -390,7 +390,9 @@ def test_restart_while_one_alarm_is_active_and_one_clears(
             assert first.stop(sig) == 0
     finally:
         first.kill()
-    assert [e.state for e in mine("r2")] == ["raised"]  # its clear is the next process's work
+    # its clear is the next process's work (a SIGKILL within MARK_AFTER_S of the raise's
+    # publication republishes it at the start: a repeat, same id and seq, docs/fleet.md)
+    assert [e.state for e in mine("r2")] == ["raised"]
     second = ArmadaProcess(["fleet", "--config", str(config)])
     try:
         second.stderr.wait_for("watching")
@@ -401,7 +403,10 @@ def test_restart_while_one_alarm_is_active_and_one_clears(
             return [(a.id, a.held) for a in found] == [(active.id, False)]
 
         wait_until(reconciled, 10, "r1's restored alarm seen present")
-        assert [e.state for e in mine("r1")] == ["raised"]  # neither raised again nor cleared
+        # neither raised again nor cleared: a SIGKILL's repeat is the same event again
+        assert {(e.id, e.state, e.seq) for e in mine("r1")} == {(active.id, "raised", active.seq)}
+        if sig == signal.SIGTERM:
+            assert len(mine("r1")) == 1  # a stop marks everything: no repeat
         stack.inject("r1", {"fault": "clear"})
         wait_mine("r1", "cleared")
         assert second.stop() == 0, second.stderr.text()
@@ -416,7 +421,12 @@ def test_restart_while_one_alarm_is_active_and_one_clears(
         (clearing.id, "cleared"),
     }
     assert once_each(rows) == Counter(expected)
-    assert once_each(mine("r1") + mine("r2")) == Counter(expected)
+    events = mine("r1") + mine("r2")
+    if sig == signal.SIGTERM:
+        assert once_each(events) == Counter(expected)
+    else:  # a repeat is the same event (id, state and seq): what consumers drop
+        distinct = {(e.id, e.state, e.seq) for e in events}
+        assert Counter((i, state) for i, state, _ in distinct) == Counter(expected)
 
 
 def test_alarm_events_reach_a_late_joiner_from_the_cache(stack: Stack) -> None:
