@@ -81,11 +81,14 @@ def _add_fleet_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _run_fleet(args: argparse.Namespace) -> int:
+    from armada.runtime.config import read_toml  # noqa: PLC0415
     from armada.runtime.errors import ConfigError  # noqa: PLC0415
-    from fleet.config import load_fleet_config  # noqa: PLC0415
+    from fleet.config import parse_fleet_config  # noqa: PLC0415
 
+    options = zclient.ServiceClientOptions.of(args)  # over the file's [zenoh]: they win
     try:
-        config = load_fleet_config(args.config)
+        data = options.over(read_toml(args.config, ConfigError))
+        config = parse_fleet_config(data, options.source(args.config), base_dir=args.config.parent)
     except ConfigError as exc:
         print(f"armada fleet: invalid configuration\n{exc}", file=sys.stderr)
         return EXIT_CONFIG

@@ -57,7 +57,9 @@ def worker_command(args: argparse.Namespace, index: int, control_fd: int) -> lis
 
 
 def run(args: argparse.Namespace) -> int:
-    from gateway.config import load_config  # noqa: PLC0415
+    from armada.runtime.config import read_toml  # noqa: PLC0415
+    from armada.runtime.zclient import ServiceClientOptions  # noqa: PLC0415
+    from gateway.config import parse_config  # noqa: PLC0415
     from gateway.errors import ConfigError  # noqa: PLC0415
 
     if args.debug:
@@ -67,7 +69,9 @@ def run(args: argparse.Namespace) -> int:
 
         return run_worker(args.worker or 0, args.control_fd, debug=args.debug)
     try:
-        config = load_config(args.config)
+        options = ServiceClientOptions.of(args)  # over the file's [zenoh]: they win
+        data = options.over(read_toml(args.config, ConfigError))
+        config = parse_config(data, source=options.source(args.config), base_dir=args.config.parent)
         if config.gateway.workers > 1:
             from gateway.supervisor import check_workers_zenoh  # noqa: PLC0415
 

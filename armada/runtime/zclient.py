@@ -11,6 +11,13 @@ all of them (``--zenoh-config <site>/<role>.json5``)::
     --key-prefix P         the deployment's ``[zenoh] key_prefix`` (``--prefix``: the old
                            spelling, still taken, with a deprecation note)
 
+The services, ``armada gateway`` and ``armada fleet``, read their session from the
+``[zenoh]`` table of their ``--config`` file; :func:`add_service_arguments` gives them the
+same ``--connect``, ``--zenoh-config`` and ``--key-prefix``, and
+:class:`ServiceClientOptions` sets what was given over that table before it is validated:
+the command line wins (``--connect`` replaces ``connect``, ``--zenoh-config`` replaces
+``config_file``, ``--key-prefix`` replaces ``key_prefix``).
+
 Multicast scouting is always off: the config starts as every Armada session's does
 (:func:`armada.runtime.session.base_config`) and is opened by the same retrying loop
 (:func:`armada.runtime.session.open_retrying`). With neither ``--connect`` nor
@@ -24,7 +31,7 @@ import argparse
 import json
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Final
@@ -132,6 +139,86 @@ def add_arguments(
     )
 
 
+#: The [zenoh] key each service option sets, and the option's spelling.
+_SERVICE_OPTIONS: Final = {
+    "connect": "--connect",
+    "config_file": "--zenoh-config",
+    "key_prefix": "--key-prefix",
+}
+
+
+def add_service_arguments(parser: argparse.ArgumentParser) -> None:
+    """``armada gateway`` / ``armada fleet``: the client options, over the config's [zenoh]."""
+    group = parser.add_argument_group(
+        "Zenoh options",
+        "set over the config file's [zenoh] table: the command line wins (each option "
+        "replaces that key; the rest of the table stays)",
+    )
+    group.add_argument(
+        "--connect",
+        action="append",
+        metavar="ENDPOINT",
+        help="Zenoh endpoint to connect to (a router, or a peer), repeatable; replaces "
+        "[zenoh] connect",
+    )
+    group.add_argument(
+        "--zenoh-config",
+        type=Path,
+        metavar="FILE",
+        help="Zenoh JSON5 config of this service (e.g. an `armada certs init` role file, "
+        "relative to the working directory); replaces [zenoh] config_file",
+    )
+    group.add_argument(
+        "--key-prefix",
+        type=check_key_prefix,
+        metavar="P",
+        help="the deployment's key prefix; replaces [zenoh] key_prefix",
+    )
+
+
+@dataclass(frozen=True, slots=True)
+class ServiceClientOptions:
+    """What :func:`add_service_arguments` parsed; ``None`` / empty: not given, the config's."""
+
+    connect: tuple[str, ...] = ()
+    config_file: Path | None = None
+    key_prefix: str | None = None
+
+    @classmethod
+    def of(cls, args: argparse.Namespace) -> ServiceClientOptions:
+        """The options in ``args`` (none when the parser had no service options)."""
+        return cls(
+            tuple(getattr(args, "connect", None) or ()),
+            getattr(args, "zenoh_config", None),
+            getattr(args, "key_prefix", None),
+        )
+
+    def zenoh_table(self) -> dict[str, Any]:
+        """The [zenoh] keys given on the command line (a file relative to the working
+        directory, made absolute: the config's own paths are relative to its directory)."""
+        table: dict[str, Any] = {}
+        if self.connect:
+            table["connect"] = list(self.connect)
+        if self.config_file is not None:
+            table["config_file"] = str(self.config_file.absolute())
+        if self.key_prefix is not None:
+            table["key_prefix"] = self.key_prefix
+        return table
+
+    def over(self, data: Mapping[str, Any]) -> dict[str, Any]:
+        """A config file's tables with the given options over its [zenoh] table."""
+        table = self.zenoh_table()
+        zenoh_table = data.get("zenoh", {})
+        if not table or not isinstance(zenoh_table, Mapping):
+            return dict(data)  # not a table: its validation says so
+        return {**data, "zenoh": {**zenoh_table, **table}}
+
+    def source(self, path: Path) -> str:
+        """The config's name in error messages, with the options that went over it."""
+        given = [_SERVICE_OPTIONS[key] for key in self.zenoh_table()]
+        return f"{path} with {', '.join(given)} from the command line" if given else str(path)
+
+
 def client_config(connect: Sequence[str], config_file: Path | None = None) -> zenoh.Config:
     """A client config: the file (if any), mode client, no multicast, the endpoints."""
     from armada.runtime.session import base_config  # noqa: PLC0415 - imports Zenoh
@@ -190,7 +277,9 @@ __all__ = [
     "ClientError",
     "ClientOptions",
     "RouterUnreachableError",
+    "ServiceClientOptions",
     "add_arguments",
+    "add_service_arguments",
     "check_key_prefix",
     "client_config",
     "endpoints_text",

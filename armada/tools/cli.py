@@ -16,6 +16,7 @@ from collections.abc import Sequence
 from typing import Any
 
 from armada import __version__
+from armada.runtime import zclient
 
 #: subcommand -> (module with add_arguments/run, one-line help)
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
@@ -47,6 +48,10 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     ),
 }
 
+#: The services: their Zenoh session comes from their --config file's [zenoh] table, and
+#: the client options every tool takes (--connect, --zenoh-config, --key-prefix) go over it.
+SERVICES: frozenset[str] = frozenset({"gateway", "fleet"})
+
 
 def _program(target: str) -> Any:
     """The module (or ``module:name`` object) with ``add_arguments`` and ``run``."""
@@ -72,6 +77,8 @@ def build_parser() -> argparse.ArgumentParser:
         sub = commands.add_parser(name, help=summary, description=summary)
         sub.set_defaults(_module=module_name)
         _program(module_name).add_arguments(sub)
+        if name in SERVICES:
+            zclient.add_service_arguments(sub)
     return parser
 
 
