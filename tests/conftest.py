@@ -1,7 +1,7 @@
 """The whole suite's fixtures and hooks: the stale-build check, the tiers, shared fixtures.
 
 Each folder's ``conftest.py`` gives its files their tier (tests/support/tiers.py); the
-helpers live in tests/support/.
+helpers live in tests/support/ and testbed/ (docs/testing.md).
 """
 
 from __future__ import annotations

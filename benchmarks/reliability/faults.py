@@ -1,4 +1,4 @@
-"""Faults survived (issue 12): the scenarios of tests/test_reliability_faults.py, full size.
+"""Faults survived (issue 12): the scenarios of testbed/reliability/faults.py, full size.
 
     .venv/bin/python benchmarks/reliability/faults.py                       # all, in order
     .venv/bin/python benchmarks/reliability/faults.py --only controller_reboot --duration 10
@@ -17,8 +17,8 @@ import sys
 import reliability_runner as runner
 from reliability_runner import Context, Scenario
 
-import tests.system.test_reliability_faults as faults
-from tests.support.stack import Result
+from testbed.reliability import faults
+from testbed.stack import Result
 
 
 def _reboot(c: Context) -> Result:

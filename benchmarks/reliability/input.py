@@ -1,4 +1,4 @@
-"""Bad input (issue 12): the scenarios of tests/test_reliability_input.py, full size.
+"""Bad input (issue 12): the scenarios of testbed/reliability/input.py, full size.
 
     .venv/bin/python benchmarks/reliability/input.py                        # all, in order
     .venv/bin/python benchmarks/reliability/input.py --only mutated_datagrams --count 100000
@@ -16,8 +16,8 @@ import sys
 import reliability_runner as runner
 from reliability_runner import Context, Scenario
 
-import tests.system.test_reliability_input as bad_input
-from tests.support.stack import Result
+import testbed.reliability.input as bad_input
+from testbed.stack import Result
 
 
 def _mutated(c: Context) -> Result:

@@ -1,9 +1,11 @@
 """What the scripts of benchmarks/reliability/ share: the scenarios' import path, a work
 directory, the shared stack started once, and saving each Result as JSON.
 
-The scenarios themselves are the functions of tests/test_reliability_*.py (the CI tests run
-the same code at a smaller size); each script maps its options onto them and writes one
-``results/<name>.json`` per scenario, which ``report.py`` turns into docs/reliability.md.
+The scenarios themselves are the functions of testbed/reliability/*.py (the CI tests,
+tests/system/test_reliability_*.py, run the same code at a smaller size); each script maps
+its options onto them and writes one ``results/<name>.json`` per scenario, which
+``report.py`` turns into docs/reliability.md. Nothing here imports ``tests`` (import-linter
+holds it).
 """
 
 from __future__ import annotations
@@ -19,9 +21,10 @@ from pathlib import Path
 from typing import Any
 
 REPO = Path(__file__).resolve().parents[2]
-sys.path.insert(0, str(REPO))  # the scenarios are the tests (tests/system)
+# testbed/ (the scenarios, the stack) is the checkout's, not installed: it does not ship
+sys.path.insert(0, str(REPO))
 
-from tests.support.stack import RESULTS_DIR, Result, Stack, save_result  # noqa: E402
+from testbed.stack import RESULTS_DIR, Result, Stack, save_result  # noqa: E402
 
 
 @dataclass

@@ -167,10 +167,11 @@ def render(results: dict[str, dict[str, Any]]) -> str:
         "`benchmarks/reliability/results/` (written by `faults.py`, `input.py` and `soak.py`",
         "there); do not edit by hand. Every row drives real processes on 127.0.0.1 (`armada",
         "sim` with its control channel, `armada gateway`, `armada router`, `armada fleet`,",
-        "Debian's `prometheus-alertmanager`). Its CI test (`tests/test_reliability_*.py`) runs",
-        "the same scenario at a smaller size and fails when a check fails; the script reruns",
-        "it at full size. A verdict is `pass` when every check held; a target the issue sets",
-        "(e.g. under 1 s) is reported beside it, not required.",
+        "Debian's `prometheus-alertmanager`). Each scenario is a function of",
+        "`testbed/reliability/`; its CI test (`tests/system/test_reliability_*.py`) runs it",
+        "at a smaller size and fails when a check fails; the script reruns it at full size.",
+        "A verdict is `pass` when every check held; a target the issue sets (e.g. under 1 s)",
+        "is reported beside it, not required.",
         "",
     ]
     machines = sorted({_machine(b) for b in results.values()})

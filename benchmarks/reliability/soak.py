@@ -1,4 +1,4 @@
-"""The soak (issue 12, "Long runs"): tests/test_reliability_soak.py for as long as asked.
+"""The soak (issue 12, "Long runs"): testbed/reliability/soak.py for as long as asked.
 
     .venv/bin/python benchmarks/reliability/soak.py --duration 3600        # the hour
     .venv/bin/python benchmarks/reliability/soak.py --duration 60          # what CI runs
@@ -15,8 +15,8 @@ import sys
 import reliability_runner as runner
 from reliability_runner import Context, Scenario
 
-import tests.system.test_reliability_soak as soak
-from tests.support.stack import Result
+from testbed.reliability import soak
+from testbed.stack import Result
 
 
 def _soak(c: Context) -> Result:

@@ -56,7 +56,7 @@ receivers:
       - url: http://127.0.0.1:9095/armada/alerts
         send_resolved: true
 
-# Keep inhibit_rules the last top-level key: tests/support/alertmanager.py runs these
+# Keep inhibit_rules the last top-level key: testbed/alertmanager.py runs these
 # rules verbatim with its own route and receiver.
 inhibit_rules:
   # While an arm is offline, its other alerts are held: Alertmanager does not notify them.

@@ -1,7 +1,7 @@
 """The fleet service's Alertmanager side: the notifier against Debian's real Alertmanager.
 
 Every test that talks to Alertmanager runs the real binary on a free loopback port
-(tests/support/alertmanager.py) and checks the result twice: in Alertmanager's own view
+(testbed/alertmanager.py) and checks the result twice: in Alertmanager's own view
 (``GET /api/v2/alerts``) and in the notifications it posts to a webhook receiver.
 """
 
@@ -24,18 +24,18 @@ from fleet.alertmanager import (
     alert_labels,
 )
 from fleet.service import FleetThread
-from tests.support.alertmanager import (
+from testbed.alertmanager import (
     SHIPPED_CONFIG,
     Alertmanager,
     NotifierThread,
     alarm,
     alertmanager_with_webhook,
 )
-from tests.support.fleet import SyntheticArms, alarm_watcher, fleet_config, forget, zenoh_clients
-from tests.support.gateway import free_tcp_port, require_tool
-from tests.support.paths import REPO
-from tests.support.processes import router_process
-from tests.support.waiting import wait_until
+from testbed.fleet import SyntheticArms, alarm_watcher, fleet_config, forget, zenoh_clients
+from testbed.gateway import free_tcp_port, require_tool
+from testbed.paths import REPO
+from testbed.processes import router_process
+from testbed.waiting import wait_until
 
 DOCS = REPO / "docs" / "fleet.md"
 

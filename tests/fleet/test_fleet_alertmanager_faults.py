@@ -24,8 +24,8 @@ from prometheus_client.parser import text_string_to_metric_families
 
 from fleet.alertmanager import MAX_ANSWER_BYTES, AlertmanagerHealth, AlertmanagerNotifier
 from fleet.metrics import FleetCollector, FleetSnapshot
-from tests.support.alertmanager import NotifierThread, alarm, alertmanager_with_webhook
-from tests.support.waiting import wait_until
+from testbed.alertmanager import NotifierThread, alarm, alertmanager_with_webhook
+from testbed.waiting import wait_until
 
 Behaviour = Literal["ok", "slow", "trickle", "huge"]
 STATUS_BODY: Final = b'{"uptime": "2026-01-01T00:00:00Z"}'

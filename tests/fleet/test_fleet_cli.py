@@ -15,8 +15,8 @@ from armada.contract import keys, payloads
 from fleet import cli
 from fleet.cli import EXIT_CONFIG, EXIT_REFUSED, EXIT_UNREACHABLE, format_table, parse_since
 from fleet.service import FleetService, FleetThread
-from tests.support.configs import write_toml
-from tests.support.fleet import (
+from testbed.configs import write_toml
+from testbed.fleet import (
     SyntheticArms,
     alarm_watcher,
     fleet_config,
@@ -24,11 +24,11 @@ from tests.support.fleet import (
     query,
     zenoh_clients,
 )
-from tests.support.gateway import free_tcp_port
+from testbed.gateway import free_tcp_port
+from testbed.paths import REPO
+from testbed.processes import ArmadaProcess, RouterProcess, router_process, run_armada
+from testbed.waiting import wait_until
 from tests.support.hostile_bus import answering, hostile_peer
-from tests.support.paths import REPO
-from tests.support.processes import ArmadaProcess, RouterProcess, router_process, run_armada
-from tests.support.waiting import wait_until
 
 # --- armada fleet ----------------------------------------------------------------------------
 

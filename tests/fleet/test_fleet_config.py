@@ -29,7 +29,7 @@ from fleet.config import (
 from fleet.errors import ConfigError, FleetError
 from gateway import app as gateway_app
 from gateway import errors as gateway_errors
-from tests.support.paths import REPO
+from testbed.paths import REPO
 
 EXAMPLE = REPO / "config" / "fleet.example.toml"
 JOURNAL = '[journal]\npath = "j.sqlite3"\n'

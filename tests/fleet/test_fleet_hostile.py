@@ -26,7 +26,7 @@ from prometheus_client.parser import text_string_to_metric_families
 from armada.contract import keys, payloads
 from fleet.rules import MAX_ARMS
 from fleet.service import FleetService, FleetThread
-from tests.support.fleet import (
+from testbed.fleet import (
     AlarmWatcher,
     SyntheticArms,
     active_alarms,
@@ -36,9 +36,9 @@ from tests.support.fleet import (
     query_errors,
     zenoh_clients,
 )
-from tests.support.gateway import free_tcp_port
-from tests.support.processes import RouterProcess, router_process, run_armada
-from tests.support.waiting import wait_until
+from testbed.gateway import free_tcp_port
+from testbed.processes import RouterProcess, router_process, run_armada
+from testbed.waiting import wait_until
 
 #: Comfortably above the FAST_RULES offline_after (1.5 s) on a loaded machine.
 SETTLE_S = 10.0

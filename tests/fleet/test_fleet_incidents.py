@@ -38,8 +38,8 @@ from gateway.app import GatewayThread
 from gateway.config import parse_config
 from gateway.push import PushPolicy
 from simulator import ArmSpec, SimulatorThread
-from tests.support.alertmanager import alertmanager_with_webhook
-from tests.support.fleet import (
+from testbed.alertmanager import alertmanager_with_webhook
+from testbed.fleet import (
     AlarmWatcher,
     SyntheticArms,
     alarm_watcher,
@@ -49,9 +49,9 @@ from tests.support.fleet import (
     site_router,
     zenoh_clients,
 )
-from tests.support.gateway import free_tcp_port
-from tests.support.processes import RouterProcess, router_process, run_armada
-from tests.support.waiting import wait_until
+from testbed.gateway import free_tcp_port
+from testbed.processes import RouterProcess, router_process, run_armada
+from testbed.waiting import wait_until
 
 COLLISION = 0x100D
 #: A short window, so that a capture is done about 2 s after its raise.

@@ -26,7 +26,7 @@ import pytest
 from armada.contract.payloads import AlarmEvent
 from fleet.errors import FleetError, JournalError
 from fleet.journal import MAX_READ_ROWS, Journal
-from tests.support.paths import REPO
+from testbed.paths import REPO
 
 T0 = 1_800_000_000.0
 NOBODY = 65534

@@ -17,7 +17,7 @@ from prometheus_client.parser import text_string_to_metric_families
 
 from armada.contract.payloads import AlarmEvent, ArmSummary
 from fleet.metrics import FleetCollector, FleetSnapshot
-from tests.support.gateway import require_tool
+from testbed.gateway import require_tool
 
 PER_ARM = ("armada_fleet_alarms_active", "armada_fleet_arm_watched", "armada_fleet_arm_online")
 

@@ -24,18 +24,18 @@ import pytest
 
 from fleet.journal import Journal
 from fleet.service import FleetThread
-from tests.support.configs import write_toml
-from tests.support.fleet import (
+from testbed.configs import write_toml
+from testbed.fleet import (
     SyntheticArms,
     alarm_watcher,
     fleet_config,
     fleet_raw_config,
     zenoh_clients,
 )
-from tests.support.gateway import free_tcp_port
-from tests.support.paths import REPO
-from tests.support.processes import LineReader, router_process
-from tests.support.waiting import wait_until
+from testbed.gateway import free_tcp_port
+from testbed.paths import REPO
+from testbed.processes import LineReader, router_process
+from testbed.waiting import wait_until
 
 BURST = 50
 ARMS = [f"b{n:02d}" for n in range(BURST)]

@@ -18,12 +18,12 @@ from pathlib import Path
 from typing import Any
 
 from fleet.runner import EXIT_FAILED
-from tests.support.configs import write_toml
-from tests.support.fleet import fleet_raw_config, secured_site, site_router
-from tests.support.gateway import free_tcp_port
-from tests.support.processes import ArmadaProcess, RouterProcess
-from tests.support.stack import metric, scrape
-from tests.support.waiting import wait_until
+from testbed.configs import write_toml
+from testbed.fleet import fleet_raw_config, secured_site, site_router
+from testbed.gateway import free_tcp_port
+from testbed.processes import ArmadaProcess, RouterProcess
+from testbed.stack import metric, scrape
+from testbed.waiting import wait_until
 
 #: Generous under the shared machine's load: a start is a Python process opening Zenoh.
 EXIT_WITHIN_S = 30.0

@@ -33,7 +33,7 @@ from fleet.errors import UnknownAlarmError, UnknownArmError
 from fleet.rules import MAX_ALARMS_PER_ARM, MAX_ARMS, AlarmEngine
 from fleet.trend import MAX_SAMPLES, ThermalTrend
 from gateway.monitor import ArmMonitor, link_body
-from tests.support.paths import DATA
+from testbed.paths import DATA
 
 START = 1_800_000_000.0
 TICK_S = 0.1

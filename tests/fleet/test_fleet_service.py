@@ -31,9 +31,9 @@ from gateway.app import GatewayThread
 from gateway.config import parse_config
 from gateway.push import PushPolicy
 from simulator import ArmSpec, SimulatorThread
-from tests.support.alertmanager import alertmanager_with_webhook
-from tests.support.configs import write_toml
-from tests.support.fleet import (
+from testbed.alertmanager import alertmanager_with_webhook
+from testbed.configs import write_toml
+from testbed.fleet import (
     AlarmWatcher,
     SyntheticArms,
     active_alarms,
@@ -47,9 +47,9 @@ from tests.support.fleet import (
     query_errors,
     zenoh_clients,
 )
-from tests.support.gateway import free_tcp_port
-from tests.support.processes import ArmadaProcess, RouterProcess, router_process, run_armada
-from tests.support.waiting import wait_until
+from testbed.gateway import free_tcp_port
+from testbed.processes import ArmadaProcess, RouterProcess, router_process, run_armada
+from testbed.waiting import wait_until
 
 FAST_PUSH = PushPolicy(check_interval_s=0.5, backoff_initial_s=0.1, backoff_max_s=0.5)
 #: Push every 10 x 5 ms: enough for the fleet service, light on a shared machine.

@@ -39,8 +39,8 @@ from armada.runtime.exposition import Renderer, go_float, render, render_collect
 from armada.runtime.http import metrics_app
 from gateway.metrics import GatewayCollector, build_registry
 from gateway.monitor import ArmMonitor
+from testbed.paths import DATA
 from tests.support.datagrams import ManualClock, fed, fixture_bytes, fixture_variant, make_monitor
-from tests.support.paths import DATA
 
 
 class Families(Collector):

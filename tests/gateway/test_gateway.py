@@ -19,8 +19,8 @@ from gateway.app import Gateway, GatewayThread
 from gateway.controller import ALLOWED_COMMANDS
 from gateway.push import PushPolicy
 from simulator import ArmSpec, SimulatorThread
-from tests.support.gateway import Collector, free_tcp_port, gateway_config, zenoh_client
-from tests.support.waiting import wait_until
+from testbed.gateway import Collector, free_tcp_port, gateway_config, zenoh_client
+from testbed.waiting import wait_until
 
 FAST = PushPolicy(
     check_interval_s=0.5,

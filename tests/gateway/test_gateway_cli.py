@@ -18,10 +18,10 @@ from armada.runtime import native
 from gateway.app import GatewayThread
 from gateway.push import PushPolicy
 from simulator import ArmSpec, SimulatorThread
+from testbed.gateway import Collector, free_tcp_port, gateway_config, zenoh_client
+from testbed.processes import ARMADA
+from testbed.waiting import wait_until
 from tests.support.controller import FakeController
-from tests.support.gateway import Collector, free_tcp_port, gateway_config, zenoh_client
-from tests.support.processes import ARMADA
-from tests.support.waiting import wait_until
 
 
 def write_config(

@@ -24,7 +24,7 @@ from gateway.config import (
     parse_config,
 )
 from gateway.errors import ConfigError, GatewayError
-from tests.support.paths import REPO
+from testbed.paths import REPO
 
 EXAMPLE = REPO / "config" / "gateway.example.toml"
 DEMO = REPO / "config" / "gateway.demo.toml"

@@ -14,8 +14,8 @@ from gateway.app import GatewayThread
 from gateway.config import load_config
 from gateway.errors import ConfigError
 from simulator import ArmSpec, SimulatorThread
-from tests.support.gateway import Collector, free_tcp_port, gateway_config, zenoh_client
-from tests.support.waiting import wait_until
+from testbed.gateway import Collector, free_tcp_port, gateway_config, zenoh_client
+from testbed.waiting import wait_until
 
 ARM = '[[arms]]\nid = "arm1"\nhost = "127.0.0.1"\nport = 8080\n'
 

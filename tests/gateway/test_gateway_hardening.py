@@ -29,9 +29,9 @@ from gateway.app import GatewayThread
 from gateway.controller import ControllerLink
 from gateway.errors import ControllerError
 from simulator import ArmSpec, SimulatorThread
-from tests.support.gateway import FAST, Collector, free_tcp_port, gateway_config, zenoh_client
-from tests.support.processes import ARMADA, LineReader
-from tests.support.waiting import wait_until
+from testbed.gateway import FAST, Collector, free_tcp_port, gateway_config, zenoh_client
+from testbed.processes import ARMADA, LineReader
+from testbed.waiting import wait_until
 
 #: A stop signal must end the gateway within this long, in every state.
 STOP_BOUND_S = 2.0

@@ -29,15 +29,15 @@ from gateway.config import parse_config
 from gateway.errors import ConfigError
 from gateway.history import CHUNK_S, ArmHistory, Compressor
 from simulator import ArmSpec, SimulatorThread
-from tests.support.gateway import (
+from testbed.gateway import (
     FAST,
     free_tcp_port,
     gateway_config,
     listening_peer_config,
     zenoh_client,
 )
-from tests.support.processes import ARMADA
-from tests.support.waiting import wait_until
+from testbed.processes import ARMADA
+from testbed.waiting import wait_until
 
 PUSH_PERIOD_S = 0.005
 QUERY_TIMEOUT_S = 10.0

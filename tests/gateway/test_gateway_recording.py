@@ -13,8 +13,8 @@ from gateway.app import GatewayThread
 from gateway.config import parse_config
 from gateway.errors import ConfigError
 from simulator import ArmSpec, SimulatorThread
-from tests.support.gateway import FAST, free_tcp_port, gateway_config
-from tests.support.waiting import wait_until
+from testbed.gateway import FAST, free_tcp_port, gateway_config
+from testbed.waiting import wait_until
 
 
 def recorded(directory: Path) -> list[tuple[str, bytes]]:

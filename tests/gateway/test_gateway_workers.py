@@ -37,9 +37,9 @@ from gateway.control import Collect, read_frame, write_frame
 from gateway.errors import ControlChannelError
 from gateway.merge import ExportedFamily, merge_families
 from simulator import ArmSpec, SimulatorThread
-from tests.support.gateway import free_tcp_port, listening_peer_config, require_tool
-from tests.support.processes import ARMADA
-from tests.support.waiting import wait_until
+from testbed.gateway import free_tcp_port, listening_peer_config, require_tool
+from testbed.processes import ARMADA
+from testbed.waiting import wait_until
 
 ARMS = ("a0", "a1", "a2", "a3")
 #: arms i::2

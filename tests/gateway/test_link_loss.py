@@ -22,10 +22,10 @@ import pytest
 from armada.contract import keys
 from armada.tools.watch import Board, summary_line
 from gateway.monitor import LOSS_MIN_WINDOW_S, RATE_WINDOW_S, ArmMonitor
-from tests.support.gateway import LINK_WITHOUT_LOSS
-from tests.support.processes import ARMADA
-from tests.support.stack import ArmPlan, Stack, metric, running_stack
-from tests.support.waiting import wait_until
+from testbed.gateway import LINK_WITHOUT_LOSS
+from testbed.processes import ARMADA
+from testbed.stack import ArmPlan, Stack, metric, running_stack
+from testbed.waiting import wait_until
 
 # --- the window, on the monitor's clock -------------------------------------------------------
 

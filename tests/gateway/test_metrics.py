@@ -17,6 +17,7 @@ from armada.contract.protocol import ArmState, DecodeError, decode_datagram
 from armada.contract.protocol.codes import ARM_STATUSES
 from gateway.metrics import MAX_ERROR_SERIES_PER_ARM, MAX_MODEL_LABEL_LENGTH, build_registry
 from gateway.monitor import PUSH_STATES, ArmMonitor
+from testbed.paths import DATA
 from tests.support.datagrams import (
     RECEIVED_AT,
     STALE_AFTER_S,
@@ -26,7 +27,6 @@ from tests.support.datagrams import (
     fixture_variant,
     make_monitor,
 )
-from tests.support.paths import DATA
 
 
 def registry_of(*monitors: ArmMonitor) -> CollectorRegistry:

@@ -42,11 +42,11 @@ from gateway.config import MetricsConfig
 from gateway.metrics import GatewayCollector, build_registry, start_metrics_server
 from gateway.monitor import ArmMonitor
 from simulator import ArmSpec, SimulatorThread
+from testbed.gateway import FAST, free_tcp_port, gateway_config, require_tool
+from testbed.paths import DATA
+from testbed.waiting import wait_until
 from tests.support.datagrams import fed, fixture_bytes, fixture_variant, make_monitor
-from tests.support.gateway import FAST, free_tcp_port, gateway_config, require_tool
-from tests.support.paths import DATA
 from tests.support.prometheus import PrometheusServer
-from tests.support.waiting import wait_until
 
 
 def every_fixture_monitors() -> list[ArmMonitor]:

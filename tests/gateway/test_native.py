@@ -28,9 +28,9 @@ from hypothesis import HealthCheck, given, settings
 from armada.contract import keys
 from armada.contract.protocol import DecodeError, decode
 from armada.runtime import native, payloads
+from testbed.paths import DATA, REPO
+from testbed.strategies import any_datagram, encode
 from tests.support.deploy import build_stage_sources
-from tests.support.paths import DATA, REPO
-from tests.support.strategies import any_datagram, encode
 
 CI = os.environ.get("CI", "").lower() == "true"
 

@@ -25,9 +25,9 @@ from armada.runtime.payloads import DatagramPayloads, encode_summary
 from gateway.app import Gateway, GatewayThread
 from gateway.push import PushPolicy
 from simulator import ArmSpec, SimulatorThread
-from tests.support.gateway import free_tcp_port, gateway_config, zenoh_client
-from tests.support.paths import DATA
-from tests.support.waiting import wait_until
+from testbed.gateway import free_tcp_port, gateway_config, zenoh_client
+from testbed.paths import DATA
+from testbed.waiting import wait_until
 
 FAST = PushPolicy(check_interval_s=0.5, backoff_initial_s=0.05, backoff_max_s=0.2)
 EVERY_SECTION = {

@@ -18,8 +18,8 @@ import zenoh
 from armada.contract import keys
 from gateway.app import GatewayThread
 from simulator import ArmSpec, SimulatorThread
-from tests.support.gateway import free_tcp_port, gateway_config
-from tests.support.waiting import wait_until as wait_for
+from testbed.gateway import free_tcp_port, gateway_config
+from testbed.waiting import wait_until as wait_for
 from tests.system.test_scale_out import FAST, endpoint, open_client, router
 
 

@@ -36,10 +36,10 @@ from gateway.app import GatewayThread
 from gateway.controller import ALLOWED_COMMANDS, ControllerLink
 from gateway.errors import CommandNotAllowedError
 from gateway.push import PushPolicy
+from testbed.gateway import free_tcp_port, gateway_config, zenoh_client
+from testbed.paths import DATA, REPO
+from testbed.waiting import wait_until
 from tests.support.controller import FakeController
-from tests.support.gateway import free_tcp_port, gateway_config, zenoh_client
-from tests.support.paths import DATA, REPO
-from tests.support.waiting import wait_until
 
 GATEWAY_SOURCES = REPO / "gateway"
 DATAGRAM = (DATA / "current-7dof-plus.json").read_bytes()

@@ -29,10 +29,10 @@ from fleet.config import parse_fleet_config
 from fleet.metrics import FleetCollector
 from gateway.config import parse_config
 from gateway.metrics import GatewayCollector, start_metrics_server
+from testbed.gateway import require_tool
+from testbed.waiting import wait_until
 from tests.support.datagrams import fed, fixture_bytes
-from tests.support.gateway import require_tool
 from tests.support.prometheus import PrometheusServer
-from tests.support.waiting import wait_until
 
 USER, PASSWORD = "prometheus", "s3cret"
 

@@ -34,7 +34,7 @@ from armada.contract.protocol.wire import (
     MAX_STATUS_LENGTH,
 )
 from armada.runtime import payloads
-from tests.support.strategies import (
+from testbed.strategies import (
     ERROR_KEYS,
     EXTRA_PREFIX,
     FREE_FORM,

@@ -16,7 +16,7 @@ from armada.contract.protocol.wire import (
     RealtimePushConfig,
     SetRealtimePush,
 )
-from tests.support.paths import DATA
+from testbed.paths import DATA
 
 
 def test_adapter_returns_plain_dicts_and_drops_unknown_keys() -> None:

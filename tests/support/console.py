@@ -32,10 +32,10 @@ from gateway.app import GatewayThread
 from gateway.config import parse_config
 from gateway.push import PushPolicy
 from simulator import ArmSpec, SimulatorThread
-from tests.support.fleet import fleet_config, query, zenoh_clients
-from tests.support.gateway import free_tcp_port
-from tests.support.processes import RouterProcess, router_process
-from tests.support.waiting import wait_until
+from testbed.fleet import fleet_config, query, zenoh_clients
+from testbed.gateway import free_tcp_port
+from testbed.processes import RouterProcess, router_process
+from testbed.waiting import wait_until
 
 CHROMIUM = "/usr/bin/chromium"
 OPERATOR = ("alice", "alice-secret")

@@ -7,7 +7,7 @@ from typing import Any
 
 from armada.contract.protocol import decode_datagram
 from gateway.monitor import ArmMonitor
-from tests.support.paths import DATA
+from testbed.paths import DATA
 
 #: Golden datagrams: the protocol README's samples and the current firmware's.
 Doc = dict[str, Any]

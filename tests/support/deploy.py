@@ -15,7 +15,7 @@ from typing import Any
 
 import yaml
 
-from tests.support.paths import REPO
+from testbed.paths import REPO
 
 CONFIG = REPO / "config"
 COMPOSE_FILE = REPO / "docker-compose.yml"

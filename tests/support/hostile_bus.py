@@ -15,7 +15,7 @@ from contextlib import contextmanager
 
 import zenoh
 
-from tests.support.gateway import free_tcp_port
+from testbed.gateway import free_tcp_port
 
 #: How long the answering thread waits for a query before it looks at its stop flag.
 POLL_S = 0.01

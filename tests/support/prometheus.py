@@ -9,7 +9,7 @@ import urllib.request
 from pathlib import Path
 from typing import Any
 
-from tests.support.gateway import free_tcp_port
+from testbed.gateway import free_tcp_port
 
 
 class PrometheusServer:

@@ -22,7 +22,10 @@ from typing import Any
 import pytest
 
 from armada.tools import demo
-from tests.support.alertmanager import Alertmanager, alertmanager_with_webhook
+from testbed.alertmanager import Alertmanager, alertmanager_with_webhook
+from testbed.gateway import free_tcp_port
+from testbed.processes import run_armada
+from testbed.waiting import wait_until
 from tests.support.console import (
     OPERATOR,
     READER,
@@ -32,9 +35,6 @@ from tests.support.console import (
     require_chromium,
     screenshot_dir,
 )
-from tests.support.gateway import free_tcp_port
-from tests.support.processes import run_armada
-from tests.support.waiting import wait_until
 
 ARMS = ["arm1", "arm2", "arm3"]
 #: How soon a transition must show on an open page (the issue's bound).

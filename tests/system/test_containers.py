@@ -15,7 +15,7 @@ import sys
 
 import pytest
 
-from tests.support.paths import REPO
+from testbed.paths import REPO
 
 #: from scratch on two loaded cores about 6 min (docs/containers.md); a wide margin
 CHECK_TIMEOUT_S = 2400

@@ -15,7 +15,7 @@ from typing import Any
 import pytest
 
 from armada.tools import demo
-from tests.support.paths import REPO
+from testbed.paths import REPO
 
 IN_CI = os.environ.get("CI") == "true"
 

@@ -42,6 +42,8 @@ from prometheus_client.registry import Collector
 from armada.runtime.http import serve_collector
 from armada.tools.cli import build_parser
 from armada.tools.router import build_router_config
+from testbed.gateway import require_tool
+from testbed.paths import CONFIG, REPO
 from tests.support.deploy import (
     ALERTMANAGER_CONFIG,
     COMPOSE,
@@ -67,8 +69,6 @@ from tests.support.deploy import (
     service,
     toml,
 )
-from tests.support.gateway import require_tool
-from tests.support.paths import CONFIG, REPO
 
 
 def run_tool(*args: str, timeout_s: float = 30.0) -> subprocess.CompletedProcess[str]:

@@ -23,8 +23,8 @@ from pathlib import Path
 
 import zenoh
 
-from tests.support.gateway import free_tcp_port
-from tests.support.waiting import wait_until as wait_for
+from testbed.gateway import free_tcp_port
+from testbed.waiting import wait_until as wait_for
 from tests.system.test_scale_out import open_client, router
 
 ARMS = ("arm1", "arm2")

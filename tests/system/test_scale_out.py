@@ -28,9 +28,9 @@ from armada.contract import keys
 from gateway.app import GatewayThread
 from gateway.push import PushPolicy
 from simulator import ArmSpec, SimulatorThread
-from tests.support.gateway import free_tcp_port, gateway_config
-from tests.support.paths import CONFIG
-from tests.support.waiting import wait_until
+from testbed.gateway import free_tcp_port, gateway_config
+from testbed.paths import CONFIG
+from testbed.waiting import wait_until
 
 ZENOH_CONFIG = CONFIG / "zenoh"
 FAST = PushPolicy(check_interval_s=0.5, backoff_initial_s=0.05, backoff_max_s=0.2)

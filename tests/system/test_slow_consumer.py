@@ -30,12 +30,12 @@ import pytest
 import zenoh
 
 from armada.contract import keys
-from tests.support.configs import toml_text
-from tests.support.fleet import FAST_RULES, AlarmWatcher, alarm_watcher, client_conf, open_client
-from tests.support.gateway import free_tcp_port
-from tests.support.paths import DATA, REPO
-from tests.support.processes import START_TIMEOUT_S, ArmadaProcess, wait_for_line
-from tests.support.stack import FleetProcess, GatewayProcess, metric, metric_sum
+from testbed.configs import toml_text
+from testbed.fleet import FAST_RULES, AlarmWatcher, alarm_watcher, client_conf, open_client
+from testbed.gateway import free_tcp_port
+from testbed.paths import DATA, REPO
+from testbed.processes import START_TIMEOUT_S, ArmadaProcess, wait_for_line
+from testbed.stack import FleetProcess, GatewayProcess, metric, metric_sum
 
 pytestmark = pytest.mark.slow
 

@@ -33,8 +33,12 @@ import yaml
 from prometheus_client.parser import text_string_to_metric_families
 
 from gateway.monitor import LOSS_MIN_WINDOW_S
-from tests.support.alertmanager import WebhookReceiver, http_json
-from tests.support.configs import write_toml
+from testbed.alertmanager import WebhookReceiver, http_json
+from testbed.configs import write_toml
+from testbed.gateway import free_tcp_port, require_tool
+from testbed.paths import CONFIG
+from testbed.processes import ArmadaProcess, RouterProcess
+from testbed.waiting import poll_until
 from tests.support.deploy import (
     ALERTMANAGER_CONFIG,
     PROMETHEUS_CONFIG,
@@ -45,10 +49,6 @@ from tests.support.deploy import (
     rule_list,
     toml,
 )
-from tests.support.gateway import free_tcp_port, require_tool
-from tests.support.paths import CONFIG
-from tests.support.processes import ArmadaProcess, RouterProcess
-from tests.support.waiting import poll_until
 
 ARMS = ["arm1", "arm2", "arm3"]  # config/gateway.compose.toml, sim arms 0, 1, 2
 #: The arm the Arm detail dashboard is evaluated for: the one with a six-axis sensor.

@@ -24,10 +24,10 @@ from armada.tools.foxglove_view import parse_listen
 from armada.tools.record import ACTIVE_ALARMS_TOPIC, active_alarms_schema
 from gateway.app import GatewayThread
 from simulator import ArmSpec, SimulatorThread
-from tests.support.gateway import free_tcp_port, gateway_config, zenoh_client
-from tests.support.paths import REPO
-from tests.support.processes import ArmadaProcess
-from tests.support.waiting import wait_until
+from testbed.gateway import free_tcp_port, gateway_config, zenoh_client
+from testbed.paths import REPO
+from testbed.processes import ArmadaProcess
+from testbed.waiting import wait_until
 
 CLIENT = REPO / "tests" / "foxglove_client"
 LAYOUT = REPO / "config" / "foxglove" / "armada-layout.json"

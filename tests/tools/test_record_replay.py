@@ -30,10 +30,10 @@ from armada.contract import keys, payloads
 from armada.runtime import mcapfile, rawlog
 from armada.tools import record
 from armada.tools.replay import FileInfo, iter_messages
-from tests.support.gateway import free_tcp_port, listening_peer_config
-from tests.support.paths import REPO
-from tests.support.processes import ARMADA, LineReader
-from tests.support.waiting import wait_until
+from testbed.gateway import free_tcp_port, listening_peer_config
+from testbed.paths import REPO
+from testbed.processes import ARMADA, LineReader
+from testbed.waiting import wait_until
 
 STOP_TIMEOUT_S = 10.0
 
@@ -416,8 +416,8 @@ def test_a_replayed_incident_raises_and_clears_the_same_alarms(tmp_path: Path) -
     from gateway.config import parse_config
     from gateway.push import PushPolicy
     from simulator import ArmSpec, SimulatorThread
-    from tests.support.fleet import alarm_watcher, fleet_config, zenoh_clients
-    from tests.support.processes import router_process
+    from testbed.fleet import alarm_watcher, fleet_config, zenoh_clients
+    from testbed.processes import router_process
 
     out = tmp_path / "incident.mcap"
     specs = [ArmSpec(motion=False), ArmSpec(dof=7, motion=False), ArmSpec(), ArmSpec(motion=False)]
@@ -575,7 +575,7 @@ def test_a_raw_recording_replays_into_a_gateways_udp_port(tmp_path: Path) -> Non
     from simulator.faults import FaultState
     from simulator.signals import Layout, SignalModel
     from simulator.spec import ArmSpec
-    from tests.support.gateway import Collector, gateway_config, zenoh_client
+    from testbed.gateway import Collector, gateway_config, zenoh_client
 
     model = SignalModel(ArmSpec(model="RM75-6F", motion=False), index=0, start_s=0.0)
     datagrams = [orjson.dumps(model.datagram(i * 0.05, Layout(), FaultState())) for i in range(40)]

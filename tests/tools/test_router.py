@@ -11,10 +11,10 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from tests.support.fleet import zenoh_clients
-from tests.support.gateway import free_tcp_port
-from tests.support.processes import ArmadaProcess, router_process, run_armada
-from tests.support.waiting import wait_until
+from testbed.fleet import zenoh_clients
+from testbed.gateway import free_tcp_port
+from testbed.processes import ArmadaProcess, router_process, run_armada
+from testbed.waiting import wait_until
 
 
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])

@@ -34,12 +34,12 @@ from armada.tools.certs import ROLES, access_control, init_site, render_json5, s
 from armada.tools.errors import CertsError
 from fleet.cli import ask
 from fleet.errors import UnreachableError
-from tests.support.configs import write_toml
-from tests.support.fleet import active_alarms, alarm_watcher, secured_site, site_router
-from tests.support.gateway import free_tcp_port
-from tests.support.paths import REPO
-from tests.support.processes import ArmadaProcess, run_armada
-from tests.support.waiting import wait_until
+from testbed.configs import write_toml
+from testbed.fleet import active_alarms, alarm_watcher, secured_site, site_router
+from testbed.gateway import free_tcp_port
+from testbed.paths import REPO
+from testbed.processes import ArmadaProcess, run_armada
+from testbed.waiting import wait_until
 
 EXAMPLES = REPO / "config" / "zenoh" / "secure"
 EXAMPLE_SITE = Path("/etc/armada/site")

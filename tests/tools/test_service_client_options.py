@@ -17,17 +17,17 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from tests.support.configs import write_toml
-from tests.support.fleet import fleet_raw_config, secured_site, site_router
-from tests.support.gateway import free_tcp_port
-from tests.support.processes import (
+from testbed.configs import write_toml
+from testbed.fleet import fleet_raw_config, secured_site, site_router
+from testbed.gateway import free_tcp_port
+from testbed.processes import (
     START_TIMEOUT_S,
     ArmadaProcess,
     RouterProcess,
     run_armada,
     wait_for_line,
 )
-from tests.support.waiting import wait_until
+from testbed.waiting import wait_until
 
 PREFIX = "plant-7"
 TOOL_TIMEOUT_S = 30.0

@@ -24,15 +24,15 @@ from mcap.reader import make_reader
 
 from armada.contract import keys, payloads
 from fleet.service import FleetThread
-from tests.support.fleet import (
+from testbed.fleet import (
     SyntheticArms,
     alarm_watcher,
     fleet_config,
     secured_site,
     site_router,
 )
-from tests.support.processes import ARMADA, ArmadaProcess, run_armada
-from tests.support.waiting import wait_until
+from testbed.processes import ARMADA, ArmadaProcess, run_armada
+from testbed.waiting import wait_until
 
 PREFIX = "plant-7"
 OPEN_TIMEOUT_S = 10.0

@@ -22,10 +22,10 @@ from fleet.config import FleetConfig
 from fleet.service import FleetThread
 from gateway.app import GatewayThread
 from simulator import ArmSpec, SimulatorThread
-from tests.support.fleet import SyntheticArms, fleet_config, forget, link_payload
-from tests.support.gateway import LINK_WITHOUT_LOSS, free_tcp_port, gateway_config, zenoh_client
-from tests.support.processes import ARMADA
-from tests.support.waiting import wait_until
+from testbed.fleet import SyntheticArms, fleet_config, forget, link_payload
+from testbed.gateway import LINK_WITHOUT_LOSS, free_tcp_port, gateway_config, zenoh_client
+from testbed.processes import ARMADA
+from testbed.waiting import wait_until
 
 
 def alarm(state: payloads.AlarmState = "raised", **fields: object) -> payloads.AlarmEvent:

@@ -11,7 +11,7 @@ Everything runs on 127.0.0.1, each program as its own process, started by the ca
         |
     this process                   a Zenoh client: StreamWatch (joints, link), AlarmWatcher
 
-A scenario (in tests/test_reliability_*.py) builds what it needs with :func:`running_stack`,
+A scenario (in testbed/reliability/) builds what it needs with :func:`running_stack`,
 injects its faults, and returns a :class:`Result`: what was done, its figures and its
 checks. A test asserts the checks (``result.assert_passed()``); the scripts under
 benchmarks/reliability/ run the same scenario at full size and write the Result as JSON,
@@ -51,12 +51,12 @@ import zenoh
 from prometheus_client.parser import text_string_to_metric_families
 
 from armada.contract import keys, payloads
-from tests.support.configs import toml_text, write_toml
-from tests.support.fleet import AlarmWatcher, fleet_raw_config, open_client, query
-from tests.support.gateway import free_tcp_port
-from tests.support.paths import REPO
-from tests.support.processes import START_TIMEOUT_S, ArmadaProcess, RouterProcess, wait_for_line
-from tests.support.waiting import wait_until
+from testbed.configs import toml_text, write_toml
+from testbed.fleet import AlarmWatcher, fleet_raw_config, open_client, query
+from testbed.gateway import free_tcp_port
+from testbed.paths import REPO
+from testbed.processes import START_TIMEOUT_S, ArmadaProcess, RouterProcess, wait_for_line
+from testbed.waiting import wait_until
 
 #: Where the scripts write their JSON results (one file per scenario).
 RESULTS_DIR = REPO / "benchmarks" / "reliability" / "results"

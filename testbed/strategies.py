@@ -2,7 +2,7 @@
 
 Valid datagrams of either firmware generation (with unknown keys sprinkled in), JSON and
 hostile values to put in them, and helpers to walk, replace and drop their paths. Shared
-by tests/protocol/test_decode_properties.py and tests/system/test_reliability_input.py.
+by tests/protocol/test_decode_properties.py and testbed/reliability/input.py.
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ from armada.contract.protocol.wire import (
     MAX_FREE_FORM_STRING,
     MAX_JOINTS,
 )
-from tests.support.paths import DATA
+from testbed.paths import DATA
 
 Doc = dict[str, Any]
 Path_ = tuple[str | int, ...]

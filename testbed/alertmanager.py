@@ -23,8 +23,8 @@ from typing import Any
 
 from armada.contract.payloads import AlarmEvent
 from fleet.alertmanager import AlertmanagerNotifier
-from tests.support.gateway import free_tcp_port, require_tool
-from tests.support.paths import CONFIG
+from testbed.gateway import free_tcp_port, require_tool
+from testbed.paths import CONFIG
 
 SHIPPED_CONFIG = CONFIG / "alertmanager" / "alertmanager.yml"
 

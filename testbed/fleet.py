@@ -22,10 +22,10 @@ from armada.contract import keys, payloads
 from armada.contract.protocol.codes import system_error
 from armada.tools.certs import init_site
 from fleet.config import FleetConfig, parse_fleet_config
-from tests.support.configs import write_toml
-from tests.support.gateway import free_tcp_port
-from tests.support.processes import ArmadaProcess, router_process
-from tests.support.waiting import wait_until
+from testbed.configs import write_toml
+from testbed.gateway import free_tcp_port
+from testbed.processes import ArmadaProcess, router_process
+from testbed.waiting import wait_until
 
 
 def secured_site(directory: Path, prefix: str = "") -> Path:
@@ -468,7 +468,7 @@ def measure_fleet_cpu(
     )
 
 
-if __name__ == "__main__":  # python -m tests.support.fleet [ARMS] [SECONDS]
+if __name__ == "__main__":  # python -m testbed.fleet [ARMS] [SECONDS]
     arm_count = int(sys.argv[1]) if len(sys.argv) > 1 else 50
     duration_s = float(sys.argv[2]) if len(sys.argv) > 2 else 30.0
     with tempfile.TemporaryDirectory() as scratch:

@@ -14,8 +14,8 @@ from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from typing import IO
 
-from tests.support.gateway import free_tcp_port
-from tests.support.paths import REPO
+from testbed.gateway import free_tcp_port
+from testbed.paths import REPO
 
 #: The ``armada`` command, run from this checkout's interpreter.
 ARMADA = [sys.executable, "-m", "armada.tools.cli"]
