@@ -9,7 +9,7 @@ import shutil
 import socket
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from typing import Any
 
@@ -58,19 +58,30 @@ def free_tcp_port() -> int:
 
 
 def gateway_config(
-    arms: list[dict[str, Any]], *, zenoh_port: int, **sections: dict[str, Any]
+    arms: list[dict[str, Any]],
+    *,
+    zenoh_port: int | None = None,
+    connect: Sequence[str] = (),
+    **sections: Any,
 ) -> GatewayConfig:
-    """A config whose Zenoh peer listens on 127.0.0.1:zenoh_port; arms get udp_port 0."""
+    """A gateway's config: its Zenoh peer listens on 127.0.0.1:zenoh_port, or (``connect``)
+    it is a client of those endpoints (a router); arms get udp_port 0, /metrics a free port.
+    Any other section is merged over these (or added)."""
+    if (zenoh_port is None) == (not connect):
+        raise ValueError("gateway_config: give zenoh_port (a listening peer) or connect")
+    zenoh_section: dict[str, Any] = (
+        {"mode": "client", "connect": list(connect)}
+        if connect
+        else {"mode": "peer", "listen": [f"tcp/127.0.0.1:{zenoh_port}"]}
+    )
     raw: dict[str, Any] = {
-        "gateway": {"id": "gw-test", **sections.get("gateway", {})},
-        "zenoh": {"mode": "peer", "listen": [f"tcp/127.0.0.1:{zenoh_port}"]},
+        "gateway": {"id": "gw-test"},
+        "zenoh": zenoh_section,
         "metrics": {"listen": "127.0.0.1:0"},
         "arms": [{"host": "127.0.0.1", "udp_port": 0, **arm} for arm in arms],
     }
-    raw["zenoh"].update(sections.get("zenoh", {}))
-    for name, section in sections.items():  # any other section as given
-        if name not in raw:
-            raw[name] = section
+    for name, section in sections.items():
+        raw[name] = {**raw.get(name, {}), **section}
     return parse_config(raw, source="<test>")
 
 

@@ -27,8 +27,6 @@ from armada.contract.protocol.codes import SYSTEM_ERRORS
 from fleet.cli import EXIT_CONFIG, EXIT_REFUSED
 from fleet.journal import Journal
 from fleet.service import FleetService, FleetThread
-from gateway.app import GatewayThread
-from gateway.config import parse_config
 from gateway.push import PushPolicy
 from simulator import ArmSpec, SimulatorThread
 from testbed.alertmanager import alertmanager_with_webhook
@@ -43,12 +41,12 @@ from testbed.fleet import (
     forget,
     known_arms,
     measure_fleet_cpu,
-    query,
     query_errors,
     zenoh_clients,
 )
 from testbed.gateway import free_tcp_port
-from testbed.processes import ArmadaProcess, RouterProcess, router_process, run_armada
+from testbed.processes import ArmadaProcess, RouterProcess, run_armada
+from testbed.threads import ThreadStack, thread_stack
 from testbed.waiting import wait_until
 
 FAST_PUSH = PushPolicy(check_interval_s=0.5, backoff_initial_s=0.1, backoff_max_s=0.5)
@@ -144,6 +142,7 @@ class Stack:
     journal_path: Path
     session: zenoh.Session
     watcher: AlarmWatcher
+    running: ThreadStack
 
     def inject(self, arm: str, request: dict[str, Any]) -> None:
         params = dict(request)
@@ -158,49 +157,35 @@ class Stack:
 
     def seen_after(self, arm: str, ts: float) -> bool:
         """Whether the service has a datagram-borne sample of the arm newer than ``ts``."""
-        for body in query(self.session, keys.fleet_arms_key()):
-            for row in body:
-                if row["arm"] == arm and (row.get("last_seen") or 0) > ts:
-                    return True
-        return False
+        return self.running.seen_after(arm, ts)
 
 
 @pytest.fixture(scope="module")
 def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
     tmp = tmp_path_factory.mktemp("fleet")
-    with router_process(free_tcp_port()) as router, SimulatorThread(SPECS, base_port=0) as sim:
-        gateway = parse_config(
-            {
-                "gateway": {"id": "gw-fleet-test", "check_interval": 0.5},
-                "zenoh": {"mode": "client", "connect": [router.endpoint]},
-                "metrics": {"listen": "127.0.0.1:0"},
-                "arms": [
-                    {
-                        "id": arm,
-                        "host": "127.0.0.1",
-                        "port": sim.arms[i].tcp_port,
-                        "udp_port": 0,
-                        "cycle": CYCLE,
-                        "custom": {"arm_current_status": True},  # e-stop needs the status
-                    }
-                    for i, arm in enumerate(ARMS)
-                ],
-            },
-            source="<test>",
+    with (
+        thread_stack(
+            SPECS,
+            arms=ARMS,
+            # e-stop needs the status
+            every_arm={"cycle": CYCLE, "custom": {"arm_current_status": True}},
+            policy=FAST_PUSH,
+            gateway={"id": "gw-fleet-test"},
+            fleet={"rules": RULES},
+            journal=tmp / "journal.sqlite3",
+        ) as running,
+        alarm_watcher(running.session) as watcher,
+    ):
+        assert running.journal is not None
+        yield Stack(
+            running.sim,
+            running.router,
+            running.fleet,
+            running.journal,
+            running.session,
+            watcher,
+            running,
         )
-        journal_path = tmp / "journal.sqlite3"
-        config = fleet_config(journal_path, connect=[router.endpoint], rules=RULES)
-        with (
-            GatewayThread(gateway, policy=FAST_PUSH),
-            FleetThread(config) as fleet,
-            zenoh_clients(router.endpoint) as (session,),
-            alarm_watcher(session) as watcher,
-        ):
-            stack = Stack(sim, router, fleet, journal_path, session, watcher)
-            wait_until(
-                lambda: all(stack.seen_after(arm, 0) for arm in ARMS), 20, "every arm at the fleet"
-            )
-            yield stack
 
 
 def once_each(events: list[payloads.AlarmEvent]) -> Counter[tuple[str, str]]:

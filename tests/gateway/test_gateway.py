@@ -20,6 +20,7 @@ from gateway.controller import ALLOWED_COMMANDS
 from gateway.push import PushPolicy
 from simulator import ArmSpec, SimulatorThread
 from testbed.gateway import Collector, free_tcp_port, gateway_config, zenoh_client
+from testbed.threads import thread_stack
 from testbed.waiting import wait_until
 
 FAST = PushPolicy(
@@ -37,20 +38,11 @@ def stack(
     specs: list[ArmSpec],
     arm_options: list[dict[str, Any]] | None = None,
     policy: PushPolicy = FAST,
-) -> Iterator[tuple[Any, Gateway, int]]:
-    """Simulator + gateway (in threads); yields (sim, gateway, zenoh_port)."""
-    zenoh_port = free_tcp_port()
-    with SimulatorThread(specs, host="127.0.0.1", base_port=0) as sim:
-        options = arm_options or [{} for _ in specs]
-        arms = [
-            {"id": f"a{i + 1}", "port": sim.arms[i].tcp_port, **options[i]}
-            for i in range(len(specs))
-        ]
-        config = gateway_config(
-            arms, zenoh_port=zenoh_port, gateway={"check_interval": policy.check_interval_s}
-        )
-        with GatewayThread(config, policy=policy) as gateway:
-            yield sim, gateway, zenoh_port
+) -> Iterator[tuple[SimulatorThread, Gateway, int]]:
+    """The in-process stack (testbed.threads) as (sim, gateway, zenoh_port)."""
+    with thread_stack(specs, arm_options=arm_options, policy=policy) as running:
+        assert running.zenoh_port is not None
+        yield running.sim, running.gateway, running.zenoh_port
 
 
 def streaming(gateway: Gateway, arm_id: str = "a1") -> bool:

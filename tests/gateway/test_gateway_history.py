@@ -68,11 +68,10 @@ def gateway_with_arm(
     zenoh_port: int, *, history: dict[str, Any] | None = None, streamed_s: float = 1.0
 ) -> Iterator[tuple[Any, Any]]:
     """A simulated moving arm ``a1`` and a gateway over it, streamed for ``streamed_s``."""
+    sections: dict[str, Any] = {"history": history} if history is not None else {}
     with SimulatorThread([ArmSpec(model="RM65-B", motion=True)], host="127.0.0.1") as sim:
         config = gateway_config(
-            [{"id": "a1", "port": sim.arms[0].tcp_port}],
-            zenoh_port=zenoh_port,
-            **({"history": history} if history is not None else {}),
+            [{"id": "a1", "port": sim.arms[0].tcp_port}], zenoh_port=zenoh_port, **sections
         )
         with GatewayThread(config, policy=FAST) as gateway:
             count = int(streamed_s / PUSH_PERIOD_S)

@@ -37,13 +37,12 @@ from armada.runtime.http import (
     MetricsServer,
     serve_collector,
 )
-from gateway.app import Gateway, GatewayThread
-from gateway.config import MetricsConfig
 from gateway.metrics import GatewayCollector, build_registry, start_metrics_server
 from gateway.monitor import ArmMonitor
-from simulator import ArmSpec, SimulatorThread
-from testbed.gateway import FAST, free_tcp_port, gateway_config, require_tool
+from simulator import ArmSpec
+from testbed.gateway import require_tool
 from testbed.paths import DATA
+from testbed.threads import thread_stack
 from testbed.waiting import wait_until
 from tests.support.datagrams import fed, fixture_bytes, fixture_variant, make_monitor
 from tests.support.prometheus import PrometheusServer
@@ -90,20 +89,6 @@ def test_openmetrics_exposition_parses_back() -> None:
 # --- the gateway's endpoint --------------------------------------------------------------
 
 
-@contextmanager
-def stack(
-    spec: ArmSpec, metrics_listen: str = "127.0.0.1:0"
-) -> Iterator[tuple[SimulatorThread, Gateway]]:
-    with SimulatorThread([spec], host="127.0.0.1", base_port=0) as sim:
-        config = gateway_config(
-            [{"id": "a1", "port": sim.arms[0].tcp_port}], zenoh_port=free_tcp_port()
-        )
-        metrics = MetricsConfig.model_validate({"listen": metrics_listen})
-        config = config.model_copy(update={"metrics": metrics})
-        with GatewayThread(config, policy=FAST) as gateway:
-            yield sim, gateway
-
-
 def fetch_metrics(port: int) -> str:
     with urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=5) as reply:
         body: bytes = reply.read()
@@ -111,8 +96,8 @@ def fetch_metrics(port: int) -> str:
 
 
 def test_gateway_serves_metrics_on_the_bound_port_and_releases_it() -> None:
-    with stack(ArmSpec(model="RM65-B", motion=False)) as (_sim, gateway):
-        port = gateway.metrics_port
+    with thread_stack([ArmSpec(model="RM65-B", motion=False)]) as running:
+        port = running.gateway.metrics_port
         assert port is not None and port > 0
         wait_until(
             lambda: 'armada_arm_up{arm="a1"} 1.0' in fetch_metrics(port), what="arm up on /metrics"
@@ -133,7 +118,7 @@ def test_a_taken_metrics_port_is_a_clear_service_error() -> None:
         port = taken.getsockname()[1]
         with (
             pytest.raises(MetricsListenError) as caught,
-            stack(ArmSpec(model="RM65-B"), f"127.0.0.1:{port}"),
+            thread_stack([ArmSpec(model="RM65-B")], metrics_listen=f"127.0.0.1:{port}"),
         ):
             pass
     assert isinstance(caught.value, ServiceError)  # the shared listener's, as the fleet's
@@ -170,7 +155,8 @@ def test_prometheus_scrapes_joint_temperatures_and_sees_the_arm_go_stale(
 ) -> None:
     binary = require_tool("prometheus")
     spec = ArmSpec(model="RM75-6F", firmware="current", motion=False)
-    with stack(spec) as (sim, gateway):
+    with thread_stack([spec]) as running:
+        sim, gateway = running.sim, running.gateway
         assert gateway.metrics_port is not None
         prometheus = Prometheus(binary, tmp_path, gateway.metrics_port)
         try:

@@ -25,11 +25,11 @@ from armada.tools import demo
 from testbed.alertmanager import Alertmanager, alertmanager_with_webhook
 from testbed.gateway import free_tcp_port
 from testbed.processes import run_armada
+from testbed.threads import ThreadStack
 from testbed.waiting import wait_until
 from tests.support.console import (
     OPERATOR,
     READER,
-    ConsoleStack,
     browser,
     console_stack,
     require_chromium,
@@ -53,7 +53,7 @@ def chromium() -> Iterator[Any]:
 
 
 @pytest.fixture(scope="module")
-def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[ConsoleStack, Alertmanager]]:
+def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[ThreadStack, Alertmanager]]:
     tmp = tmp_path_factory.mktemp("console")
     with (
         alertmanager_with_webhook(tmp) as (manager, _webhook),
@@ -64,7 +64,7 @@ def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[ConsoleSta
         yield stack, manager
 
 
-def page_as(chromium: Any, stack: ConsoleStack, who: tuple[str, str], **options: Any) -> Any:
+def page_as(chromium: Any, stack: ThreadStack, who: tuple[str, str], **options: Any) -> Any:
     context = chromium.new_context(
         http_credentials={"username": who[0], "password": who[1]},
         viewport=options.pop("viewport", WALL),
@@ -85,11 +85,11 @@ def wait_live(page: Any) -> None:
 
 
 def test_the_fleet_page_lists_every_arm(
-    stack: tuple[ConsoleStack, Alertmanager], chromium: Any
+    stack: tuple[ThreadStack, Alertmanager], chromium: Any
 ) -> None:
     console, _ = stack
     page = page_as(chromium, console, OPERATOR)
-    page.goto(console.url + "/")
+    page.goto(console.console_url + "/")
     wait_live(page)
     shown = page.eval_on_selector_all(
         "#fleet tbody tr[data-arm]", "rows => rows.map(r => r.dataset.arm)"
@@ -100,11 +100,11 @@ def test_the_fleet_page_lists_every_arm(
 
 
 def test_a_fault_shows_on_an_open_page_within_a_second_and_an_operator_acks_it(
-    stack: tuple[ConsoleStack, Alertmanager], chromium: Any
+    stack: tuple[ThreadStack, Alertmanager], chromium: Any
 ) -> None:
     console, manager = stack
     page = page_as(chromium, console, OPERATOR)
-    page.goto(console.url + "/alarms")
+    page.goto(console.console_url + "/alarms")
     wait_live(page)
     page.evaluate("window.__loaded = performance.timeOrigin")  # a reload would lose it
     console.inject("arm2", "arm_err", code=0x100D)
@@ -116,7 +116,7 @@ def test_a_fault_shows_on_an_open_page_within_a_second_and_an_operator_acks_it(
     assert "arm2" in row.inner_text() and "critical" in row.inner_text()
 
     fleet = page_as(chromium, console, OPERATOR)
-    fleet.goto(console.url + "/")
+    fleet.goto(console.console_url + "/")
     wait_live(fleet)
     assert fleet.eval_on_selector("#fleet tbody tr", "r => r.dataset.arm") == "arm2"  # worst first
     shot(fleet, "fleet")
@@ -155,24 +155,25 @@ def test_a_fault_shows_on_an_open_page_within_a_second_and_an_operator_acks_it(
 
 
 def test_a_reader_sees_no_buttons_and_a_forged_post_is_refused(
-    stack: tuple[ConsoleStack, Alertmanager], chromium: Any
+    stack: tuple[ThreadStack, Alertmanager], chromium: Any
 ) -> None:
     console, _ = stack
     console.inject("arm3", "joint_err", joint=2, bits=0x0008)
     alarm = console.wait_alarm("arm3", "joint_error")
     reader = page_as(chromium, console, READER)
-    reader.goto(f"{console.url}/alarms/arm3/{alarm['id']}")
+    reader.goto(f"{console.console_url}/alarms/arm3/{alarm['id']}")
     assert "bob (read-only)" in reader.inner_text("#who")
     assert reader.query_selector("form#ack") is None
-    reader.goto(f"{console.url}/arms/arm3")
+    reader.goto(f"{console.console_url}/arms/arm3")
     assert reader.query_selector("form#forget") is None
     assert reader.query_selector("button") is None
     reader.context.close()
 
     # a page of another origin makes the operator's browser post an ack (no token)
     operator = page_as(chromium, console, OPERATOR)
-    operator.goto(console.url + "/")  # the browser has alice's credentials for the console
-    forged = f"""<form id=f method=post action="{console.url}/alarms/arm3/{alarm["id"]}/ack">
+    operator.goto(console.console_url + "/")  # the browser has alice's credentials for the console
+    action = f"{console.console_url}/alarms/arm3/{alarm['id']}/ack"
+    forged = f"""<form id=f method=post action="{action}">
         <input name=note value=forged></form>"""
     operator.set_content(forged)
     with operator.expect_response(lambda r: "/ack" in r.url) as answer:
@@ -184,16 +185,16 @@ def test_a_reader_sees_no_buttons_and_a_forged_post_is_refused(
 
 
 def test_an_operator_acknowledges_on_the_arm_page_and_forgets_the_arm(
-    stack: tuple[ConsoleStack, Alertmanager], chromium: Any
+    stack: tuple[ThreadStack, Alertmanager], chromium: Any
 ) -> None:
     console, _ = stack
     alarm = console.wait_alarm("arm3", "joint_error")  # (raised by the reader's test)
     page = page_as(chromium, console, OPERATOR)
-    page.goto(console.url + "/arms/arm3")
+    page.goto(console.console_url + "/arms/arm3")
     page.click(f"form.ack-one[action$='{alarm['id']}/ack'] button")
     page.wait_for_selector("#acked-by")
     assert page.inner_text("#acked-by") == "alice"
-    page.goto(console.url + "/arms/arm3")
+    page.goto(console.console_url + "/arms/arm3")
     page.fill("#forget input[name=reason]", "moved to cell 4")
     page.click("#forget button")
     page.wait_for_url(lambda url: "done=forgot" in url)
@@ -210,15 +211,15 @@ def test_an_operator_acknowledges_on_the_arm_page_and_forgets_the_arm(
 
 
 def test_the_pages_work_at_phone_width(
-    stack: tuple[ConsoleStack, Alertmanager], chromium: Any
+    stack: tuple[ThreadStack, Alertmanager], chromium: Any
 ) -> None:
     console, _ = stack
     page = page_as(chromium, console, OPERATOR, viewport=PHONE, is_mobile=True, has_touch=True)
     for path in ("/", "/alarms", "/arms/arm1"):
-        page.goto(console.url + path)
+        page.goto(console.console_url + path)
         overflow = page.evaluate("document.documentElement.scrollWidth - window.innerWidth")
         assert overflow <= 0, f"{path} scrolls sideways by {overflow} px at phone width"
-    page.goto(console.url + "/")
+    page.goto(console.console_url + "/")
     cell = page.wait_for_selector("#fleet td[data-label=arm]")
     assert cell.is_visible()
     shot(page, "fleet-phone")
@@ -226,11 +227,11 @@ def test_the_pages_work_at_phone_width(
 
 
 def test_the_arm_page_shows_link_and_joints(
-    stack: tuple[ConsoleStack, Alertmanager], chromium: Any
+    stack: tuple[ThreadStack, Alertmanager], chromium: Any
 ) -> None:
     console, _ = stack
     page = page_as(chromium, console, OPERATOR)
-    page.goto(console.url + "/arms/arm1")
+    page.goto(console.console_url + "/arms/arm1")
     wait_live(page)
     assert "streaming" in page.inner_text("#link")
     joints = page.query_selector_all("#joints tbody tr")
@@ -247,11 +248,11 @@ def test_the_arm_page_shows_link_and_joints(
 
 
 def test_the_live_stream_reconnects_after_the_service_restarts(
-    stack: tuple[ConsoleStack, Alertmanager], chromium: Any
+    stack: tuple[ThreadStack, Alertmanager], chromium: Any
 ) -> None:
     console, _ = stack
     page = page_as(chromium, console, OPERATOR)
-    page.goto(console.url + "/alarms?arm=arm1")
+    page.goto(console.console_url + "/alarms?arm=arm1")
     wait_live(page)
     page.evaluate("window.__loaded = 1")
     console.restart_fleet()
@@ -263,7 +264,7 @@ def test_the_live_stream_reconnects_after_the_service_restarts(
     page.context.close()
 
 
-def _arms(console: ConsoleStack) -> set[str]:
+def _arms(console: ThreadStack) -> set[str]:
     snapshot = console.fleet.snapshot()
     return set() if snapshot is None else {a.arm for a in snapshot.arms}
 
