@@ -127,7 +127,9 @@ def thread_stack(
     every_arm: Mapping[str, Any] | None = None,
     policy: PushPolicy = FAST,
     gateway: Mapping[str, Any] | None = None,
+    sections: Mapping[str, Mapping[str, Any]] | None = None,
     metrics_listen: str = "127.0.0.1:0",
+    zenoh_port: int | None = None,
     fleet: Mapping[str, Any] | None = None,
     journal: Path | None = None,
 ) -> Iterator[ThreadStack]:
@@ -136,7 +138,9 @@ def thread_stack(
 
     ``arms`` names the arms (``a1``, ``a2``... by default); each arm's config is
     ``every_arm`` then its ``arm_options`` entry over the simulator's port. ``gateway`` is
-    the ``[gateway]`` section (its ``check_interval`` defaults to the policy's). ``fleet``
+    the ``[gateway]`` section (its ``check_interval`` defaults to the policy's), ``sections``
+    any other of the gateway's (``history``...); without a fleet its Zenoh peer listens on
+    ``zenoh_port`` (default: a free port). ``fleet``
     holds the fleet config's sections (``rules``, ``console``, ``alertmanager``...: see
     :func:`testbed.fleet.fleet_raw_config`), its journal at ``journal``.
     """
@@ -146,6 +150,10 @@ def thread_stack(
         raise ValueError(f"{len(specs)} specs, {len(ids)} arm ids, {len(options)} arm options")
     if (fleet is None) != (journal is None):
         raise ValueError("thread_stack: a fleet needs its journal, and a journal a fleet")
+    if fleet is not None and zenoh_port is not None:
+        raise ValueError(
+            "thread_stack: with a fleet the gateway is the router's client (no zenoh_port)"
+        )
     section = {"check_interval": policy.check_interval_s, **(gateway or {})}
     with contextlib.ExitStack() as exits:
         router = exits.enter_context(router_process(free_tcp_port())) if fleet is not None else None
@@ -154,11 +162,13 @@ def thread_stack(
             {"id": arm, "port": sim.arms[i].tcp_port, **(every_arm or {}), **options[i]}
             for i, arm in enumerate(ids)
         ]
-        zenoh_port = None if router is not None else free_tcp_port()
+        if router is None and zenoh_port is None:
+            zenoh_port = free_tcp_port()
         config = gateway_config(
             arm_configs,
             zenoh_port=zenoh_port,
             connect=[router.endpoint] if router is not None else (),
+            **{name: dict(values) for name, values in (sections or {}).items()},
             gateway=section,
             metrics={"listen": metrics_listen},
         )

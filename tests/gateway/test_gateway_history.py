@@ -28,6 +28,7 @@ from gateway.app import GatewayThread
 from gateway.config import parse_config
 from gateway.errors import ConfigError
 from gateway.history import CHUNK_S, ArmHistory, Compressor
+from gateway.push import PushPolicy
 from simulator import ArmSpec, SimulatorThread
 from testbed.gateway import (
     FAST,
@@ -37,6 +38,7 @@ from testbed.gateway import (
     zenoh_client,
 )
 from testbed.processes import ARMADA
+from testbed.threads import thread_stack
 from testbed.waiting import wait_until
 
 PUSH_PERIOD_S = 0.005
@@ -68,16 +70,17 @@ def gateway_with_arm(
     zenoh_port: int, *, history: dict[str, Any] | None = None, streamed_s: float = 1.0
 ) -> Iterator[tuple[Any, Any]]:
     """A simulated moving arm ``a1`` and a gateway over it, streamed for ``streamed_s``."""
-    sections: dict[str, Any] = {"history": history} if history is not None else {}
-    with SimulatorThread([ArmSpec(model="RM65-B", motion=True)], host="127.0.0.1") as sim:
-        config = gateway_config(
-            [{"id": "a1", "port": sim.arms[0].tcp_port}], zenoh_port=zenoh_port, **sections
-        )
-        with GatewayThread(config, policy=FAST) as gateway:
-            count = int(streamed_s / PUSH_PERIOD_S)
-            monitor = gateway.arms["a1"].monitor
-            wait_until(lambda: monitor.counters.datagrams > count, 30.0, "the arm streaming")
-            yield sim, gateway
+    with thread_stack(
+        [ArmSpec(model="RM65-B", motion=True)],
+        zenoh_port=zenoh_port,
+        sections={"history": history} if history is not None else {},
+        policy=FAST,
+        gateway={"check_interval": PushPolicy().check_interval_s},  # the product's, as before
+    ) as running:
+        count = int(streamed_s / PUSH_PERIOD_S)
+        monitor = running.gateway.arms["a1"].monitor
+        wait_until(lambda: monitor.counters.datagrams > count, 30.0, "the arm streaming")
+        yield running.sim, running.gateway
 
 
 def test_a_window_is_answered_with_the_accepted_raw_datagrams_at_the_push_rate() -> None:
