@@ -34,14 +34,14 @@ identity``), and read up to ``MAX_ANSWER_BYTES``: a POST's answer is cut there (
 status counts), a status answer over it fails the probe.
 
 Labels are the alert's identity in Alertmanager and never change while an alarm lives; if
-one does (a severity change), the old label set is resolved and the new one fires.
+one does (a severity change), the old label set is resolved and the new one fires. What an
+alert says (labels, annotations) is ``fleet.alerts``.
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
-import json
 import logging
 import random
 import threading
@@ -49,27 +49,41 @@ import time
 from collections import OrderedDict
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
-from datetime import UTC, datetime
-from typing import Any, Final, get_args
+from typing import Any, Final
 
 import httpx
 import orjson
 
-from armada.contract.payloads import AlarmEvent, AlarmKind
+from armada.contract.payloads import AlarmEvent
+from fleet.alerts import (  # what an alert says; its names importable from here as before
+    ALERT_NAMES,
+    ANNOTATION_MAX_CHARS,
+    HELD_LABEL,
+    alert_annotations,
+    alert_labels,
+    encode_alerts,
+    iso_time,
+)
+
+__all__ = [
+    "ALERTS_PATH",
+    "ALERT_NAMES",
+    "ANNOTATION_MAX_CHARS",
+    "ENDS_AT_RESENDS",
+    "HELD_LABEL",
+    "MAX_ANSWER_BYTES",
+    "RETIRED_MAX",
+    "STATUS_PATH",
+    "AlertmanagerHealth",
+    "AlertmanagerNotifier",
+    "alert_annotations",
+    "alert_labels",
+]
 
 _logger = logging.getLogger(__name__)
 
-#: ``alertname`` of each alarm kind: ``arm_error`` -> ``ArmadaArmError``.
-ALERT_NAMES: Final[dict[str, str]] = {
-    kind: "Armada" + "".join(part.capitalize() for part in kind.split("_"))
-    for kind in get_args(AlarmKind)
-}
-#: Label on every alert that is held (and inhibited in Alertmanager) while its arm is offline.
-HELD_LABEL: Final = "held_while_offline"
 #: A firing alert's ``endsAt`` is this many resend intervals ahead.
 ENDS_AT_RESENDS: Final = 3
-#: Bound of every annotation value (characters).
-ANNOTATION_MAX_CHARS: Final = 1000
 #: Label sets of one alarm waiting to be resolved after its labels changed.
 RETIRED_MAX: Final = 4
 #: Bound of the part of an answer read (bytes): Alertmanager's status answer, its largest,
@@ -134,79 +148,6 @@ class _Item:
     labels: dict[str, str]
     retired: tuple[tuple[dict[str, str], float, float], ...]
     held: bool
-
-
-def alert_labels(event: AlarmEvent, fleet_id: str, key_prefix: str = "") -> dict[str, str]:
-    """The alert's identity: the same for every transition of one alarm.
-
-    ``key_prefix`` (the service's ``[zenoh] key_prefix``, left out when empty) with ``arm``
-    names the arm across sites: the shipped inhibit rules match on both, so one site's
-    offline arm does not silence another site's arm of the same id.
-    """
-    labels = {
-        "alertname": ALERT_NAMES[event.kind],
-        "arm": event.arm,
-        "kind": event.kind,
-        "severity": event.severity,
-        "fleet": fleet_id,
-        "alarm_id": event.id,
-    }
-    if key_prefix:
-        labels["key_prefix"] = key_prefix
-    if event.code is not None:
-        labels["code"] = str(event.code)
-    if event.joint is not None:
-        labels["joint"] = str(event.joint)
-    if event.kind != "arm_offline":
-        labels[HELD_LABEL] = "true"
-    return labels
-
-
-def alert_annotations(event: AlarmEvent, *, held: bool) -> dict[str, str]:
-    """Text of the alert; may change between transitions without changing its identity."""
-    where = " ".join(
-        part
-        for part in (
-            event.arm,
-            f"joint {event.joint}" if event.joint is not None else "",
-            event.hex or "",
-        )
-        if part
-    )
-    notes = {
-        "summary": f"{where}: {event.text}",
-        "description": (
-            f"{event.kind} ({event.severity}) on arm {event.arm} since {_iso(event.raised_at)}: "
-            f"{event.text}"
-        ),
-        "text": event.text,
-        "alarm_state": event.state,
-        "raised_at": _iso(event.raised_at),
-    }
-    if event.hex is not None:
-        notes["hex"] = event.hex
-    if event.acked_at is not None:
-        notes["acked_at"] = _iso(event.acked_at)
-        notes["acked_by"] = event.acked_by or ""
-    if event.cleared_at is not None:
-        notes["cleared_at"] = _iso(event.cleared_at)
-    if event.detail:
-        notes["detail"] = orjson.dumps(event.detail, default=str).decode()
-        for fact in ("cause", "remedy", "ack_note"):  # the vendor's meaning, the ack's note
-            if isinstance(value := event.detail.get(fact), str) and value:
-                notes[fact] = value
-    if held:
-        notes["held"] = "true"
-        notes["description"] += " (held: the arm is offline)"
-    return {key: value[:ANNOTATION_MAX_CHARS] for key, value in notes.items()}
-
-
-def _iso(ts: float) -> str:
-    """RFC 3339 in UTC; a time that is not one (NaN, out of range) becomes the epoch."""
-    try:
-        return datetime.fromtimestamp(ts, UTC).isoformat()
-    except (ValueError, OverflowError, OSError):
-        return "1970-01-01T00:00:00+00:00"
 
 
 class AlertmanagerNotifier:
@@ -581,7 +522,7 @@ class AlertmanagerNotifier:
         alerts = self._alerts_body(items)
         try:
             status, body, _complete = await self._exchange(
-                client, "POST", self._alerts_url, _encode(alerts)
+                client, "POST", self._alerts_url, encode_alerts(alerts)
             )
         except (httpx.HTTPError, TimeoutError) as exc:
             self._failed(_reason(exc, self._timeout_s), unreachable=True)
@@ -634,16 +575,16 @@ class AlertmanagerNotifier:
                 {
                     "labels": item.labels,
                     "annotations": notes,
-                    "startsAt": _iso(event.raised_at),
-                    "endsAt": _iso(ends_at if ends_at is not None else self._clock()),
+                    "startsAt": iso_time(event.raised_at),
+                    "endsAt": iso_time(ends_at if ends_at is not None else self._clock()),
                 }
             )
             alerts.extend(
                 {
                     "labels": labels,
                     "annotations": notes,
-                    "startsAt": _iso(starts),
-                    "endsAt": _iso(ends),
+                    "startsAt": iso_time(starts),
+                    "endsAt": iso_time(ends),
                 }
                 for labels, starts, ends in item.retired
             )
@@ -705,13 +646,6 @@ def _reason(exc: BaseException, timeout_s: float) -> str:
     if isinstance(exc, _AnswerError):
         return str(exc)
     return f"{type(exc).__name__}: {exc}"
-
-
-def _encode(alerts: list[dict[str, Any]]) -> bytes:
-    try:
-        return orjson.dumps(alerts)
-    except orjson.JSONEncodeError:  # a lone surrogate in some text: escape it instead
-        return json.dumps(alerts).encode()
 
 
 async def _wait_any(events: Iterable[asyncio.Event], timeout_s: float) -> None:

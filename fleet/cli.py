@@ -1,5 +1,5 @@
-"""``armada fleet``, ``alarms``, ``ack``, ``forget``, ``incident``: arguments, and the small
-Zenoh client.
+"""``armada fleet``, ``alarms``, ``ack``, ``forget``, ``incident``: their arguments and what
+each prints (the small Zenoh client they ask through is ``fleet.client``).
 
 ``armada fleet --config FILE`` runs the fleet service. ``armada alarms``, ``armada ack`` and
 ``armada forget`` talk to a running one over Zenoh as a client of any endpoint that reaches
@@ -16,43 +16,60 @@ arguments or configuration; 3 no Zenoh router, or no fleet service, reachable wi
 from __future__ import annotations
 
 import argparse
-import functools
 import getpass
 import json
 import re
 import sys
 import time
-from collections.abc import Callable, Iterator, Sequence
-from contextlib import contextmanager
+from collections.abc import Callable, Sequence
 from datetime import datetime
 from pathlib import Path
-from typing import TYPE_CHECKING, Final, NamedTuple, TypeVar
-
-from pydantic import TypeAdapter, ValidationError
+from typing import NamedTuple, TypeVar
 
 from armada.contract import keys, payloads
 from armada.runtime import zclient
 from armada.runtime.display import clean, date_time_text
+from fleet.client import (
+    MAX_REPLIES,
+    MAX_REPLY_BYTES,
+    ask,
+    client_session,
+    decode_alarm_list,
+    first_line,
+)
 from fleet.errors import RefusedError, UnreachableError
 
-if TYPE_CHECKING:
-    import zenoh
+#: The public names, the client's among them (``fleet.client``), importable from here.
+__all__ = [
+    "DEFAULT_CONNECT",
+    "DEFAULT_TIMEOUT_S",
+    "EXIT_CONFIG",
+    "EXIT_REFUSED",
+    "EXIT_UNREACHABLE",
+    "MAX_REPLIES",
+    "MAX_REPLY_BYTES",
+    "Subcommand",
+    "ack",
+    "acknowledge",
+    "alarms",
+    "ask",
+    "client_session",
+    "decode_alarm_list",
+    "fetch_incident",
+    "fleet",
+    "forget",
+    "forget_arm",
+    "format_table",
+    "incident",
+    "list_alarms",
+    "parse_since",
+]
 
 EXIT_REFUSED = 1
 EXIT_CONFIG = 2
 EXIT_UNREACHABLE = 3
 DEFAULT_CONNECT = zclient.DEFAULT_CONNECT
 DEFAULT_TIMEOUT_S = 3.0
-#: How often the querier's matching status is polled while the service is not seen yet.
-MATCH_POLL_S = 0.02
-#: Replies to one query that are read at most (one per fleet service; a site has one or a
-#: few), and the bytes of one: the service's longest, ``fleet/alarms`` with its most rows
-#: (``fleet.service.MAX_HISTORY_ROWS``, 1000), is about 0.5 MB. Anyone who may answer the
-#: queryable can send more: the rest is refused, said on stderr, never read.
-MAX_REPLIES: Final = 16
-MAX_REPLY_BYTES: Final = 4 * 1024 * 1024
-#: Characters of one error reply that are shown.
-MAX_ERROR_CHARS: Final = 500
 #: Characters that would split a selector's parameters (``id=..;by=..``).
 _SELECTOR_SEPARATORS = frozenset(";=&#")
 _SECONDS_AGO = re.compile(r"(\d+(?:\.\d*)?)\s*([smhd]?)")
@@ -247,81 +264,6 @@ def _add_forget_arguments(parser: argparse.ArgumentParser) -> None:
 # --- the client ----------------------------------------------------------------------------
 
 
-@contextmanager
-def client_session(
-    connect: Sequence[str], deadline: float, config_file: Path | None = None
-) -> Iterator[zenoh.Session]:
-    """A Zenoh client of ``connect``, retried until ``deadline`` (monotonic) while it is down;
-    :class:`zclient.ClientConfigError` at once when the options cannot make a config."""
-    options = zclient.ClientOptions(tuple(connect), config_file)
-    try:
-        session = zclient.open_session(options, timeout_s=deadline - time.monotonic())
-    except zclient.RouterUnreachableError as exc:
-        raise UnreachableError(str(exc)) from exc
-    try:
-        yield session
-    finally:
-        session.close()
-
-
-def ask(
-    session: zenoh.Session,
-    key: str,
-    parameters: dict[str, str],
-    deadline: float,
-    refused: list[str] | None = None,
-    *,
-    max_bytes: int = MAX_REPLY_BYTES,
-) -> list[bytes]:
-    """Every fleet service's answer to one query, at most ``MAX_REPLIES`` of at most
-    ``max_bytes`` each (why the others were not read goes to ``refused``);
-    UnreachableError when none answers."""
-    import zenoh  # noqa: PLC0415
-
-    querier = session.declare_querier(
-        key,
-        target=zenoh.QueryTarget.ALL,
-        consolidation=zenoh.ConsolidationMode.NONE,
-        timeout=max(0.1, deadline - time.monotonic()),
-    )
-    try:
-        # declarations reach a new client after a moment; the stub says matching_status is a
-        # bool, but it is a MatchingStatus object (always truthy): read its .matching
-        while not querier.matching_status.matching:  # type: ignore[attr-defined]
-            if time.monotonic() >= deadline:
-                raise UnreachableError(f"no fleet service answered on {key}")
-            time.sleep(MATCH_POLL_S)
-        answers: list[bytes] = []
-        errors: list[str] = []
-        too_many = too_large = 0
-        for reply in querier.get(parameters=parameters):
-            if reply.ok is not None:
-                size = len(reply.ok.payload)  # known before a byte is copied out
-                if size > max_bytes:
-                    too_large += 1
-                elif len(answers) >= MAX_REPLIES:
-                    too_many += 1
-                else:
-                    answers.append(reply.ok.payload.to_bytes())
-            elif reply.err is not None and len(errors) < MAX_REPLIES:
-                text = bytes(reply.err.payload.to_bytes()[:MAX_ERROR_CHARS])
-                errors.append(clean(text.decode(errors="replace")))
-    finally:
-        querier.undeclare()
-    if refused is not None:
-        if too_large:
-            refused.append(f"{too_large} reply(ies) over {max_bytes} bytes not read")
-        if too_many:
-            refused.append(f"{too_many} reply(ies) beyond the first {MAX_REPLIES} not read")
-    if not answers and errors:
-        raise RefusedError("; ".join(errors))
-    if not answers and refused:
-        raise RefusedError("; ".join(refused))
-    if not answers:
-        raise UnreachableError(f"no fleet service answered on {key} in time")
-    return answers
-
-
 def _latest_per_alarm(events: Sequence[payloads.AlarmEvent]) -> list[payloads.AlarmEvent]:
     """One row per alarm: its newest transition (by seq, then by order), oldest alarm first."""
     latest: dict[str, payloads.AlarmEvent] = {}
@@ -410,32 +352,10 @@ def _query(
             good += 1
         except (ValueError, RecursionError) as exc:  # ValidationError is a ValueError; deep
             # nesting ([[[[...) makes json.loads recurse
-            notes.append(f"reply {number} of {len(answers)} refused: {_first_line(exc)}")
+            notes.append(f"reply {number} of {len(answers)} refused: {first_line(exc)}")
     for note in notes:
         print(f"armada {command}: {note}", file=sys.stderr)
     return decoded if good else EXIT_REFUSED
-
-
-def _first_line(exc: ValueError | RecursionError) -> str:
-    """What is wrong with an answer, in one line (pydantic's messages run to many)."""
-    if isinstance(exc, ValidationError):
-        first = exc.errors()[0]
-        where = ".".join(str(part) for part in first["loc"]) or "the reply"
-        return f"{exc.error_count()} error(s), the first at {where}: {first['msg']}"
-    return clean(str(exc).splitlines()[0] if str(exc) else type(exc).__name__)
-
-
-def decode_alarm_list(answer: bytes) -> list[payloads.AlarmEvent]:
-    """One ``fleet/alarms`` reply: a JSON list of alarm events, or ValueError saying why not."""
-    items = json.loads(answer)
-    if not isinstance(items, list):
-        raise ValueError(f"not a list of alarms but a JSON {type(items).__name__}")
-    return _alarm_list_adapter().validate_python(items)
-
-
-@functools.cache
-def _alarm_list_adapter() -> TypeAdapter[list[payloads.AlarmEvent]]:
-    return TypeAdapter(list[payloads.AlarmEvent])
 
 
 def list_alarms(

@@ -7,7 +7,7 @@ answer ``fleet/alarms``. So what the tools print of it is passed through :func:`
 escapes, never sent to the terminal; over-long text is cut) and times through
 :func:`clock_text` / :func:`date_time_text` (a time that is not finite or is absurd is
 shown ``?`` instead of raising). The rich view never parses markup from the bus: its
-cells are :class:`rich.text.Text` of cleaned strings (``armada.tools.watch.render``).
+cells are :class:`rich.text.Text` of cleaned strings (``armada.tools.watch_board.render``).
 """
 
 from __future__ import annotations

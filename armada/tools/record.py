@@ -11,14 +11,9 @@
     main thread: a progress line on stderr; Ctrl-C, SIGTERM or ``--duration`` stop it, and
     the file is closed with its summary (a valid, indexed MCAP file).
 
-With ``--since 30s`` the file begins with the recent past: before the recorder's thread
-starts (the subscribers already fill the inbox), each recorded arm's gateway is asked its
-history (``arm/<id>/history``, :class:`armada.contract.payloads.HistoryAnswer`), and the raw
-datagrams are written as the payloads the gateway published for them
-(``armada.runtime.history_payloads``): the same channels and schemas, log time = publish time =
-the gateway's receive time. Live telemetry samples the history already gave (by the
-arm's ``seq``) are not written twice. What the history lacked is stated in the file's
-``armada.history`` metadata, one record per arm.
+With ``--since 30s`` the file begins with the recent past, from the gateways' history
+(``armada.tools.record_history``); live telemetry samples the history already gave (by the
+arm's ``seq``) are not written twice.
 
 Liveliness tokens (``arm/<id>/alive``) are recorded too, as ``{"alive": true|false}``
 messages on the token's key (channel metadata ``armada.kind = liveliness``), so that a
@@ -38,7 +33,7 @@ from contextlib import contextmanager, suppress
 from dataclasses import dataclass
 from pathlib import Path
 from types import FrameType
-from typing import Any, Final
+from typing import Any
 
 import orjson
 
@@ -51,6 +46,48 @@ from armada.runtime.mcapfile import (
     json_schema,
     payload_ts_ns,
 )
+from armada.tools.record_history import (  # --since; its names importable from here as before
+    HISTORY_METADATA,
+    HISTORY_TIMEOUT_S,
+    MAX_HISTORY_ARMS,
+    MAX_SINCE_S,
+    HistoryWritten,
+    ask_history,
+    history_arms,
+    history_gaps,
+    write_history,
+)
+
+__all__ = [
+    "ACTIVE_ALARMS_TOPIC",
+    "HISTORY_METADATA",
+    "HISTORY_TIMEOUT_S",
+    "INBOX_MAX_BYTES",
+    "INBOX_MAX_SAMPLES",
+    "MAX_ACTIVE_ALARMS",
+    "MAX_CHANNELS",
+    "MAX_HISTORY_ARMS",
+    "MAX_KEY_CHARS",
+    "MAX_PAYLOAD_BYTES",
+    "MAX_SINCE_S",
+    "WAIT_S",
+    "ActiveAlarms",
+    "Counters",
+    "HistoryWritten",
+    "Inbox",
+    "Recorder",
+    "active_alarms_schema",
+    "add_arguments",
+    "ask_history",
+    "history_arms",
+    "history_gaps",
+    "parse_since",
+    "progress_line",
+    "run",
+    "selectors",
+    "subscribed",
+    "write_history",
+]
 
 _logger = logging.getLogger(__name__)
 
@@ -66,16 +103,6 @@ MAX_CHANNELS = 10_000
 MAX_KEY_CHARS = 1024
 #: The writer looks for samples at least this often.
 WAIT_S = 0.05
-
-#: ``--since``: the longest past a recording may start with (one history query per arm).
-MAX_SINCE_S: Final = payloads.MAX_HISTORY_WINDOW_S
-#: How long one arm's history query may take (the gateway caps its answer at 16 MiB).
-HISTORY_TIMEOUT_S: Final = 10.0
-#: Arms whose history is asked at most (one after another: one answer in memory at once).
-MAX_HISTORY_ARMS: Final = 1000
-#: The metadata record of each arm's history (``armada.history``).
-HISTORY_METADATA: Final = "armada.history"
-
 
 # --- the active alarms, derived from the events ------------------------------------------
 
@@ -278,135 +305,6 @@ class Recorder:
         return False
 
 
-# --- the recent past (--since) --------------------------------------------------------------
-
-
-def _intersects(exprs: list[str], key: str) -> bool:
-    import zenoh  # noqa: PLC0415 - the CLI parser must not import Zenoh
-
-    target = zenoh.KeyExpr(key)
-    return any(zenoh.KeyExpr(expr).intersects(target) for expr in exprs)
-
-
-def history_arms(session: Any, exprs: list[str], prefix: str) -> list[str]:
-    """The arms the recording covers, as their gateways know them: every configured arm
-    answers a ``get`` of its ``link`` (an arm offline now still has its last seconds)."""
-    found: set[str] = set()
-    for reply in session.get(keys.arm_selector("link", prefix=prefix), timeout=HISTORY_TIMEOUT_S):
-        if reply.ok is None:
-            continue
-        parsed = keys.parse_arm_key(str(reply.ok.key_expr), prefix)
-        if parsed is not None:
-            found.add(parsed[0])
-    covered = [
-        arm for arm in sorted(found) if _intersects(exprs, keys.arm_base(arm, prefix) + "/**")
-    ]
-    return covered[:MAX_HISTORY_ARMS]
-
-
-def ask_history(
-    session: Any, arm: str, prefix: str, since: float, until: float
-) -> payloads.HistoryAnswer | str:
-    """One arm's history answer, or why there is none."""
-    selector = f"{keys.arm_history_key(arm, prefix)}?{keys.history_parameters(since, until)}"
-    problems: list[str] = []
-    for reply in session.get(selector, timeout=HISTORY_TIMEOUT_S):
-        if reply.ok is None:
-            problems.append(reply.err.payload.to_string() if reply.err is not None else "no reply")
-            continue
-        try:
-            return payloads.HistoryAnswer.decode(reply.ok.payload.to_bytes())
-        except ValueError as exc:  # pydantic's ValidationError is one
-            problems.append(f"an answer that does not decode: {str(exc)[:200]}")
-    return "; ".join(problems) or "no gateway answered (history off, or an older gateway)"
-
-
-def history_gaps(answer: payloads.HistoryAnswer) -> list[str]:
-    """What the answer's window lacks, in words (the file's metadata and the console)."""
-    gaps: list[str] = []
-    if answer.started_at > answer.since:
-        gaps.append(
-            f"the gateway began holding the arm {answer.started_at - answer.since:.1f} s into "
-            "the window (it, or its worker, restarted or was started then)"
-        )
-    if answer.kept_since is None:
-        gaps.append("the gateway holds no datagram of the arm")
-    elif answer.kept_since > max(answer.since, answer.started_at) + 1.0:
-        gaps.append(
-            f"the history holds only from {answer.kept_since - answer.since:.1f} s into the window"
-        )
-    if answer.truncated:
-        gaps.append("the answer was cut at its size cap")
-    if answer.lost:
-        gaps.append(f"{answer.lost} datagrams the push cycle made expected did not come")
-    return gaps
-
-
-def write_history(
-    session: Any, sink: McapSink, exprs: list[str], since_s: float, counters: Counters
-) -> dict[str, int]:
-    """Write the last ``since_s`` seconds of every covered arm (one arm at a time: one
-    answer in memory); return per arm the last ``seq`` written."""
-    from armada.runtime.history_payloads import HistoryPayloads  # noqa: PLC0415 - heavy, --since only
-
-    prefix = sink.prefix
-    until = time.time()
-    since = until - since_s
-    through: dict[str, int] = {}
-    for arm in history_arms(session, exprs, prefix):
-        answer = ask_history(session, arm, prefix, since, until)
-        if isinstance(answer, str):
-            print(f"armada record: no history of {arm}: {answer}", file=sys.stderr)
-            sink.add_metadata(HISTORY_METADATA, {"arm": arm, "error": answer})
-            continue
-        names = [
-            name for name in keys.ARM_KEYS if _intersects(exprs, keys.arm_key(arm, name, prefix))
-        ]
-        builder = HistoryPayloads(arm, names)
-        first_seq = answer.first_seq or 0
-        for index, (ts, text) in enumerate(answer.datagrams):
-            ts_ns = int(ts * 1e9)
-            for name, payload in builder.datagram(ts, first_seq + index, text.encode()):
-                key = keys.arm_selector(name, arm, prefix)  # one key: no wildcard
-                channel_id = sink.channels.get(key)
-                if channel_id is None:
-                    if len(sink.channels) >= MAX_CHANNELS:
-                        counters.refused_keys += 1
-                        continue
-                    channel_id = sink.channel_for(key, KIND_SAMPLE)
-                sink.write(channel_id, payload, ts_ns, ts_ns)
-                counters.written += 1
-                counters.bytes_in += len(payload)
-        if answer.datagrams and answer.first_seq is not None:
-            through[arm] = answer.first_seq + len(answer.datagrams) - 1
-        gaps = history_gaps(answer)
-        sink.add_metadata(HISTORY_METADATA, _history_record(answer, gaps))
-        print(
-            f"history of {arm}: {len(answer.datagrams)} datagrams"
-            + (f"; {'; '.join(gaps)}" if gaps else ", the whole window"),
-            file=sys.stderr,
-        )
-    return through
-
-
-def _history_record(answer: payloads.HistoryAnswer, gaps: list[str]) -> dict[str, str]:
-    record = {
-        "arm": answer.arm,
-        "since": repr(answer.since),
-        "until": repr(answer.until),
-        "started_at": repr(answer.started_at),
-        "kept_since": "" if answer.kept_since is None else repr(answer.kept_since),
-        "truncated": str(answer.truncated).lower(),
-        "lost": "" if answer.lost is None else str(answer.lost),
-        "datagrams": str(len(answer.datagrams)),
-    }
-    if answer.datagrams:
-        record["first_ts"] = repr(answer.datagrams[0][0])
-        record["last_ts"] = repr(answer.datagrams[-1][0])
-    record["gaps"] = "; ".join(gaps)
-    return record
-
-
 # --- the command ---------------------------------------------------------------------------
 
 
@@ -527,8 +425,11 @@ def run(args: argparse.Namespace) -> int:
     try:
         with subscribed(session, exprs, inbox):
             if args.since is not None:  # the live samples wait in the inbox meanwhile
-                through = write_history(session, sink, exprs, args.since, inbox.counters)
-                recorder = Recorder(inbox=inbox, sink=sink, written_through=through)
+                history = write_history(session, sink, exprs, args.since, max_channels=MAX_CHANNELS)
+                inbox.counters.written += history.written
+                inbox.counters.bytes_in += history.bytes_in
+                inbox.counters.refused_keys += history.refused_keys
+                recorder = Recorder(inbox=inbox, sink=sink, written_through=history.through)
             recorder.start()
             print(f"recording {', '.join(exprs)} into {args.out}", file=sys.stderr, flush=True)
             _wait(args, stop, recorder, started, interval_s)

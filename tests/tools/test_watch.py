@@ -16,7 +16,7 @@ import zenoh
 
 from armada.contract import keys, payloads
 from armada.runtime import zclient
-from armada.tools import watch
+from armada.tools import watch, watch_board
 from armada.tools.watch import Board, Inbox, event_line, render, summary_line, watching
 from fleet.config import FleetConfig
 from fleet.service import FleetThread
@@ -192,8 +192,8 @@ def test_an_alarm_of_an_arm_no_gateway_serves_has_a_row() -> None:
 
 
 def test_rows_and_alarms_are_bounded(monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setattr(watch, "MAX_ARMS", 2)
-    monkeypatch.setattr(watch, "MAX_ALARMS", 3)
+    monkeypatch.setattr(watch_board, "MAX_ARMS", 2)  # where the board reads them
+    monkeypatch.setattr(watch_board, "MAX_ALARMS", 3)
     board = Board(clock=Clock())
     for arm in ("a1", "a2", "a3"):
         board.feed_sample(keys.arm_key(arm, "link"), link(arm))
