@@ -2,7 +2,8 @@
 
 What both ``tests/`` and ``benchmarks/`` use: the process runner (``processes``), the stack
 builders (``stack``: every program its own process; ``threads``: the gateway and the fleet
-service in threads of the test), the config writer (``configs``), the wait helper
+service in threads of the test), a scenario's results and figures (``results``), faults the
+simulator cannot make (``hostile``), the config writer (``configs``), the wait helper
 (``waiting``), each service's configs and clients (``gateway``, ``fleet``,
 ``alertmanager``), the datagram strategies (``strategies``) and the reliability scenarios
 (``reliability/``), which the CI tests run at a small size and ``benchmarks/reliability/``

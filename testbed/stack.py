@@ -12,7 +12,8 @@ Everything runs on 127.0.0.1, each program as its own process, started by the ca
     this process                   a Zenoh client: StreamWatch (joints, link), AlarmWatcher
 
 A scenario (in testbed/reliability/) builds what it needs with :func:`running_stack`,
-injects its faults, and returns a :class:`Result`: what was done, its figures and its
+injects its faults (testbed.hostile has those the simulator cannot make), and returns a
+:class:`testbed.results.Result`: what was done, its figures and its
 checks. A test asserts the checks (``result.assert_passed()``); the scripts under
 benchmarks/reliability/ run the same scenario at full size and write the Result as JSON,
 from which benchmarks/reliability/report.py writes docs/reliability.md.
@@ -22,15 +23,10 @@ Every wait here has a deadline and every loop a bound.
 
 from __future__ import annotations
 
-import asyncio
 import contextlib
-import importlib.metadata
 import itertools
 import json
 import math
-import os
-import platform
-import random
 import select
 import socket
 import sqlite3
@@ -40,13 +36,12 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable, Iterator, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import httpx
 import orjson
-import psutil
 import zenoh
 from prometheus_client.parser import text_string_to_metric_families
 
@@ -54,171 +49,11 @@ from armada.contract import keys, payloads
 from testbed.configs import toml_text, write_toml
 from testbed.fleet import AlarmWatcher, fleet_raw_config, open_client, query
 from testbed.gateway import free_tcp_port
+from testbed.hostile import HostileController, HostileMode, TcpRelay
 from testbed.paths import REPO
 from testbed.processes import START_TIMEOUT_S, ArmadaProcess, RouterProcess, wait_for_line
+from testbed.results import percentile, rounded
 from testbed.waiting import wait_until
-
-#: Where the scripts write their JSON results (one file per scenario).
-RESULTS_DIR = REPO / "benchmarks" / "reliability" / "results"
-
-
-# --- results -----------------------------------------------------------------------------
-
-
-@dataclass
-class Check:
-    """One condition a scenario verified, in words, and whether it held."""
-
-    text: str
-    ok: bool
-
-
-@dataclass
-class Result:
-    """A scenario's outcome: the docs' row (item, what, figure) and the test's checks."""
-
-    #: short id, also the JSON file's name (``controller_reboot``)
-    name: str
-    #: the issue's item, in its words
-    item: str
-    #: what was done, in one or two sentences
-    what: str
-    #: the headline figure, in one line
-    figure: str = ""
-    figures: dict[str, Any] = field(default_factory=dict)
-    checks: list[Check] = field(default_factory=list)
-    #: the command that reruns this row at full size
-    rerun: str = ""
-    #: the test that runs the same code path in CI
-    test: str = ""
-    duration_s: float = 0.0
-    started: str = ""
-    machine: dict[str, Any] = field(default_factory=dict)
-    #: anything that was seen and should be known (a figure beyond its target, a bug)
-    notes: list[str] = field(default_factory=list)
-    #: figures the issue sets a target for; reported, not required (``checks`` are)
-    targets: list[Check] = field(default_factory=list)
-
-    def check(self, text: str, ok: bool) -> bool:
-        self.checks.append(Check(text, bool(ok)))
-        return bool(ok)
-
-    def targets_check(self, text: str, met: bool) -> bool:
-        self.targets.append(Check(text, bool(met)))
-        return bool(met)
-
-    @property
-    def passed(self) -> bool:
-        return bool(self.checks) and all(c.ok for c in self.checks)
-
-    @property
-    def verdict(self) -> str:
-        """``pass``, ``fail``, or ``pass; target missed: ...``."""
-        if not self.passed:
-            return "fail"
-        missed = [t.text for t in self.targets if not t.ok]
-        return "pass" if not missed else "pass; target missed: " + "; ".join(missed)
-
-    @property
-    def failed(self) -> list[str]:
-        return [c.text for c in self.checks if not c.ok]
-
-    def assert_passed(self) -> None:
-        if not self.passed:
-            raise AssertionError(
-                f"{self.name}: failed: {self.failed or ['no checks']}\n"
-                f"figure: {self.figure}\nfigures: {json.dumps(self.figures, default=str)}\n"
-                f"notes: {self.notes}"
-            )
-
-    def to_json(self) -> dict[str, Any]:
-        body = asdict(self)
-        body["verdict"] = self.verdict
-        return body
-
-
-def machine_info() -> dict[str, Any]:
-    """The machine a figure was measured on."""
-    model = ""
-    with contextlib.suppress(OSError):
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
-    return {
-        "cpu": model,
-        "cores": os.cpu_count(),
-        "memory_gb": round(psutil.virtual_memory().total / 2**30, 1),
-        "kernel": platform.release(),
-        "python": platform.python_version(),
-        "zenoh": importlib.metadata.version("eclipse-zenoh"),
-        "sqlite": sqlite3.sqlite_version,
-        "load_1m": round(os.getloadavg()[0], 2),
-    }
-
-
-def save_result(result: Result, directory: Path = RESULTS_DIR) -> Path:
-    directory.mkdir(parents=True, exist_ok=True)
-    path = directory / f"{result.name}.json"
-    path.write_text(json.dumps(result.to_json(), indent=2, default=str) + "\n")
-    return path
-
-
-class Timer:
-    """``with Timer(result):`` stamps the result's start, duration and machine.
-
-    A wait that timed out (or any other error) inside the block ends the scenario: it is
-    recorded as a failed check with its message, so the scenario still returns its Result.
-    """
-
-    def __init__(self, result: Result) -> None:
-        self._result = result
-        self._start = 0.0
-
-    def __enter__(self) -> Result:
-        self._start = time.monotonic()
-        self._result.started = time.strftime("%Y-%m-%dT%H:%M:%S%z")
-        self._result.machine = machine_info()
-        return self._result
-
-    def __exit__(
-        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: object
-    ) -> bool:
-        self._result.duration_s = round(time.monotonic() - self._start, 1)
-        if exc is not None and isinstance(exc, Exception):
-            self._result.check(f"stopped: {type(exc).__name__}: {exc}", False)
-            return True
-        return False
-
-
-# --- small numbers ---------------------------------------------------------------------------
-
-
-def percentile(values: Sequence[float], q: float) -> float:
-    """The q-quantile (0..1) by nearest rank; NaN for no values."""
-    if not values:
-        return math.nan
-    ordered = sorted(values)
-    return ordered[min(len(ordered) - 1, max(0, math.ceil(q * len(ordered)) - 1))]
-
-
-def slope_per_hour(points: Sequence[tuple[float, float]]) -> float:
-    """Least-squares slope of (seconds, value) points, per hour; 0 for fewer than 2."""
-    if len(points) < 2:
-        return 0.0
-    n = len(points)
-    mean_t = sum(t for t, _ in points) / n
-    mean_v = sum(v for _, v in points) / n
-    var = sum((t - mean_t) ** 2 for t, _ in points)
-    if var == 0:
-        return 0.0
-    cov = sum((t - mean_t) * (v - mean_v) for t, v in points)
-    return cov / var * 3600.0
-
-
-def rounded(value: float, digits: int = 3) -> float:
-    return round(value, digits) if math.isfinite(value) else value
-
 
 # --- processes ------------------------------------------------------------------------------
 
@@ -814,272 +649,6 @@ def running_stack(
 
 
 # --- process figures -------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class ProcessFigures:
-    rss_mb: float
-    fds: int
-    threads: int
-    cpu_s: float
-
-
-def process_figures(pid: int) -> ProcessFigures:
-    proc = psutil.Process(pid)
-    with proc.oneshot():
-        times = proc.cpu_times()
-        return ProcessFigures(
-            rss_mb=round(proc.memory_info().rss / 2**20, 2),
-            fds=proc.num_fds(),
-            threads=proc.num_threads(),
-            cpu_s=round(times.user + times.system, 3),
-        )
-
-
-class Sampler:
-    """Samples the figures of some processes every ``every_s`` on a thread of its own."""
-
-    def __init__(
-        self,
-        pids: dict[str, int],
-        *,
-        every_s: float = 1.0,
-        extra: Callable[[], dict[str, float]] | None = None,
-    ) -> None:
-        self._pids = pids
-        self._every_s = every_s
-        self._extra = extra
-        self.samples: list[dict[str, Any]] = []
-        #: why a sample has no ``extra`` figures
-        self.errors: list[str] = []
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="sampler", daemon=True)
-        self._t0 = 0.0
-
-    def __enter__(self) -> Sampler:
-        self._t0 = time.monotonic()
-        self._thread.start()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self._stop.set()
-        self._thread.join(10)
-
-    def _run(self) -> None:
-        while True:
-            self.take()
-            if self._stop.wait(self._every_s):
-                return
-
-    def take(self) -> None:
-        row: dict[str, Any] = {"t": round(time.monotonic() - self._t0, 2)}
-        for name, pid in self._pids.items():
-            with contextlib.suppress(psutil.Error):
-                row[name] = asdict(process_figures(pid))
-        if self._extra is not None:
-            try:
-                row.update(self._extra())
-            except Exception as exc:  # one failed read is a missing sample, said why
-                self.errors.append(f"{type(exc).__name__}: {exc}")
-        self.samples.append(row)
-
-    def series(self, name: str, figure: str) -> list[tuple[float, float]]:
-        return [(s["t"], float(s[name][figure])) for s in self.samples if name in s]
-
-
-# --- faults the simulator cannot make --------------------------------------------------------
-
-
-class _LoopThread:
-    """An asyncio loop on a daemon thread, for the servers below."""
-
-    def __init__(self, name: str) -> None:
-        self.loop = asyncio.new_event_loop()
-        self._thread = threading.Thread(target=self.loop.run_forever, name=name, daemon=True)
-
-    def start(self) -> None:
-        self._thread.start()
-
-    def call(self, coro: Any, timeout_s: float = 10.0) -> Any:
-        return asyncio.run_coroutine_threadsafe(coro, self.loop).result(timeout_s)
-
-    def stop(self) -> None:
-        async def cancel_all() -> None:
-            tasks = [t for t in asyncio.all_tasks() if t is not asyncio.current_task()]
-            for task in tasks:
-                task.cancel()
-            await asyncio.gather(*tasks, return_exceptions=True)
-
-        with contextlib.suppress(Exception):
-            self.call(cancel_all(), 5)
-        self.loop.call_soon_threadsafe(self.loop.stop)
-        self._thread.join(5)
-        if not self._thread.is_alive():
-            self.loop.close()
-
-
-class TcpRelay:
-    """A TCP relay 127.0.0.1:port -> 127.0.0.1:target whose links can be cut.
-
-    ``cut()`` resets every relayed connection and stops listening (connects are refused);
-    ``restore()`` listens on the same port again. The UDP push does not pass through it.
-    """
-
-    def __init__(self, target_port: int) -> None:
-        self.target_port = target_port
-        self.port = free_tcp_port()
-        self.accepted = 0
-        self._loop = _LoopThread(f"relay:{target_port}")
-        self._server: asyncio.Server | None = None
-        self._writers: set[asyncio.StreamWriter] = set()
-
-    def __enter__(self) -> TcpRelay:
-        self._loop.start()
-        self.restore()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        with contextlib.suppress(Exception):
-            self.cut()
-        self._loop.stop()
-
-    def restore(self) -> None:
-        async def listen() -> None:
-            self._server = await asyncio.start_server(self._serve, "127.0.0.1", self.port)
-
-        self._loop.call(listen())
-
-    def cut(self) -> None:
-        async def close() -> None:
-            server, self._server = self._server, None
-            if server is not None:
-                server.close()
-            for writer in list(self._writers):
-                writer.transport.abort()  # RST: the link is cut, not closed
-            self._writers.clear()
-
-        self._loop.call(close())
-
-    async def _serve(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
-        self.accepted += 1
-        try:
-            up_reader, up_writer = await asyncio.open_connection("127.0.0.1", self.target_port)
-        except OSError:
-            writer.transport.abort()
-            return
-        self._writers |= {writer, up_writer}
-        try:
-            await asyncio.gather(
-                _pump(reader, up_writer), _pump(up_reader, writer), return_exceptions=True
-            )
-        except asyncio.CancelledError:
-            pass  # the relay stops; Python 3.11 logs a handler task that ends cancelled
-        finally:
-            for w in (writer, up_writer):
-                self._writers.discard(w)
-                w.transport.abort()
-
-
-async def _pump(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
-    while data := await reader.read(65536):
-        writer.write(data)
-        await writer.drain()
-
-
-HostileMode = Literal["reset", "silent", "garbage", "oversized", "endless"]
-
-
-class HostileController:
-    """A TCP server in place of a controller that misbehaves in one way (``mode``):
-
-    reset      accepts and resets at once (RST)
-    silent     accepts, reads everything, never answers
-    garbage    answers every line with non-JSON bytes and JSON that is no reply
-    oversized  answers every line with one line of ``OVERSIZED_BYTES`` (terminated)
-    endless    sends bytes without a line end for as long as the connection lasts
-    """
-
-    OVERSIZED_BYTES = 200 * 1024
-    ENDLESS_CHUNK = 16 * 1024
-
-    def __init__(self, mode: HostileMode) -> None:
-        self.mode = mode
-        self.port = free_tcp_port()
-        self.accepted = 0
-        self.bytes_sent = 0
-        self._loop = _LoopThread(f"hostile:{mode}")
-        self._server: asyncio.Server | None = None
-        self._rng = random.Random(mode)
-
-    def __enter__(self) -> HostileController:
-        self._loop.start()
-
-        async def listen() -> None:
-            self._server = await asyncio.start_server(self._serve, "127.0.0.1", self.port)
-
-        self._loop.call(listen())
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        async def close() -> None:
-            if self._server is not None:
-                self._server.close()
-
-        with contextlib.suppress(Exception):
-            self._loop.call(close())
-        self._loop.stop()
-
-    async def _serve(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
-        self.accepted += 1
-        try:
-            if self.mode == "reset":
-                writer.transport.abort()
-                return
-            if self.mode == "endless":
-                while True:
-                    writer.write(b"a" * self.ENDLESS_CHUNK)
-                    self.bytes_sent += self.ENDLESS_CHUNK
-                    await writer.drain()
-            while line := await reader.readline():
-                if self.mode == "silent":
-                    continue
-                reply = self._reply(line)
-                writer.write(reply)
-                self.bytes_sent += len(reply)
-                await writer.drain()
-        except (OSError, asyncio.IncompleteReadError, ValueError, asyncio.CancelledError):
-            pass  # cancelled: the server stops (Python 3.11 logs a handler ending cancelled)
-        finally:
-            writer.transport.abort()
-
-    def _reply(self, line: bytes) -> bytes:
-        """Oversized: one huge line. Garbage: random bytes, then the right command name with
-        values of the wrong type (``state`` a string, ``cycle`` text)."""
-        if self.mode == "oversized":
-            return b'{"command":"' + b"x" * self.OVERSIZED_BYTES + b'"}\r\n'
-        junk = bytes(self._rng.randrange(256) for _ in range(self._rng.randrange(1, 200)))
-        try:
-            command = orjson.loads(line).get("command", "")
-        except (orjson.JSONDecodeError, AttributeError):
-            command = ""
-        wrong = orjson.dumps({"command": command, "state": "yes", "cycle": "fast", "ip": 7})
-        return junk.replace(b"\n", b"").replace(b"\r", b"") + b"\r\n" + wrong + b"\r\n"
-
-
-def udp_sender(source_ip: str = "127.0.0.1") -> socket.socket:
-    """A UDP socket bound to ``source_ip`` (another loopback address spoofs a source)."""
-    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    sock.bind((source_ip, 0))
-    return sock
-
-
-def udp_socket_drops(port: int) -> int:
-    """Datagrams the kernel dropped on the UDP socket bound to ``port`` (/proc/net/udp)."""
-    for line in Path("/proc/net/udp").read_text().splitlines()[1:]:
-        fields = line.split()
-        if int(fields[1].rsplit(":", 1)[1], 16) == port:
-            return int(fields[-1])
-    return 0
 
 
 @contextlib.contextmanager

@@ -18,7 +18,7 @@ import reliability_runner as runner
 from reliability_runner import Context, Scenario
 
 from testbed.reliability import faults
-from testbed.stack import Result
+from testbed.results import Result
 
 
 def _reboot(c: Context) -> Result:

@@ -17,7 +17,7 @@ import reliability_runner as runner
 from reliability_runner import Context, Scenario
 
 import testbed.reliability.input as bad_input
-from testbed.stack import Result
+from testbed.results import Result
 
 
 def _mutated(c: Context) -> Result:

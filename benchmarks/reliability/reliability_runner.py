@@ -24,7 +24,8 @@ REPO = Path(__file__).resolve().parents[2]
 # testbed/ (the scenarios, the stack) is the checkout's, not installed: it does not ship
 sys.path.insert(0, str(REPO))
 
-from testbed.stack import RESULTS_DIR, Result, Stack, save_result  # noqa: E402
+from testbed.results import RESULTS_DIR, Result, save_result  # noqa: E402
+from testbed.stack import Stack  # noqa: E402
 
 
 @dataclass

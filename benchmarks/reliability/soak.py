@@ -16,7 +16,7 @@ import reliability_runner as runner
 from reliability_runner import Context, Scenario
 
 from testbed.reliability import soak
-from testbed.stack import Result
+from testbed.results import Result
 
 
 def _soak(c: Context) -> Result:

@@ -2,7 +2,7 @@
 
 Every scenario drives real processes on 127.0.0.1 (``armada sim`` with its control channel,
 ``armada gateway``, ``armada router``, ``armada fleet``, Debian's Alertmanager) and returns
-a :class:`testbed.stack.Result`; each test of tests/system/test_reliability_faults.py runs
+a :class:`testbed.results.Result`; each test of tests/system/test_reliability_faults.py runs
 its scenario at CI size and asserts its checks. ``benchmarks/reliability/faults.py`` runs the
 same scenarios at full size and writes their figures for docs/reliability.md.
 
@@ -35,25 +35,21 @@ from armada.contract import keys, payloads
 from fleet.outbox import MARK_AFTER_S
 from testbed.alertmanager import alertmanager_with_webhook
 from testbed.fleet import query
+from testbed.hostile import HostileMode
 from testbed.processes import RouterProcess
+from testbed.results import Result, Timer, percentile, process_figures, rounded
 from testbed.stack import (
     ArmPlan,
     ArmWindow,
     FleetProcess,
-    HostileMode,
-    Result,
     Stack,
     StreamWatch,
-    Timer,
     alarm_event,
     hostile_gateway,
     journal_rows,
     log_time,
     metric,
     new_line,
-    percentile,
-    process_figures,
-    rounded,
     running_stack,
 )
 from testbed.waiting import poll_until, wait_until

@@ -38,25 +38,18 @@ from armada.contract import keys
 from armada.contract.protocol import DecodeError, decode_datagram
 from armada.contract.protocol.errors import DECODE_REASONS
 from testbed.gateway import free_tcp_port
+from testbed.hostile import HostileMode, udp_sender, udp_socket_drops
 from testbed.paths import DATA
+from testbed.results import Result, Sampler, Timer, percentile, process_figures, rounded
 from testbed.stack import (
     ArmPlan,
-    HostileMode,
-    Result,
-    Sampler,
     Stack,
     StreamWatch,
-    Timer,
     alarm_event,
     hostile_gateway,
     metric,
-    percentile,
-    process_figures,
-    rounded,
     run_quietly,
     running_stack,
-    udp_sender,
-    udp_socket_drops,
 )
 from testbed.strategies import (
     any_datagram,

@@ -24,20 +24,9 @@ from pathlib import Path
 from typing import Any
 
 from testbed.fleet import active_alarms
-from testbed.stack import (
-    ArmPlan,
-    Result,
-    Sampler,
-    Stack,
-    Timer,
-    journal_bytes,
-    journal_rows,
-    metric_sum,
-    rounded,
-    running_stack,
-    slope_per_hour,
-    udp_socket_drops,
-)
+from testbed.hostile import udp_socket_drops
+from testbed.results import Result, Sampler, Timer, rounded, slope_per_hour
+from testbed.stack import ArmPlan, Stack, journal_bytes, journal_rows, metric_sum, running_stack
 from testbed.waiting import poll_until
 
 SCRIPT = ".venv/bin/python benchmarks/reliability/soak.py"
