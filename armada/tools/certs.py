@@ -23,7 +23,8 @@ changes); ``--new-ca`` replaces the CA too. ``router.json5`` is for
 (``gateway.json5``), a fleet service (``fleet.json5``) or a user program. Every file
 has multicast scouting off, speaks only ``tls``, and authenticates both ends (mTLS).
 
-The roles' access control and Zenoh configs are ``armada.tools.site_zenoh``.
+The roles' access control and Zenoh configs are ``armada.tools.site_zenoh``; the CA and the
+certificates, ``armada.tools.site_ca``.
 
 ``armada certs hash-password`` prints the bcrypt hash of a password read from standard
 input, for ``basic_auth_users`` in a metrics web config (``armada.runtime.webconfig``).
@@ -44,6 +45,14 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Final
 
 from armada.tools.errors import CertsError
+from armada.tools.site_ca import (  # the CA and its certificates; importable from here as before
+    CA_DAYS,
+    SiteCA,
+    cert_pem,
+    general_name,
+    key_pem,
+    looks_like_dns_name,
+)
 from armada.tools.site_zenoh import (  # the site's Zenoh side; importable from here as before
     DEFAULT_LISTEN,
     ROLES,
@@ -83,16 +92,11 @@ __all__ = [
 ]
 
 if TYPE_CHECKING:
-    from cryptography import x509
-    from cryptography.hazmat.primitives.asymmetric import ec
+    pass
 
 DEFAULT_DAYS: Final = 365
-CA_DAYS: Final = 3650
-CA_COMMON_NAME: Final = "armada site CA"
 #: ``--days`` range: a certificate valid for less than a day is a mistake, 10 years the CA's.
 DAYS_RANGE: Final = (1, CA_DAYS)
-#: Certificates are valid from a little before they are made (clocks of a site disagree).
-BACKDATE: Final = datetime.timedelta(minutes=5)
 EXIT_FAILED: Final = 1
 EXIT_USAGE: Final = 2
 #: bcrypt cost of ``hash-password`` (exporter-toolkit's examples use 10 as well).
@@ -121,7 +125,7 @@ def parse_listen(endpoint: str) -> tuple[str, int]:
                 "they connect to (the router listens there, and its certificate names it)"
             )
     except ValueError:
-        if not _looks_like_dns_name(host):
+        if not looks_like_dns_name(host):
             raise CertsError(
                 f"--listen {endpoint!r}: {host!r} is not an IP address or name"
             ) from None
@@ -133,158 +137,6 @@ def _check_prefix(prefix: str) -> None:
     chunks = prefix.split("/")
     if prefix and (set(prefix) & set("*$?#") or "" in chunks):
         raise CertsError(f"--key-prefix {prefix!r}: chunks without wildcards, like site-a/hall-2")
-
-
-def _looks_like_dns_name(text: str) -> bool:
-    labels = text.rstrip(".").split(".")
-    return len(text) <= 253 and all(
-        0 < len(label) <= 63
-        and label[0] != "-"
-        and label[-1] != "-"
-        and all(c.isalnum() or c == "-" for c in label)
-        for label in labels
-    )
-
-
-def _general_name(name: str) -> x509.GeneralName:
-    from cryptography import x509  # noqa: PLC0415
-
-    try:
-        return x509.IPAddress(ipaddress.ip_address(name))
-    except ValueError:
-        if not _looks_like_dns_name(name):
-            raise CertsError(f"{name!r} is neither an IP address nor a DNS name") from None
-        return x509.DNSName(name.rstrip("."))
-
-
-# --- the CA and the certificates -----------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class SiteCA:
-    """The site's certificate authority: its key signs every role's certificate."""
-
-    key: ec.EllipticCurvePrivateKey
-    cert: x509.Certificate
-
-    @classmethod
-    def create(cls, *, now: datetime.datetime, days: int = CA_DAYS) -> SiteCA:
-        from cryptography import x509  # noqa: PLC0415
-        from cryptography.hazmat.primitives import hashes  # noqa: PLC0415
-        from cryptography.hazmat.primitives.asymmetric import ec  # noqa: PLC0415
-        from cryptography.x509.oid import NameOID  # noqa: PLC0415
-
-        key = ec.generate_private_key(ec.SECP256R1())
-        name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, CA_COMMON_NAME)])
-        public = key.public_key()
-        cert = (
-            x509.CertificateBuilder()
-            .subject_name(name)
-            .issuer_name(name)
-            .public_key(public)
-            .serial_number(x509.random_serial_number())
-            .not_valid_before(now - BACKDATE)
-            .not_valid_after(now + datetime.timedelta(days=days))
-            .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
-            .add_extension(_key_usage(cert_sign=True), critical=True)
-            .add_extension(x509.SubjectKeyIdentifier.from_public_key(public), critical=False)
-            .sign(key, hashes.SHA256())
-        )
-        return cls(key, cert)
-
-    @classmethod
-    def load(cls, cert_path: Path, key_path: Path) -> SiteCA:
-        from cryptography import x509  # noqa: PLC0415
-        from cryptography.hazmat.primitives import serialization  # noqa: PLC0415
-        from cryptography.hazmat.primitives.asymmetric import ec  # noqa: PLC0415
-
-        try:
-            cert = x509.load_pem_x509_certificate(cert_path.read_bytes())
-            key = serialization.load_pem_private_key(key_path.read_bytes(), password=None)
-        except (OSError, ValueError, TypeError) as exc:
-            raise CertsError(f"cannot read the site CA {cert_path} / {key_path}: {exc}") from exc
-        if not isinstance(key, ec.EllipticCurvePrivateKey) or key.public_key() != cert.public_key():
-            raise CertsError(f"{key_path} is not the key of {cert_path}")
-        return cls(key, cert)
-
-    def issue(
-        self,
-        common_name: str,
-        *,
-        now: datetime.datetime,
-        days: int,
-        names: Sequence[str] = (),
-        server: bool = False,
-        client: bool = True,
-    ) -> tuple[ec.EllipticCurvePrivateKey, x509.Certificate]:
-        """A new key and its certificate for ``common_name``, signed by this CA.
-
-        ``names`` become subject alternative names (what a TLS client verifies); ``server``
-        and ``client`` set the extended key usages (serverAuth, clientAuth).
-        """
-        from cryptography import x509  # noqa: PLC0415
-        from cryptography.hazmat.primitives import hashes  # noqa: PLC0415
-        from cryptography.hazmat.primitives.asymmetric import ec  # noqa: PLC0415
-        from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID  # noqa: PLC0415
-
-        key = ec.generate_private_key(ec.SECP256R1())
-        public = key.public_key()
-        usages = [ExtendedKeyUsageOID.SERVER_AUTH] if server else []
-        usages += [ExtendedKeyUsageOID.CLIENT_AUTH] if client else []
-        not_after = min(now + datetime.timedelta(days=days), self.cert.not_valid_after_utc)
-        builder = (
-            x509.CertificateBuilder()
-            .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, common_name)]))
-            .issuer_name(self.cert.subject)
-            .public_key(public)
-            .serial_number(x509.random_serial_number())
-            .not_valid_before(now - BACKDATE)
-            .not_valid_after(not_after)
-            .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
-            .add_extension(_key_usage(cert_sign=False), critical=True)
-            .add_extension(x509.ExtendedKeyUsage(usages), critical=False)
-            .add_extension(x509.SubjectKeyIdentifier.from_public_key(public), critical=False)
-            .add_extension(
-                x509.AuthorityKeyIdentifier.from_issuer_public_key(self.key.public_key()),
-                critical=False,
-            )
-        )
-        if names:
-            sans = x509.SubjectAlternativeName([_general_name(n) for n in names])
-            builder = builder.add_extension(sans, critical=False)
-        return key, builder.sign(self.key, hashes.SHA256())
-
-
-def _key_usage(*, cert_sign: bool) -> x509.KeyUsage:
-    from cryptography import x509  # noqa: PLC0415
-
-    return x509.KeyUsage(
-        digital_signature=not cert_sign,
-        content_commitment=False,
-        key_encipherment=False,
-        data_encipherment=False,
-        key_agreement=False,
-        key_cert_sign=cert_sign,
-        crl_sign=cert_sign,
-        encipher_only=False,
-        decipher_only=False,
-    )
-
-
-def cert_pem(cert: x509.Certificate) -> bytes:
-    from cryptography.hazmat.primitives import serialization  # noqa: PLC0415
-
-    return cert.public_bytes(serialization.Encoding.PEM)
-
-
-def key_pem(key: ec.EllipticCurvePrivateKey) -> bytes:
-    from cryptography.hazmat.primitives import serialization  # noqa: PLC0415
-
-    return key.private_bytes(
-        serialization.Encoding.PEM,
-        serialization.PrivateFormat.PKCS8,
-        serialization.NoEncryption(),
-    )
 
 
 # --- writing the site directory ------------------------------------------------------------
@@ -330,7 +182,7 @@ def init_site(
     host, _ = parse_listen(listen)
     names = [host, *extra_names]
     for name in (*names, *metrics_hosts):
-        _general_name(name)  # refuse a bad --san or --metrics-host before anything is written
+        general_name(name)  # refuse a bad --san or --metrics-host before anything is written
     _check_prefix(prefix)
     moment = (now or _utc_now)()
     directory = directory.absolute()
