@@ -1,5 +1,6 @@
-"""``armada fleet``, ``alarms``, ``ack``, ``forget``, ``incident``: arguments, and the small
-Zenoh client.
+"""``armada fleet``, ``alarms``, ``ack``, ``forget``, ``incident``: their arguments (what each
+command then does and prints is ``fleet.commands``; the small Zenoh client they ask
+through, ``fleet.client``).
 
 ``armada fleet --config FILE`` runs the fleet service. ``armada alarms``, ``armada ack`` and
 ``armada forget`` talk to a running one over Zenoh as a client of any endpoint that reaches
@@ -16,43 +17,57 @@ arguments or configuration; 3 no Zenoh router, or no fleet service, reachable wi
 from __future__ import annotations
 
 import argparse
-import functools
 import getpass
-import json
 import re
 import sys
 import time
-from collections.abc import Callable, Iterator, Sequence
-from contextlib import contextmanager
+from collections.abc import Callable
 from datetime import datetime
 from pathlib import Path
-from typing import TYPE_CHECKING, Final, NamedTuple, TypeVar
+from typing import NamedTuple
 
-from pydantic import TypeAdapter, ValidationError
-
-from armada.contract import keys, payloads
 from armada.runtime import zclient
-from armada.runtime.display import clean, date_time_text
-from fleet.errors import RefusedError, UnreachableError
+from fleet.client import MAX_REPLIES, MAX_REPLY_BYTES, ask, client_session, decode_alarm_list
+from fleet.commands import (
+    EXIT_CONFIG,
+    EXIT_REFUSED,
+    EXIT_UNREACHABLE,
+    acknowledge,
+    fetch_incident,
+    forget_arm,
+    format_table,
+    list_alarms,
+)
 
-if TYPE_CHECKING:
-    import zenoh
+#: The public names, the commands' (``fleet.commands``) and the client's (``fleet.client``)
+#: among them, importable from here.
+__all__ = [
+    "DEFAULT_CONNECT",
+    "DEFAULT_TIMEOUT_S",
+    "EXIT_CONFIG",
+    "EXIT_REFUSED",
+    "EXIT_UNREACHABLE",
+    "MAX_REPLIES",
+    "MAX_REPLY_BYTES",
+    "Subcommand",
+    "ack",
+    "acknowledge",
+    "alarms",
+    "ask",
+    "client_session",
+    "decode_alarm_list",
+    "fetch_incident",
+    "fleet",
+    "forget",
+    "forget_arm",
+    "format_table",
+    "incident",
+    "list_alarms",
+    "parse_since",
+]
 
-EXIT_REFUSED = 1
-EXIT_CONFIG = 2
-EXIT_UNREACHABLE = 3
 DEFAULT_CONNECT = zclient.DEFAULT_CONNECT
 DEFAULT_TIMEOUT_S = 3.0
-#: How often the querier's matching status is polled while the service is not seen yet.
-MATCH_POLL_S = 0.02
-#: Replies to one query that are read at most (one per fleet service; a site has one or a
-#: few), and the bytes of one: the service's longest, ``fleet/alarms`` with its most rows
-#: (``fleet.service.MAX_HISTORY_ROWS``, 1000), is about 0.5 MB. Anyone who may answer the
-#: queryable can send more: the rest is refused, said on stderr, never read.
-MAX_REPLIES: Final = 16
-MAX_REPLY_BYTES: Final = 4 * 1024 * 1024
-#: Characters of one error reply that are shown.
-MAX_ERROR_CHARS: Final = 500
 #: Characters that would split a selector's parameters (``id=..;by=..``).
 _SELECTOR_SEPARATORS = frozenset(";=&#")
 _SECONDS_AGO = re.compile(r"(\d+(?:\.\d*)?)\s*([smhd]?)")
@@ -81,11 +96,14 @@ def _add_fleet_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _run_fleet(args: argparse.Namespace) -> int:
+    from armada.runtime.config import read_toml  # noqa: PLC0415
     from armada.runtime.errors import ConfigError  # noqa: PLC0415
-    from fleet.config import load_fleet_config  # noqa: PLC0415
+    from fleet.config import parse_fleet_config  # noqa: PLC0415
 
+    options = zclient.ServiceClientOptions.of(args)  # over the file's [zenoh]: they win
     try:
-        config = load_fleet_config(args.config)
+        data = options.over(read_toml(args.config, ConfigError))
+        config = parse_fleet_config(data, options.source(args.config), base_dir=args.config.parent)
     except ConfigError as exc:
         print(f"armada fleet: invalid configuration\n{exc}", file=sys.stderr)
         return EXIT_CONFIG
@@ -239,371 +257,6 @@ def _add_forget_arguments(parser: argparse.ArgumentParser) -> None:
         help="why, in the clears' reason (e.g. 'decommissioned'; no ; = & #)",
     )
     _add_connection_arguments(parser)
-
-
-# --- the client ----------------------------------------------------------------------------
-
-
-@contextmanager
-def client_session(
-    connect: Sequence[str], deadline: float, config_file: Path | None = None
-) -> Iterator[zenoh.Session]:
-    """A Zenoh client of ``connect``, retried until ``deadline`` (monotonic) while it is down;
-    :class:`zclient.ClientConfigError` at once when the options cannot make a config."""
-    options = zclient.ClientOptions(tuple(connect), config_file)
-    try:
-        session = zclient.open_session(options, timeout_s=deadline - time.monotonic())
-    except zclient.RouterUnreachableError as exc:
-        raise UnreachableError(str(exc)) from exc
-    try:
-        yield session
-    finally:
-        session.close()
-
-
-def ask(
-    session: zenoh.Session,
-    key: str,
-    parameters: dict[str, str],
-    deadline: float,
-    refused: list[str] | None = None,
-    *,
-    max_bytes: int = MAX_REPLY_BYTES,
-) -> list[bytes]:
-    """Every fleet service's answer to one query, at most ``MAX_REPLIES`` of at most
-    ``max_bytes`` each (why the others were not read goes to ``refused``);
-    UnreachableError when none answers."""
-    import zenoh  # noqa: PLC0415
-
-    querier = session.declare_querier(
-        key,
-        target=zenoh.QueryTarget.ALL,
-        consolidation=zenoh.ConsolidationMode.NONE,
-        timeout=max(0.1, deadline - time.monotonic()),
-    )
-    try:
-        # declarations reach a new client after a moment; the stub says matching_status is a
-        # bool, but it is a MatchingStatus object (always truthy): read its .matching
-        while not querier.matching_status.matching:  # type: ignore[attr-defined]
-            if time.monotonic() >= deadline:
-                raise UnreachableError(f"no fleet service answered on {key}")
-            time.sleep(MATCH_POLL_S)
-        answers: list[bytes] = []
-        errors: list[str] = []
-        too_many = too_large = 0
-        for reply in querier.get(parameters=parameters):
-            if reply.ok is not None:
-                size = len(reply.ok.payload)  # known before a byte is copied out
-                if size > max_bytes:
-                    too_large += 1
-                elif len(answers) >= MAX_REPLIES:
-                    too_many += 1
-                else:
-                    answers.append(reply.ok.payload.to_bytes())
-            elif reply.err is not None and len(errors) < MAX_REPLIES:
-                text = bytes(reply.err.payload.to_bytes()[:MAX_ERROR_CHARS])
-                errors.append(clean(text.decode(errors="replace")))
-    finally:
-        querier.undeclare()
-    if refused is not None:
-        if too_large:
-            refused.append(f"{too_large} reply(ies) over {max_bytes} bytes not read")
-        if too_many:
-            refused.append(f"{too_many} reply(ies) beyond the first {MAX_REPLIES} not read")
-    if not answers and errors:
-        raise RefusedError("; ".join(errors))
-    if not answers and refused:
-        raise RefusedError("; ".join(refused))
-    if not answers:
-        raise UnreachableError(f"no fleet service answered on {key} in time")
-    return answers
-
-
-def _latest_per_alarm(events: Sequence[payloads.AlarmEvent]) -> list[payloads.AlarmEvent]:
-    """One row per alarm: its newest transition (by seq, then by order), oldest alarm first."""
-    latest: dict[str, payloads.AlarmEvent] = {}
-    for event in events:
-        known = latest.get(event.id)
-        if known is None or event.seq >= known.seq:
-            latest[event.id] = event
-    return sorted(latest.values(), key=lambda e: (e.raised_at, e.id))
-
-
-def format_table(alarms: Sequence[payloads.AlarmEvent]) -> str:
-    """A fixed-width table, one alarm per line; the text last (it is the longest)."""
-    if not alarms:
-        return "no alarms"
-    header = ("ID", "ARM", "KIND", "SEVERITY", "STATE", "RAISED", "CLEARED", "CODE", "JOINT")
-    rows = [
-        (
-            clean(a.id),
-            clean(a.arm),
-            a.kind,
-            a.severity,
-            clean(f"{a.state} by {a.acked_by}")
-            if a.state == "acknowledged" and a.acked_by
-            else a.state,
-            date_time_text(a.raised_at),
-            date_time_text(a.cleared_at),
-            clean(a.hex or ("-" if a.code is None else str(a.code))),
-            "-" if a.joint is None else str(a.joint),
-        )
-        for a in alarms
-    ]
-    widths = [max(len(row[i]) for row in (header, *rows)) for i in range(len(header))]
-    lines = ["  ".join(c.ljust(w) for c, w in zip(header, widths, strict=True)) + "  TEXT"]
-    lines.extend(
-        "  ".join(c.ljust(w) for c, w in zip(row, widths, strict=True)) + f"  {clean(alarm.text)}"
-        for row, alarm in zip(rows, alarms, strict=True)
-    )
-    return "\n".join(lines)
-
-
-def _client_failure(
-    command: str, exc: UnreachableError | RefusedError | zclient.ClientConfigError
-) -> int:
-    """Say on stderr why ``armada <command>`` got no answer to use; its exit status: no
-    router or service in time, the service refused, or the options make no Zenoh config."""
-    print(f"armada {command}: {exc}", file=sys.stderr)
-    if isinstance(exc, UnreachableError):
-        return EXIT_UNREACHABLE
-    if isinstance(exc, RefusedError):
-        return EXIT_REFUSED
-    return EXIT_CONFIG
-
-
-_Reply = TypeVar("_Reply")
-
-
-def _query(
-    command: str,
-    key: str,
-    parameters: dict[str, str],
-    decode: Callable[[bytes], list[_Reply]],
-    *,
-    connect: Sequence[str],
-    timeout_s: float,
-    config_file: Path | None,
-) -> list[_Reply] | int:
-    """Ask the fleet service's queryable ``key``: its answers decoded, or, once it said
-    why on stderr, the exit status (unreachable; refused, or no answer that decodes).
-
-    Each answer is decoded on its own: one that does not decode (anyone who may answer
-    the queryable can send anything) is refused with a note on stderr, and the others
-    are still used.
-    """
-    deadline = time.monotonic() + timeout_s
-    notes: list[str] = []
-    try:
-        with client_session(connect, deadline, config_file) as session:
-            answers = ask(session, key, parameters, deadline, notes)
-    except (UnreachableError, RefusedError, zclient.ClientConfigError) as exc:
-        return _client_failure(command, exc)
-    decoded: list[_Reply] = []
-    good = 0
-    for number, answer in enumerate(answers, 1):
-        try:
-            decoded.extend(decode(answer))
-            good += 1
-        except (ValueError, RecursionError) as exc:  # ValidationError is a ValueError; deep
-            # nesting ([[[[...) makes json.loads recurse
-            notes.append(f"reply {number} of {len(answers)} refused: {_first_line(exc)}")
-    for note in notes:
-        print(f"armada {command}: {note}", file=sys.stderr)
-    return decoded if good else EXIT_REFUSED
-
-
-def _first_line(exc: ValueError | RecursionError) -> str:
-    """What is wrong with an answer, in one line (pydantic's messages run to many)."""
-    if isinstance(exc, ValidationError):
-        first = exc.errors()[0]
-        where = ".".join(str(part) for part in first["loc"]) or "the reply"
-        return f"{exc.error_count()} error(s), the first at {where}: {first['msg']}"
-    return clean(str(exc).splitlines()[0] if str(exc) else type(exc).__name__)
-
-
-def decode_alarm_list(answer: bytes) -> list[payloads.AlarmEvent]:
-    """One ``fleet/alarms`` reply: a JSON list of alarm events, or ValueError saying why not."""
-    items = json.loads(answer)
-    if not isinstance(items, list):
-        raise ValueError(f"not a list of alarms but a JSON {type(items).__name__}")
-    return _alarm_list_adapter().validate_python(items)
-
-
-@functools.cache
-def _alarm_list_adapter() -> TypeAdapter[list[payloads.AlarmEvent]]:
-    return TypeAdapter(list[payloads.AlarmEvent])
-
-
-def list_alarms(
-    *,
-    connect: Sequence[str],
-    prefix: str,
-    timeout_s: float,
-    active: bool,
-    arm: str | None,
-    since: float | None,
-    as_json: bool,
-    config_file: Path | None = None,
-) -> int:
-    parameters: dict[str, str] = {}
-    if not active:
-        parameters["all"] = "true"
-    if arm:
-        parameters["arm"] = arm
-    if since is not None:
-        parameters["since"] = f"{since:.3f}"
-    events = _query(
-        "alarms",
-        keys.fleet_alarms_key(prefix),
-        parameters,
-        decode_alarm_list,
-        connect=connect,
-        timeout_s=timeout_s,
-        config_file=config_file,
-    )
-    if isinstance(events, int):
-        return events
-    rows = _latest_per_alarm(events)
-    if as_json:
-        # through pydantic's JSON, which writes a time that is not finite as null (json.dumps
-        # would write NaN, which is not JSON); ensure_ascii: no raw control character out
-        dumped = [json.loads(row.model_dump_json(exclude_none=True)) for row in rows]
-        print(json.dumps(dumped))
-    else:
-        print(format_table(rows))
-    return 0
-
-
-def acknowledge(
-    alarm_id: str,
-    *,
-    by: str,
-    connect: Sequence[str],
-    prefix: str,
-    timeout_s: float,
-    config_file: Path | None = None,
-    note: str = "",
-) -> int:
-    replies = _query(
-        "ack",
-        keys.fleet_ack_key(prefix),
-        {"id": alarm_id, "by": by, **({"note": note} if note else {})},
-        lambda answer: [payloads.AckReply.decode(answer)],
-        connect=connect,
-        timeout_s=timeout_s,
-        config_file=config_file,
-    )
-    if isinstance(replies, int):
-        return replies
-    errors: list[str] = []
-    for reply in replies:
-        a = reply.alarm
-        if reply.ok and a is not None and a.id == alarm_id:
-            text = f"{a.arm} {a.kind} ({a.severity}): {a.text}"
-            print(f"acknowledged {alarm_id} by {clean(by)}: {clean(text)}")
-            return 0
-        if reply.ok:  # a success about another alarm (or none) is no acknowledgement of this
-            about = "no alarm" if a is None else f"alarm {a.id!r}"
-            errors.append(f"a reply about {clean(about)}, not this one: ignored")
-        else:
-            errors.append(clean(reply.error or "refused"))
-    print(f"armada ack: {alarm_id}: {'; '.join(errors)}", file=sys.stderr)
-    return EXIT_REFUSED
-
-
-def forget_arm(
-    arm: str | None,
-    *,
-    by: str,
-    reason: str,
-    connect: Sequence[str],
-    prefix: str,
-    timeout_s: float,
-    config_file: Path | None = None,
-) -> int:
-    """Forget ``arm``, or (``arm`` None) every arm offline now."""
-    parameters = {"arm": arm, "by": by} if arm is not None else {"offline": "true", "by": by}
-    if reason:
-        parameters["reason"] = reason
-    replies = _query(
-        "forget",
-        keys.fleet_forget_key(prefix),
-        parameters,
-        lambda answer: [payloads.ForgetReply.decode(answer)],
-        connect=connect,
-        timeout_s=timeout_s,
-        config_file=config_file,
-    )
-    if isinstance(replies, int):
-        return replies
-    done = [r for r in replies if r.ok and (r.arm == arm if arm is not None else not r.arm)]
-    for reply in done:
-        total = len(reply.cleared) if reply.cleared_total is None else reply.cleared_total
-        what = reply.arm if arm is not None else f"{len(reply.arms)} offline arm(s)"
-        print(f"forgot {clean(what)} by {clean(by)}: {total} alarm(s) cleared")
-        if arm is None and reply.arms:
-            print(f"  arms: {clean(' '.join(reply.arms))}")
-        for a in reply.cleared:
-            where = "" if arm is not None else f" {a.arm}"
-            print(f"  cleared {clean(f'{a.id}{where} {a.kind} ({a.severity}): {a.text}')}")
-        if reply.warning:
-            print(f"armada forget: {clean(what)}: {clean(reply.warning)}", file=sys.stderr)
-    if done:
-        return 0
-    errors = "; ".join(
-        f"a reply about arm {clean(repr(r.arm))}, not this one: ignored"
-        if r.ok
-        else clean(r.error or "refused")
-        for r in replies
-    )
-    print(f"armada forget: {arm or 'offline arms'}: {errors}", file=sys.stderr)
-    return EXIT_REFUSED
-
-
-def fetch_incident(
-    alarm_id: str,
-    *,
-    out: Path,
-    force: bool,
-    connect: Sequence[str],
-    prefix: str,
-    timeout_s: float,
-    config_file: Path | None = None,
-) -> int:
-    """``armada incident``: the file written to ``out`` (whole, or not at all)."""
-    from fleet.incidents import MAX_INCIDENT_FILE_BYTES, describe_incident  # noqa: PLC0415
-
-    if out.exists() and not force:
-        print(f"armada incident: {out} exists (--force overwrites it)", file=sys.stderr)
-        return EXIT_CONFIG
-    deadline = time.monotonic() + timeout_s
-    try:
-        with client_session(connect, deadline, config_file) as session:
-            answers = ask(
-                session,
-                keys.fleet_incident_key(prefix),
-                {"id": alarm_id},
-                deadline,
-                max_bytes=MAX_INCIDENT_FILE_BYTES,
-            )
-    except (UnreachableError, RefusedError, zclient.ClientConfigError) as exc:
-        return _client_failure("incident", exc)
-    data = answers[0]
-    try:
-        summary = describe_incident(data)
-    except ValueError as exc:
-        print(f"armada incident: the reply is not an incident file: {exc}", file=sys.stderr)
-        return EXIT_REFUSED
-    part = out.with_name(out.name + ".part")
-    try:
-        part.write_bytes(data)
-        part.replace(out)
-    except OSError as exc:
-        print(f"armada incident: cannot write {out}: {exc.strerror}", file=sys.stderr)
-        return EXIT_CONFIG
-    print(f"incident of alarm {alarm_id}: {len(data)} bytes to {out}; {clean(summary)}")
-    return 0
 
 
 def _run_incident(args: argparse.Namespace) -> int:

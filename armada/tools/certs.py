@@ -23,6 +23,9 @@ changes); ``--new-ca`` replaces the CA too. ``router.json5`` is for
 (``gateway.json5``), a fleet service (``fleet.json5``) or a user program. Every file
 has multicast scouting off, speaks only ``tls``, and authenticates both ends (mTLS).
 
+The roles' access control and Zenoh configs are ``armada.tools.site_zenoh``; the CA and the
+certificates, ``armada.tools.site_ca``.
+
 ``armada certs hash-password`` prints the bcrypt hash of a password read from standard
 input, for ``basic_auth_users`` in a metrics web config (``armada.runtime.webconfig``).
 """
@@ -34,218 +37,72 @@ import contextlib
 import datetime
 import getpass
 import ipaddress
-import json
 import os
 import sys
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Final, Literal, get_args
+from typing import TYPE_CHECKING, Final
 
-from armada.contract import keys
 from armada.tools.errors import CertsError
+from armada.tools.site_ca import (  # the CA and its certificates; importable from here as before
+    CA_DAYS,
+    SiteCA,
+    cert_pem,
+    general_name,
+    key_pem,
+    looks_like_dns_name,
+)
+from armada.tools.site_zenoh import (  # the site's Zenoh side; importable from here as before
+    DEFAULT_LISTEN,
+    ROLES,
+    Role,
+    RoleFiles,
+    access_control,
+    client_config,
+    render_json5,
+    router_config,
+    site_configs,
+)
+
+__all__ = [
+    "BCRYPT_COST",
+    "CA_DAYS",
+    "DEFAULT_DAYS",
+    "DEFAULT_LISTEN",
+    "MAX_PASSWORD_BYTES",
+    "ROLES",
+    "Role",
+    "RoleFiles",
+    "SiteCA",
+    "SiteReport",
+    "access_control",
+    "add_arguments",
+    "cert_pem",
+    "client_config",
+    "hash_password",
+    "init_site",
+    "key_pem",
+    "parse_listen",
+    "render_json5",
+    "router_config",
+    "run",
+    "site_configs",
+    "write_file",
+]
 
 if TYPE_CHECKING:
-    from cryptography import x509
-    from cryptography.hazmat.primitives.asymmetric import ec
+    pass
 
-Role = Literal["router", "gateway", "fleet", "operator", "reader"]
-ROLES: Final[tuple[Role, ...]] = get_args(Role)
-#: Where the router listens (and every client connects) unless ``--listen`` says otherwise.
-DEFAULT_LISTEN: Final = "tls/127.0.0.1:7447"
 DEFAULT_DAYS: Final = 365
-CA_DAYS: Final = 3650
-CA_COMMON_NAME: Final = "armada site CA"
 #: ``--days`` range: a certificate valid for less than a day is a mistake, 10 years the CA's.
 DAYS_RANGE: Final = (1, CA_DAYS)
-#: Certificates are valid from a little before they are made (clocks of a site disagree).
-BACKDATE: Final = datetime.timedelta(minutes=5)
 EXIT_FAILED: Final = 1
 EXIT_USAGE: Final = 2
 #: bcrypt cost of ``hash-password`` (exporter-toolkit's examples use 10 as well).
 BCRYPT_COST: Final = 10
 #: bcrypt uses the first 72 bytes of a password; longer ones are refused, not cut.
 MAX_PASSWORD_BYTES: Final = 72
-
-
-# --- key expressions each role may use -------------------------------------------------------
-
-
-def access_control(prefix: str = "") -> dict[str, Any]:
-    """The router's ``access_control``: what each role's identity may send into the bus.
-
-    Everything is denied unless a rule allows it. Ingress rules (what a client may send
-    to the router) carry the policy: gateways put, hold liveliness tokens and answer
-    queries on ``arm/**``; the fleet identity does the same on ``fleet/**``; readers,
-    operators and the fleet service subscribe and query; only operators query
-    ``fleet/ack`` and ``fleet/forget``. Egress (what the router hands to a client) is open on
-    the readable keys to every identity of the site CA, since it only forwards what an
-    ingress rule let in; ``fleet/ack`` and ``fleet/forget`` are shown only to the fleet
-    service and operators, so a reader's ``armada ack`` or ``armada forget`` finds no service
-    instead of waiting for an answer that never comes. ``fleet/incident`` (an alarm's
-    incident file) is readable: readers and operators query it; a gateway does not. The
-    fleet services' presence tokens (``fleet/service/**``, one service per fleet id) are
-    seen only by the fleet identity.
-    ``@adv`` chunks are the zenoh-ext advanced publishers' caches, heartbeats and
-    detection tokens (the fleet's alarm events, the gateway's event keys); wildcards do
-    not match ``@`` chunks, so they are named.
-    """
-    alarms = keys.fleet_alarms_key(prefix)
-    arm = [keys.all_arms_selector(prefix), f"{keys.all_arms_selector(prefix)}/@adv/**"]
-    fleet = keys.fleet_selector(prefix)
-    fleet_out = [fleet, f"{fleet}/@adv/**"]
-    presence = [keys.fleet_service_selector(prefix)]
-    readable = [
-        *arm,
-        alarms,
-        f"{alarms}/**",
-        f"{alarms}/**/@adv/**",
-        keys.fleet_arms_key(prefix),
-        keys.fleet_incident_key(prefix),  # incident files: operators and readers fetch them
-    ]
-    operator_only = [keys.fleet_ack_key(prefix), keys.fleet_forget_key(prefix)]
-    publish: list[str] = ["put", "delete", "liveliness_token", "declare_queryable", "reply"]
-    read: list[str] = [
-        "declare_subscriber",
-        "query",
-        "declare_liveliness_subscriber",
-        "liveliness_query",
-    ]
-    everything = [*publish, *read]
-    rules = [
-        _rule("gateway-publishes-arms", "ingress", publish, arm),
-        _rule("fleet-publishes-alarms", "ingress", publish, fleet_out),
-        _rule("read-arms-and-alarms", "ingress", read, readable),
-        _rule("fleet-sees-fleet", "ingress", read, presence),
-        _rule("acknowledge-alarms", "ingress", ["query"], operator_only),
-        _rule("deliver-readable", "egress", everything, readable),
-        _rule("deliver-acknowledgements", "egress", everything, operator_only),
-        _rule("deliver-fleet-presence", "egress", everything, presence),
-    ]
-    subjects = [{"id": role, "cert_common_names": [role]} for role in ROLES if role != "router"]
-    policies = [
-        {"id": "gateway", "rules": ["gateway-publishes-arms"], "subjects": ["gateway"]},
-        {
-            "id": "fleet",
-            "rules": ["fleet-publishes-alarms", "read-arms-and-alarms", "fleet-sees-fleet"],
-            "subjects": ["fleet"],
-        },
-        {
-            "id": "operator",
-            "rules": ["read-arms-and-alarms", "acknowledge-alarms"],
-            "subjects": ["operator"],
-        },
-        {"id": "reader", "rules": ["read-arms-and-alarms"], "subjects": ["reader"]},
-        {
-            "id": "site",
-            "rules": ["deliver-readable"],
-            "subjects": ["gateway", "fleet", "operator", "reader"],
-        },
-        {"id": "ack", "rules": ["deliver-acknowledgements"], "subjects": ["fleet", "operator"]},
-        {"id": "presence", "rules": ["deliver-fleet-presence"], "subjects": ["fleet"]},
-    ]
-    return {
-        "enabled": True,
-        "default_permission": "deny",
-        "rules": rules,
-        "subjects": subjects,
-        "policies": policies,
-    }
-
-
-def _rule(
-    rule_id: str, flow: str, messages: Sequence[str], key_exprs: Sequence[str]
-) -> dict[str, Any]:
-    return {
-        "id": rule_id,
-        "permission": "allow",
-        "flows": [flow],
-        "messages": list(messages),
-        "key_exprs": list(key_exprs),
-    }
-
-
-# --- the Zenoh configs --------------------------------------------------------------------
-
-
-@dataclass(frozen=True, slots=True)
-class RoleFiles:
-    """Where one role's certificate, key and Zenoh config are written."""
-
-    cert: Path
-    key: Path
-    config: Path
-
-    @classmethod
-    def of(cls, directory: Path, role: str) -> RoleFiles:
-        return cls(
-            directory / f"{role}.pem", directory / f"{role}.key", directory / f"{role}.json5"
-        )
-
-
-def router_config(*, ca: Path, files: RoleFiles, endpoint: str, prefix: str = "") -> dict[str, Any]:
-    """The router: listens on ``endpoint`` with mTLS only, and carries the access control."""
-    return {
-        "mode": "router",
-        "listen": {"endpoints": [endpoint]},
-        "connect": {"endpoints": []},
-        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
-        "transport": {
-            "link": {
-                "protocols": ["tls"],
-                "tls": {
-                    "root_ca_certificate": str(ca),
-                    "listen_private_key": str(files.key),
-                    "listen_certificate": str(files.cert),
-                    "enable_mtls": True,
-                    "close_link_on_expiration": True,
-                },
-            }
-        },
-        "access_control": access_control(prefix),
-    }
-
-
-def client_config(*, ca: Path, files: RoleFiles, endpoint: str) -> dict[str, Any]:
-    """A client of the router at ``endpoint``, authenticated by its own certificate."""
-    return {
-        "mode": "client",
-        "connect": {"endpoints": [endpoint]},
-        "listen": {"endpoints": []},
-        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
-        "transport": {
-            "link": {
-                "protocols": ["tls"],
-                "tls": {
-                    "root_ca_certificate": str(ca),
-                    "connect_private_key": str(files.key),
-                    "connect_certificate": str(files.cert),
-                    "enable_mtls": True,
-                    "verify_name_on_connect": True,
-                    "close_link_on_expiration": True,
-                },
-            }
-        },
-    }
-
-
-def site_configs(directory: Path, *, listen: str, prefix: str = "") -> dict[Role, dict[str, Any]]:
-    """Every role's Zenoh config for a site whose files are in ``directory``."""
-    ca = directory / "ca.pem"
-    configs: dict[Role, dict[str, Any]] = {}
-    for role in ROLES:
-        files = RoleFiles.of(directory, role)
-        if role == "router":
-            configs[role] = router_config(ca=ca, files=files, endpoint=listen, prefix=prefix)
-        else:
-            configs[role] = client_config(ca=ca, files=files, endpoint=listen)
-    return configs
-
-
-def render_json5(config: dict[str, Any], *, header: str) -> str:
-    """A config as JSON5 text (JSON with a comment on top)."""
-    comment = "".join(f"// {line}\n" for line in header.splitlines())
-    return comment + json.dumps(config, indent=2) + "\n"
 
 
 # --- endpoints and names ------------------------------------------------------------------
@@ -268,7 +125,7 @@ def parse_listen(endpoint: str) -> tuple[str, int]:
                 "they connect to (the router listens there, and its certificate names it)"
             )
     except ValueError:
-        if not _looks_like_dns_name(host):
+        if not looks_like_dns_name(host):
             raise CertsError(
                 f"--listen {endpoint!r}: {host!r} is not an IP address or name"
             ) from None
@@ -280,158 +137,6 @@ def _check_prefix(prefix: str) -> None:
     chunks = prefix.split("/")
     if prefix and (set(prefix) & set("*$?#") or "" in chunks):
         raise CertsError(f"--key-prefix {prefix!r}: chunks without wildcards, like site-a/hall-2")
-
-
-def _looks_like_dns_name(text: str) -> bool:
-    labels = text.rstrip(".").split(".")
-    return len(text) <= 253 and all(
-        0 < len(label) <= 63
-        and label[0] != "-"
-        and label[-1] != "-"
-        and all(c.isalnum() or c == "-" for c in label)
-        for label in labels
-    )
-
-
-def _general_name(name: str) -> x509.GeneralName:
-    from cryptography import x509  # noqa: PLC0415
-
-    try:
-        return x509.IPAddress(ipaddress.ip_address(name))
-    except ValueError:
-        if not _looks_like_dns_name(name):
-            raise CertsError(f"{name!r} is neither an IP address nor a DNS name") from None
-        return x509.DNSName(name.rstrip("."))
-
-
-# --- the CA and the certificates -----------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class SiteCA:
-    """The site's certificate authority: its key signs every role's certificate."""
-
-    key: ec.EllipticCurvePrivateKey
-    cert: x509.Certificate
-
-    @classmethod
-    def create(cls, *, now: datetime.datetime, days: int = CA_DAYS) -> SiteCA:
-        from cryptography import x509  # noqa: PLC0415
-        from cryptography.hazmat.primitives import hashes  # noqa: PLC0415
-        from cryptography.hazmat.primitives.asymmetric import ec  # noqa: PLC0415
-        from cryptography.x509.oid import NameOID  # noqa: PLC0415
-
-        key = ec.generate_private_key(ec.SECP256R1())
-        name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, CA_COMMON_NAME)])
-        public = key.public_key()
-        cert = (
-            x509.CertificateBuilder()
-            .subject_name(name)
-            .issuer_name(name)
-            .public_key(public)
-            .serial_number(x509.random_serial_number())
-            .not_valid_before(now - BACKDATE)
-            .not_valid_after(now + datetime.timedelta(days=days))
-            .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
-            .add_extension(_key_usage(cert_sign=True), critical=True)
-            .add_extension(x509.SubjectKeyIdentifier.from_public_key(public), critical=False)
-            .sign(key, hashes.SHA256())
-        )
-        return cls(key, cert)
-
-    @classmethod
-    def load(cls, cert_path: Path, key_path: Path) -> SiteCA:
-        from cryptography import x509  # noqa: PLC0415
-        from cryptography.hazmat.primitives import serialization  # noqa: PLC0415
-        from cryptography.hazmat.primitives.asymmetric import ec  # noqa: PLC0415
-
-        try:
-            cert = x509.load_pem_x509_certificate(cert_path.read_bytes())
-            key = serialization.load_pem_private_key(key_path.read_bytes(), password=None)
-        except (OSError, ValueError, TypeError) as exc:
-            raise CertsError(f"cannot read the site CA {cert_path} / {key_path}: {exc}") from exc
-        if not isinstance(key, ec.EllipticCurvePrivateKey) or key.public_key() != cert.public_key():
-            raise CertsError(f"{key_path} is not the key of {cert_path}")
-        return cls(key, cert)
-
-    def issue(
-        self,
-        common_name: str,
-        *,
-        now: datetime.datetime,
-        days: int,
-        names: Sequence[str] = (),
-        server: bool = False,
-        client: bool = True,
-    ) -> tuple[ec.EllipticCurvePrivateKey, x509.Certificate]:
-        """A new key and its certificate for ``common_name``, signed by this CA.
-
-        ``names`` become subject alternative names (what a TLS client verifies); ``server``
-        and ``client`` set the extended key usages (serverAuth, clientAuth).
-        """
-        from cryptography import x509  # noqa: PLC0415
-        from cryptography.hazmat.primitives import hashes  # noqa: PLC0415
-        from cryptography.hazmat.primitives.asymmetric import ec  # noqa: PLC0415
-        from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID  # noqa: PLC0415
-
-        key = ec.generate_private_key(ec.SECP256R1())
-        public = key.public_key()
-        usages = [ExtendedKeyUsageOID.SERVER_AUTH] if server else []
-        usages += [ExtendedKeyUsageOID.CLIENT_AUTH] if client else []
-        not_after = min(now + datetime.timedelta(days=days), self.cert.not_valid_after_utc)
-        builder = (
-            x509.CertificateBuilder()
-            .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, common_name)]))
-            .issuer_name(self.cert.subject)
-            .public_key(public)
-            .serial_number(x509.random_serial_number())
-            .not_valid_before(now - BACKDATE)
-            .not_valid_after(not_after)
-            .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
-            .add_extension(_key_usage(cert_sign=False), critical=True)
-            .add_extension(x509.ExtendedKeyUsage(usages), critical=False)
-            .add_extension(x509.SubjectKeyIdentifier.from_public_key(public), critical=False)
-            .add_extension(
-                x509.AuthorityKeyIdentifier.from_issuer_public_key(self.key.public_key()),
-                critical=False,
-            )
-        )
-        if names:
-            sans = x509.SubjectAlternativeName([_general_name(n) for n in names])
-            builder = builder.add_extension(sans, critical=False)
-        return key, builder.sign(self.key, hashes.SHA256())
-
-
-def _key_usage(*, cert_sign: bool) -> x509.KeyUsage:
-    from cryptography import x509  # noqa: PLC0415
-
-    return x509.KeyUsage(
-        digital_signature=not cert_sign,
-        content_commitment=False,
-        key_encipherment=False,
-        data_encipherment=False,
-        key_agreement=False,
-        key_cert_sign=cert_sign,
-        crl_sign=cert_sign,
-        encipher_only=False,
-        decipher_only=False,
-    )
-
-
-def cert_pem(cert: x509.Certificate) -> bytes:
-    from cryptography.hazmat.primitives import serialization  # noqa: PLC0415
-
-    return cert.public_bytes(serialization.Encoding.PEM)
-
-
-def key_pem(key: ec.EllipticCurvePrivateKey) -> bytes:
-    from cryptography.hazmat.primitives import serialization  # noqa: PLC0415
-
-    return key.private_bytes(
-        serialization.Encoding.PEM,
-        serialization.PrivateFormat.PKCS8,
-        serialization.NoEncryption(),
-    )
 
 
 # --- writing the site directory ------------------------------------------------------------
@@ -477,7 +182,7 @@ def init_site(
     host, _ = parse_listen(listen)
     names = [host, *extra_names]
     for name in (*names, *metrics_hosts):
-        _general_name(name)  # refuse a bad --san or --metrics-host before anything is written
+        general_name(name)  # refuse a bad --san or --metrics-host before anything is written
     _check_prefix(prefix)
     moment = (now or _utc_now)()
     directory = directory.absolute()

@@ -16,16 +16,16 @@ import zenoh
 
 from armada.contract import keys, payloads
 from armada.runtime import zclient
-from armada.tools import watch
+from armada.tools import watch, watch_board
 from armada.tools.watch import Board, Inbox, event_line, render, summary_line, watching
 from fleet.config import FleetConfig
 from fleet.service import FleetThread
 from gateway.app import GatewayThread
 from simulator import ArmSpec, SimulatorThread
-from tests.support.fleet import SyntheticArms, fleet_config, forget, link_payload
-from tests.support.gateway import LINK_WITHOUT_LOSS, free_tcp_port, gateway_config, zenoh_client
-from tests.support.processes import ARMADA
-from tests.support.waiting import wait_until
+from testbed.fleet import SyntheticArms, fleet_config, forget, link_payload
+from testbed.gateway import LINK_WITHOUT_LOSS, free_tcp_port, gateway_config, zenoh_client
+from testbed.processes import ARMADA
+from testbed.waiting import wait_until
 
 
 def alarm(state: payloads.AlarmState = "raised", **fields: object) -> payloads.AlarmEvent:
@@ -192,8 +192,8 @@ def test_an_alarm_of_an_arm_no_gateway_serves_has_a_row() -> None:
 
 
 def test_rows_and_alarms_are_bounded(monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setattr(watch, "MAX_ARMS", 2)
-    monkeypatch.setattr(watch, "MAX_ALARMS", 3)
+    monkeypatch.setattr(watch_board, "MAX_ARMS", 2)  # where the board reads them
+    monkeypatch.setattr(watch_board, "MAX_ALARMS", 3)
     board = Board(clock=Clock())
     for arm in ("a1", "a2", "a3"):
         board.feed_sample(keys.arm_key(arm, "link"), link(arm))
