@@ -5,7 +5,7 @@
 
 One selector loop over one UDP socket per arm, each with the gateway's receive buffer
 (``gateway.receiver.RECEIVE_BUFFER_BYTES``) and read as the gateway's receiver reads
-(``ArmReceiver._on_readable``: as many datagrams per wake-up as were queued last time,
+(``UdpPort._on_readable``: as many datagrams per wake-up as were queued last time,
 doubled when all of them were there, up to ``MAX_BATCH``; not "until EAGAIN", which costs
 a failed ``recvfrom`` and an exception per wake-up, the whole of a wake-up's extra work
 when the arms are in phase and each socket holds one datagram): ``recvfrom``, a
@@ -94,7 +94,7 @@ def _loop(selector: selectors.BaseSelector, seqs: list[int]) -> int:
                 continue
             index, arm, publisher, sock = key.data
             limit = batches[index]
-            for count in range(limit):  # as the gateway's receiver reads (ArmReceiver)
+            for count in range(limit):  # as the gateway's receiver reads (UdpPort)
                 try:
                     data, _addr = sock.recvfrom(65536)
                 except BlockingIOError:

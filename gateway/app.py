@@ -1,6 +1,8 @@
 """The composition root: one process, every configured arm.
 
-    per arm:  ArmReceiver (UDP)  --decode-->  ArmMonitor  -->  ArmPublisher (Zenoh)
+    per port: UdpPort (one UDP socket: one arm's, or the arms sharing a udp_port, told
+              apart by source address) hands each datagram to its arm
+    per arm:  ArmReceiver        --decode-->  ArmMonitor  -->  ArmPublisher (Zenoh)
                                                          -->  ArmHistory ([history]: the
                                                               raw datagram, for the
                                                               arm/<id>/history queryable)
@@ -40,7 +42,7 @@ from armada.runtime.http import MetricsServer
 from armada.runtime.rawlog import RawRecorder
 from armada.runtime.session import describe_endpoints, open_session, warn_if_exposed
 from gateway import eventloop
-from gateway.config import ArmConfig, GatewayConfig
+from gateway.config import ArmConfig, GatewayConfig, port_groups
 from gateway.errors import GatewayError
 from gateway.faults import FaultLatch
 from gateway.history import HistoryService
@@ -48,7 +50,7 @@ from gateway.metrics import start_metrics_server
 from gateway.monitor import ArmMonitor
 from gateway.publisher import CLOSE_FLUSH_S, ArmPublisher
 from gateway.push import PushOwner, PushPolicy, PushRequest
-from gateway.receiver import ArmReceiver
+from gateway.receiver import ArmReceiver, UdpPort
 
 _logger = logging.getLogger(__name__)
 
@@ -76,6 +78,8 @@ class ArmRuntime:
     monitor: ArmMonitor
     publisher: ArmPublisher
     receiver: ArmReceiver
+    #: the socket it pushes to (shared with other arms where they share ``udp_port``)
+    port: UdpPort
     udp_port: int
     owner: PushOwner
     #: failures of this arm in the shared loops, logged once per change
@@ -160,6 +164,8 @@ class Gateway:
         #: False in a worker process: its supervisor serves ``[metrics]`` (gateway.supervisor)
         self.serve_metrics = serve_metrics
         self.arms: dict[str, ArmRuntime] = {}
+        #: every UDP socket, once bound (one per arm, or per shared ``udp_port``)
+        self.ports: list[UdpPort] = []
         self.ready = threading.Event()
         self._stop: asyncio.Event | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -243,8 +249,9 @@ class Gateway:
     def _close(self, session: zenoh.Session) -> None:
         if self._metrics is not None:
             self._metrics.close()
+        for port in self.ports:
+            port.close()
         for arm in self.arms.values():
-            arm.receiver.close()
             with contextlib.suppress(zenoh.ZError):
                 arm.publisher.request_close()
         if self._raw is not None:
@@ -264,12 +271,15 @@ class Gateway:
         if self.config.history.enabled:
             self.history = HistoryService(loop=self._loop, key_prefix=self.config.zenoh.key_prefix)
             self.history.start()
-        for arm_config in self.config.arms:
-            self.arms[arm_config.id] = await self._start_arm(arm_config, session)
+        for group in port_groups(self.config.arms):
+            for arm in await self._start_port([self.config.arms[i] for i in group], session):
+                self.arms[arm.config.id] = arm
+        self._check_receive_buffers()
         metrics = self.config.metrics
         if self.serve_metrics:
             self._metrics = start_metrics_server(
                 [arm.monitor for arm in self.arms.values()],
+                ports=self.ports,
                 host=metrics.listen_host,
                 port=metrics.listen_port,
                 web_config=metrics.web_config,
@@ -289,7 +299,57 @@ class Gateway:
             tasks.create_task(self._freshness_loop(), name="armada.freshness")
             tasks.create_task(self._periodic_loop(), name="armada.periodic")
 
-    async def _start_arm(self, cfg: ArmConfig, session: zenoh.Session) -> ArmRuntime:
+    async def _start_port(
+        self, configs: list[ArmConfig], session: zenoh.Session
+    ) -> list[ArmRuntime]:
+        """The arms that push to one UDP port (one, or several sharing it), its socket bound."""
+        assert self._loop is not None
+        parts = [await self._arm_path(cfg, session) for cfg in configs]
+        port = UdpPort([receiver for _, _, receiver in parts])
+        if port.ambiguous:  # two host names of one address, no source_port to tell them
+            source, arm_ids = next(iter(port.ambiguous.items()))
+            raise GatewayError(
+                f"arms {', '.join(arm_ids)} share UDP port {configs[0].udp_port} and each "
+                f"expects datagrams from {source} (their hosts resolve to it): set "
+                "source_port on each, or give each its own udp_port"
+            )
+        for _, publisher, _ in parts:
+            publisher.open()
+        cfg = configs[0]
+        try:
+            udp_port = port.open(bind_host=UDP_BIND_HOST, port=cfg.udp_port)
+        except OSError as exc:
+            for _, publisher, _ in parts:
+                publisher.request_close()
+                publisher.close(0.0)
+            arms = ", ".join(c.id for c in configs)
+            raise GatewayError(
+                f"arm {arms}: cannot receive on UDP port {cfg.udp_port}: {exc.strerror or exc}"
+            ) from exc
+        self.ports.append(port)
+        runtimes = []
+        for arm_cfg, (monitor, publisher, receiver) in zip(configs, parts, strict=True):
+            request = PushRequest(
+                host=arm_cfg.host,
+                port=arm_cfg.port,
+                udp_port=udp_port,
+                cycle=arm_cfg.cycle,
+                report_ip=arm_cfg.report_ip,
+                force_coordinate=arm_cfg.force_coordinate,
+                custom=dict(arm_cfg.custom),
+            )
+            owner = PushOwner(monitor=monitor, request=request, policy=self.policy)
+            faults = FaultLatch(_logger, f"arm {arm_cfg.id}: link publishing")
+            monitor.on_transition(self._on_transition(publisher, faults))
+            runtimes.append(
+                ArmRuntime(arm_cfg, monitor, publisher, receiver, port, udp_port, owner, faults)
+            )
+        return runtimes
+
+    async def _arm_path(
+        self, cfg: ArmConfig, session: zenoh.Session
+    ) -> tuple[ArmMonitor, ArmPublisher, ArmReceiver]:
+        """One arm's monitor, publisher (not open yet) and receiver."""
         assert self._loop is not None
         monitor = ArmMonitor(
             arm_id=cfg.id,
@@ -297,6 +357,7 @@ class Gateway:
             stale_after_s=cfg.stale_after_s,
             push_period_s=cfg.push_period_s,
             sources=await _resolve_sources(cfg.host),
+            source_port=cfg.source_port,
         )
         publisher = ArmPublisher(
             session=session,
@@ -322,28 +383,23 @@ class Gateway:
             raw=self._raw,
             history=history,
         )
-        publisher.open()
-        try:
-            udp_port = receiver.open(bind_host=UDP_BIND_HOST, port=cfg.udp_port)
-        except OSError as exc:
-            publisher.request_close()
-            publisher.close(0.0)
-            raise GatewayError(
-                f"arm {cfg.id}: cannot receive on UDP port {cfg.udp_port}: {exc.strerror or exc}"
-            ) from exc
-        request = PushRequest(
-            host=cfg.host,
-            port=cfg.port,
-            udp_port=udp_port,
-            cycle=cfg.cycle,
-            report_ip=cfg.report_ip,
-            force_coordinate=cfg.force_coordinate,
-            custom=dict(cfg.custom),
-        )
-        owner = PushOwner(monitor=monitor, request=request, policy=self.policy)
-        faults = FaultLatch(_logger, f"arm {cfg.id}: link publishing")
-        monitor.on_transition(self._on_transition(publisher, faults))
-        return ArmRuntime(cfg, monitor, publisher, receiver, udp_port, owner, faults)
+        return monitor, publisher, receiver
+
+    def _check_receive_buffers(self) -> None:
+        """One warning when the kernel granted a socket less receive buffer than asked
+        (``net.core.rmem_max``): a pause then drops datagrams sooner."""
+        short = [p for p in self.ports if p.receive_buffer < p.receive_buffer_wanted]
+        if short:
+            worst = min(short, key=lambda p: p.receive_buffer / p.receive_buffer_wanted)
+            _logger.warning(
+                "%d UDP socket(s) got less receive buffer than asked, e.g. %d KiB for %s "
+                "(asked %d KiB): raise net.core.rmem_max (sysctl) to keep a pause from "
+                "dropping datagrams",
+                len(short),
+                worst.receive_buffer // 1024,
+                ", ".join(worst.arm_ids),
+                worst.receive_buffer_wanted // 1024,
+            )
 
     @staticmethod
     def _on_transition(

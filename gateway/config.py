@@ -8,7 +8,7 @@ Shape of the file (every section but ``[[arms]]`` is optional; all keys are docu
     [metrics]   listen = "127.0.0.1:9108", web_config (TLS and basic auth)
     [recording] dir, max_bytes, max_age, max_files (raw datagrams, rotated MCAP files)
     [history]   enabled, seconds, max_bytes_per_arm (recent raw datagrams, in memory)
-    [[arms]]    id, host, port, udp_port, cycle, report_ip, stale_after,
+    [[arms]]    id, host, port, udp_port, source_port, cycle, report_ip, stale_after,
                 force_coordinate, custom = {...}, relay = ["ip:port", ...]
 
 Validation is strict: an unknown key, a string where a number belongs, an address that
@@ -16,7 +16,8 @@ does not parse or a value out of range is an error, never coerced or ignored. Ev
 problem pydantic finds is reported at once, each as a dotted key (``arms[1].udp_port``)
 and what is wrong with it, in one :class:`~gateway.errors.ConfigError` (the validators
 shared with the fleet service are in :mod:`armada.runtime.config`). Checks across
-arms (unique ids and UDP ports) run once every field is valid.
+arms (unique ids and controllers; arms that share a UDP port told apart by their
+source) run once every field is valid.
 """
 
 from __future__ import annotations
@@ -154,8 +155,9 @@ class GatewaySection(Section):
         le=TIMEOUT_RANGE_S[1],
         alias="reply_timeout",
     )
-    #: Worker processes the arms are split over (arms ``i::workers`` each); above 1 the
-    #: process started becomes their supervisor (gateway.supervisor).
+    #: Worker processes the arms are split over (arms ``i::workers`` each, the arms of a
+    #: shared ``udp_port`` in one worker); above 1 the process started becomes their
+    #: supervisor (gateway.supervisor).
     workers: int = Field(default=1, ge=WORKERS_RANGE[0], le=WORKERS_RANGE[1])
     #: The event loop of the processes that receive datagrams (gateway.eventloop).
     event_loop: eventloop.EventLoopChoice = "auto"
@@ -195,7 +197,13 @@ class ArmConfig(Section):
     id: ArmId
     host: Host
     port: int = Field(default=8080, ge=1, le=65535)
+    #: The gateway's UDP port this controller pushes to. Arms may share one (one socket,
+    #: the datagrams told apart by their source: ``host``, and ``source_port`` where
+    #: several of them share an address); 0: a free port of the arm's own.
     udp_port: int = Field(default=8089, ge=0, le=65535)
+    #: The UDP port the controller sends its push from; unset: any. Needed on each of
+    #: the arms that share a ``udp_port`` and a controller address.
+    source_port: int | None = Field(default=None, ge=1, le=65535)
     cycle: int = Field(default=1, ge=1, le=100)
     report_ip: ReportIp = "auto"
     stale_after_s: float = Field(default=0.5, gt=0, le=STALE_AFTER_MAX_S, alias="stale_after")
@@ -364,7 +372,8 @@ def _overlap(host_a: str, host_b: str) -> bool:
 
 
 def _cross_check_arms(arms: Sequence[ArmConfig]) -> list[tuple[Loc, str]]:
-    """Unique arm ids, controllers and UDP ports (0 excepted), no relay into our own port."""
+    """Unique arm ids and controllers, arms sharing a UDP port told apart by their source,
+    no relay into our own port."""
     findings: list[tuple[Loc, str]] = []
     by_id: dict[str, int] = {}
     by_udp_port: dict[int, int] = {}
@@ -387,18 +396,9 @@ def _cross_check_arms(arms: Sequence[ArmConfig]) -> list[tuple[Loc, str]]:
                 (("arms", index, "id"), f"duplicate arm id {arm.id!r} (also arms[{by_id[arm.id]}])")
             )
         by_id.setdefault(arm.id, index)
-        if arm.udp_port == 0:
-            continue
-        if arm.udp_port in by_udp_port:
-            other = by_udp_port[arm.udp_port]
-            findings.append(
-                (
-                    ("arms", index, "udp_port"),
-                    f"UDP port {arm.udp_port} is already used by "
-                    f"arms[{other}] ({arms[other].id!r})",
-                )
-            )
-        by_udp_port.setdefault(arm.udp_port, index)
+        if arm.udp_port:
+            by_udp_port.setdefault(arm.udp_port, index)
+    findings += _cross_check_sources(arms)
     for index, arm in enumerate(arms):
         for relay_index, (host, port) in enumerate(arm.relay):
             if port in by_udp_port and ipaddress.ip_address(host).is_loopback:
@@ -410,6 +410,61 @@ def _cross_check_arms(arms: Sequence[ArmConfig]) -> list[tuple[Loc, str]]:
                         "(the datagrams would loop)",
                     )
                 )
+    return findings
+
+
+def port_groups(arms: Sequence[ArmConfig]) -> list[list[int]]:
+    """The indices of ``arms`` by the socket they push to, in config order: the arms of one
+    ``udp_port`` together (one shared socket), each arm of ``udp_port = 0`` alone."""
+    groups: list[list[int]] = []
+    by_port: dict[int, list[int]] = {}
+    for index, arm in enumerate(arms):
+        if arm.udp_port == 0:
+            groups.append([index])
+        elif arm.udp_port in by_port:
+            by_port[arm.udp_port].append(index)
+        else:
+            by_port[arm.udp_port] = [index]
+            groups.append(by_port[arm.udp_port])
+    return groups
+
+
+def _cross_check_sources(arms: Sequence[ArmConfig]) -> list[tuple[Loc, str]]:
+    """Arms that share a ``udp_port`` and a controller address need distinct source ports
+    (set on each of them): otherwise no datagram could be told to be one arm's."""
+    findings: list[tuple[Loc, str]] = []
+    for group in port_groups(arms):
+        by_host: dict[str, list[int]] = {}
+        for index in group:
+            by_host.setdefault(_same_host(arms[index].host), []).append(index)
+        for indices in by_host.values():
+            if len(indices) < 2:
+                continue
+            seen: dict[int, int] = {}
+            first = indices[0]
+            for index in indices:
+                arm = arms[index]
+                if arm.source_port is None:
+                    findings.append(
+                        (
+                            ("arms", index, "source_port"),
+                            f"arms[{index}] ({arm.id!r}) shares UDP port {arm.udp_port} and "
+                            f"host {arm.host} with arms[{first if index != first else indices[1]}]:"
+                            " set source_port on each (the UDP port its controller sends "
+                            "from) to tell their datagrams apart, or give each its own udp_port",
+                        )
+                    )
+                elif arm.source_port in seen:
+                    other = seen[arm.source_port]
+                    findings.append(
+                        (
+                            ("arms", index, "source_port"),
+                            f"source port {arm.source_port} of {arm.host} on UDP port "
+                            f"{arm.udp_port} is already arms[{other}] ({arms[other].id!r})",
+                        )
+                    )
+                else:
+                    seen[arm.source_port] = index
     return findings
 
 
@@ -439,15 +494,22 @@ def _cross_check_ports(config: GatewayConfig) -> list[tuple[Loc, str]]:
 
 
 def _cross_check_workers(config: GatewayConfig) -> list[tuple[Loc, str]]:
-    """``workers``: each worker needs an arm; N processes cannot listen on one endpoint."""
+    """``workers``: each worker needs an arm (a port's arms are one worker's); N processes
+    cannot listen on one endpoint."""
     workers = config.gateway.workers
     findings: list[tuple[Loc, str]] = []
-    if workers > len(config.arms):
+    groups = len(port_groups(config.arms))
+    if workers > groups:
+        shared = (
+            f" on {groups} UDP port(s) (the arms of a shared port stay in one worker)"
+            if groups < len(config.arms)
+            else ""
+        )
         findings.append(
             (
                 ("gateway", "workers"),
-                f"{workers} workers for {len(config.arms)} arm(s): each worker needs at "
-                "least one arm",
+                f"{workers} workers for {len(config.arms)} arm(s){shared}: each worker needs "
+                "at least one arm",
             )
         )
     if workers > 1 and config.zenoh.listen:

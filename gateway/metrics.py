@@ -35,6 +35,7 @@ from armada.contract.protocol.errors import DECODE_REASONS
 from armada.runtime import exposition
 from armada.runtime.http import MetricsServer, serve_collector
 from gateway.monitor import PUSH_STATES, REASSERT_REASONS, ArmMonitor
+from gateway.receiver import UdpPort
 
 _logger = logging.getLogger(__name__)
 
@@ -311,8 +312,16 @@ class GatewayCollector(Collector):
     an arm by ``(key_prefix, arm)``, as the fleet service's series and alerts do.
     """
 
-    def __init__(self, monitors: Sequence[ArmMonitor], key_prefix: str = "") -> None:
+    def __init__(
+        self,
+        monitors: Sequence[ArmMonitor],
+        key_prefix: str = "",
+        *,
+        ports: Sequence[UdpPort] = (),
+    ) -> None:
         self._monitors = tuple(monitors)
+        #: the shared UDP ports: their datagrams from no arm's source count as rejected
+        self._ports = tuple(p for p in ports if p.shared)
         self._skipped = dict.fromkeys((m.arm_id for m in self._monitors), 0)
         self._labels = {m.arm_id: _ArmLabels(m.arm_id, key_prefix) for m in self._monitors}
         self._rejected_labels: Labels = {"reason": "unknown_source"}
@@ -376,6 +385,7 @@ class GatewayCollector(Collector):
             rows.append(scrape.skipped.row(labels.skipped, self._skipped[arm_id]))
             for samples, sample in rows:
                 samples.append(sample)
+        rejected += sum(port.rejected for port in self._ports)
         samples, sample = scrape.rejected.row(self._rejected_labels, rejected)
         samples.append(sample)
 
@@ -527,10 +537,14 @@ def start_metrics_server(
     port: int,
     web_config: Path | None = None,
     key_prefix: str = "",
+    ports: Sequence[UdpPort] = (),
 ) -> MetricsServer:
     """Serve the monitors' metrics on host:port (0 = a free port); ``MetricsListenError``."""
     server = serve_collector(
-        GatewayCollector(monitors, key_prefix), host=host, port=port, web_config=web_config
+        GatewayCollector(monitors, key_prefix, ports=ports),
+        host=host,
+        port=port,
+        web_config=web_config,
     )
     scheme = "https" if server.tls else "http"
     _logger.info("metrics on %s://%s:%d/metrics", scheme, host, server.port)

@@ -105,6 +105,7 @@ class ArmMonitor:
         stale_after_s: float,
         push_period_s: float,
         sources: set[str] | None = None,
+        source_port: int | None = None,
         clock: Callable[[], float] = time.monotonic,
         wall_clock: Callable[[], float] = time.time,
     ) -> None:
@@ -115,6 +116,9 @@ class ArmMonitor:
         #: source addresses whose datagrams are accepted: ``host`` resolved, plus the
         #: peer address of every TCP link to the controller
         self.sources: set[str] = set() if sources is None else sources
+        #: ``[[arms]] source_port``: the UDP port the controller sends from (None: any)
+        self.source_port = source_port
+        self._sources_listeners: list[Callable[[], None]] = []
         self._clock = clock
         self._wall_clock = wall_clock
         self.latest: ArmState | None = None
@@ -142,9 +146,9 @@ class ArmMonitor:
 
     # --- written by the receiver, once per datagram --------------------------------------
 
-    def accepts(self, source_ip: str) -> bool:
-        """Datagrams from ``source_ip`` belong to this arm."""
-        return source_ip in self.sources
+    def accepts(self, source_ip: str, source_port: int) -> bool:
+        """Datagrams from ``(source_ip, source_port)`` belong to this arm."""
+        return source_ip in self.sources and self.source_port in (None, source_port)
 
     def accept(self, state: ArmState, ts: float) -> bool:
         """Record one decoded datagram read from the socket at ``ts`` (wall clock).
@@ -166,6 +170,19 @@ class ArmMonitor:
         )
 
     # --- written by the push owner ---------------------------------------------------------
+
+    def add_source(self, source_ip: str) -> None:
+        """Accept datagrams from ``source_ip`` too (the peer of a TCP link to the controller);
+        the listeners of ``on_sources_changed`` run when it is new."""
+        if source_ip in self.sources:
+            return
+        self.sources.add(source_ip)
+        for listener in self._sources_listeners:
+            listener()
+
+    def on_sources_changed(self, listener: Callable[[], None]) -> None:
+        """Call ``listener()`` after ``add_source`` added an address (a shared port's routes)."""
+        self._sources_listeners.append(listener)
 
     def set_phase(self, phase: LinkPhase, reason: str) -> None:
         if phase == "asserted" and self.push_state != "stale":

@@ -175,7 +175,7 @@ class PushOwner:
 
     async def _own(self, link: ControllerLink, reassert_reason: ReassertReason | None) -> None:
         monitor = self._monitor
-        monitor.sources.add(link.peer_ip)
+        monitor.add_source(link.peer_ip)
         monitor.set_phase("configuring", f"connected to {self._address}")
         await self._read_info(link)
         self._target = self._request.report_ip

@@ -5,6 +5,9 @@
       |-- ...                                                          ...
       `-- worker wN-1                                                  arms[N-1::N]
 
+(by UDP port: the arms that share a ``udp_port`` are one worker's, and the ports are
+dealt ``i::N``; with a port per arm, that is arms ``i::N``.)
+
 The supervisor opens no Zenoh session: each worker opens its own from the same ``[zenoh]``
 section and publishes its arms' keys as a single gateway does (every key is per arm, so
 the merged view on Zenoh needs nothing more; ``[zenoh] listen`` is refused with workers,
@@ -52,7 +55,7 @@ from prometheus_client.registry import Collector
 
 from armada.runtime.errors import ServiceError
 from armada.runtime.http import MetricsServer, serve_collector
-from gateway.config import GatewayConfig
+from gateway.config import GatewayConfig, port_groups
 from gateway.control import Collect, Families, Hello, Message, Ready, read_frame, write_frame
 from gateway.errors import ChannelClosedError, ConfigError, ControlChannelError, GatewayError
 from gateway.merge import ExportedFamily, FamilyMerger
@@ -84,13 +87,15 @@ class SupervisorPolicy:
 
 
 def worker_config(config: GatewayConfig, index: int) -> GatewayConfig:
-    """Worker ``index``'s share: arms ``index::workers``, recording in ``<dir>/w<index>``."""
+    """Worker ``index``'s share: the UDP ports ``index::workers`` (``port_groups``: one arm
+    each, or the arms that share a ``udp_port``) with their arms, in config order (with a
+    port per arm: arms ``index::workers``); recording in ``<dir>/w<index>``."""
     recording = config.recording
     if recording.dir is not None:
         recording = recording.model_copy(update={"dir": recording.dir / f"w{index}"})
-    return config.model_copy(
-        update={"arms": config.arms[index :: config.gateway.workers], "recording": recording}
-    )
+    groups = port_groups(config.arms)[index :: config.gateway.workers]
+    arms = [config.arms[i] for i in sorted(i for group in groups for i in group)]
+    return config.model_copy(update={"arms": arms, "recording": recording})
 
 
 class WorkerChannel:

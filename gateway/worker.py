@@ -104,5 +104,6 @@ class WorkerControl:
             self._collector = GatewayCollector(
                 [a.monitor for a in self._gateway.arms.values()],
                 self._gateway.config.zenoh.key_prefix,
+                ports=self._gateway.ports,
             )
         return export_families(self._collector)

@@ -24,6 +24,7 @@ from gateway.config import (
     parse_config,
 )
 from gateway.errors import ConfigError, GatewayError
+from gateway.supervisor import worker_config
 from tests.support.paths import REPO
 
 EXAMPLE = REPO / "config" / "gateway.example.toml"
@@ -79,7 +80,10 @@ def test_example_config_shows_every_key() -> None:
     assert set(data["metrics"]) == _toml_keys(MetricsConfig)
     assert set(data["recording"]) == _toml_keys(RecordingConfig)
     assert set(data["history"]) == _toml_keys(HistoryConfig)
-    assert set(data["arms"][0]) == _toml_keys(ArmConfig)
+    # source_port has no value that means "any" in TOML: the example shows it commented
+    # out (set, it would refuse the datagrams of a controller sending from another port)
+    assert set(data["arms"][0]) | {"source_port"} == _toml_keys(ArmConfig)
+    assert "# Example: source_port = " in EXAMPLE.read_text(encoding="utf-8")
 
 
 def test_demo_config_loads() -> None:
@@ -283,11 +287,24 @@ ERROR_CASES: list[tuple[str, str, str, str]] = [
         "duplicate arm id 'arm1' (also arms[0])",
     ),
     (
-        "shared udp port",
+        "shared udp port, one host, no source ports",
         f"{ARM}udp_port = 9000\n{ARM2}udp_port = 9000\n",
-        "arms[1].udp_port",
-        "UDP port 9000 is already used by arms[0] ('arm1')",
+        "arms[1].source_port",
+        "shares UDP port 9000 and host 127.0.0.1 with arms[0]: set source_port on each",
     ),
+    (
+        "shared udp port, one host, one source port",
+        f"{ARM}udp_port = 9000\nsource_port = 5001\n{ARM2}udp_port = 9000\n",
+        "arms[1].source_port",
+        "set source_port on each",
+    ),
+    (
+        "shared udp port, one host, one source port twice",
+        f"{ARM}udp_port = 9000\nsource_port = 5001\n{ARM2}udp_port = 9000\nsource_port = 5001\n",
+        "arms[1].source_port",
+        "source port 5001 of 127.0.0.1 on UDP port 9000 is already arms[0] ('arm1')",
+    ),
+    ("source port 0", f"{ARM}source_port = 0\n", "arms[0].source_port", "greater than"),
     ("zenoh router", f'[zenoh]\nmode = "router"\n{ARM}', "zenoh.mode", "'peer' or 'client'"),
     (
         "client without connect",
@@ -577,3 +594,38 @@ def test_listen_ports_that_do_not_clash_load(tmp_path: Path) -> None:
         f'[zenoh]\nlisten = ["tcp/127.0.0.1:0", "udp/127.0.0.1:9108", "tcp/127.0.0.2:9108"]\n{ARM}'
     )
     assert len(load_config(write(tmp_path, text)).zenoh.listen) == 3
+
+
+def test_arms_share_a_udp_port_told_apart_by_host_or_source_port(tmp_path: Path) -> None:
+    def arm(name: str, host: str, port: int, source: str = "") -> str:
+        return f'[[arms]]\nid = "{name}"\nhost = "{host}"\nport = {port}\nudp_port = 9000\n{source}'
+
+    others = (
+        arm("b", "127.0.0.2", 8080)  # its own address: told apart by it
+        + arm("c", "127.0.0.1", 8081, "source_port = 5001\n")  # behind a's address ...
+        + arm("d", "127.0.0.1", 8082, "source_port = 5002\n")
+    )
+    error = load_error(write(tmp_path, arm("a", "127.0.0.1", 8080) + others))
+    # ... so a must name its source port too
+    assert [p.key for p in error.problems] == ["arms[0].source_port"]
+    fixed = arm("a", "127.0.0.1", 8080, "source_port = 5000\n") + others
+    config = load_config(write(tmp_path, fixed))
+    assert [(a.udp_port, a.source_port) for a in config.arms] == [
+        (9000, 5000),
+        (9000, None),
+        (9000, 5001),
+        (9000, 5002),
+    ]
+
+
+def test_workers_keep_the_arms_of_a_shared_port_together(tmp_path: Path) -> None:
+    arms = "".join(
+        f'[[arms]]\nid = "a{i}"\nhost = "127.0.0.{i + 1}"\nudp_port = {port}\n'
+        for i, port in enumerate([9000, 9001, 9000, 0, 9001])
+    )
+    config = load_config(write(tmp_path, f"[gateway]\nworkers = 3\n{arms}"))
+    shares = [[a.id for a in worker_config(config, i).arms] for i in range(3)]
+    assert shares == [["a0", "a2"], ["a1", "a4"], ["a3"]]
+    error = load_error(write(tmp_path, f"[gateway]\nworkers = 4\n{arms}"))
+    problem = problem_at(error, "gateway.workers").problem
+    assert "4 workers for 5 arm(s) on 3 UDP port(s)" in problem

@@ -666,7 +666,16 @@ BAD_CONFIGS = [
     _gateway('[zenohh]\nmode = "peer"\n' + A1, "zenohh", UNKNOWN),
     _gateway(A1 + "custom = { wings = true }\n", "arms[0].custom.wings", UNKNOWN),
     _gateway(A1 + A2.replace('"a2"', '"a1"'), "arms[1].id", DUPLICATE),
-    _gateway(A1 + A2.replace("8090", "8089"), "arms[1].udp_port", DUPLICATE),
+    _gateway(  # one UDP port and one address: the arms need distinct source ports
+        A1
+        + "source_port = 5001\n"
+        + A2.replace("8090", "8089")
+        .replace("127.0.0.2", "127.0.0.1")
+        .replace("port = 8080", "port = 8081")
+        + "source_port = 5001\n",
+        "arms[1].source_port",
+        DUPLICATE,
+    ),
     _gateway(A1 + A2.replace("127.0.0.2", "127.0.0.1"), "arms[1].host", DUPLICATE),
     _gateway(A1 + 'relay = ["127.0.0.1:9000", "127.0.0.1:9000"]\n', "arms[0].relay[1]", DUPLICATE),
     _gateway(A1 + "cycle = 0\n", "arms[0].cycle", IMPOSSIBLE),
