@@ -1,7 +1,12 @@
 """Benchmark role: the gateway, on a config built from the arguments.
 
     .venv/bin/python benchmarks/gateway_run.py --listen tcp/127.0.0.1:P \
-        --tcp-ports 1,2 --udp-ports 3,4 [--express] [--event-loop auto|uvloop|asyncio]
+        --tcp-ports 1,2 --udp-ports 3,4 [--source-ports 5,6] [--express] \
+        [--event-loop auto|uvloop|asyncio]
+
+``--udp-ports`` may name one port for every arm (``3,3``): the arms then share one
+socket, told apart by ``--source-ports`` (each arm's ``[[arms]] source_port``, the port
+its simulated controller pushes from; they are all on 127.0.0.1).
 
 Runs ``gateway.app.Gateway`` on this process's event loop exactly as ``armada gateway``
 does (its Zenoh peer listening on ``--listen``, or a client of the router at ``--router``,
@@ -38,6 +43,9 @@ def build_config(args: argparse.Namespace) -> GatewayConfig:
             zip(args.tcp_ports, args.udp_ports, strict=True)
         )
     ]
+    if args.source_ports:
+        for arm, source_port in zip(arms, args.source_ports, strict=True):
+            arm["source_port"] = source_port
     return parse_config(
         {
             "gateway": {"id": "bench", "event_loop": args.event_loop},
@@ -92,6 +100,12 @@ def main() -> int:
     where.add_argument("--router", help="the gateway as a Zenoh client of this router")
     parser.add_argument("--tcp-ports", type=parse_int_list, required=True)
     parser.add_argument("--udp-ports", type=parse_int_list, required=True)
+    parser.add_argument(
+        "--source-ports",
+        type=parse_int_list,
+        default=[],
+        help="each arm's [[arms]] source_port (arms that share a --udp-ports port)",
+    )
     parser.add_argument("--express", action="store_true", help="[zenoh] express = true")
     parser.add_argument("--no-history", action="store_true", help="[history] enabled = false")
     parser.add_argument(

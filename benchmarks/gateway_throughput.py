@@ -81,7 +81,19 @@ __all__ = ["Sim", "cpu_seconds", "free_ports", "machine_ticks", "percentile", "r
 #: (the history's cost: alternate the two, e.g. ``--targets gateway-joints,
 #: gateway-joints-nohistory,gateway-joints,gateway-joints-nohistory --warmup 32``, so that
 #: the history is full, 30 s, before the window).
-TARGETS = ("floor", "gateway-all", "gateway-joints", "gateway-express", "gateway-joints-nohistory")
+#: ``gateway-joints-shared`` / ``gateway-all-shared``: as ``gateway-joints`` /
+#: ``gateway-all`` with every arm on one ``udp_port`` (one socket, the arms told apart by
+#: the port their controller sends from, ``[[arms]] source_port``); alternate them with
+#: the socket-per-arm targets (issue 24, "One socket for many arms").
+TARGETS = (
+    "floor",
+    "gateway-all",
+    "gateway-joints",
+    "gateway-express",
+    "gateway-joints-nohistory",
+    "gateway-joints-shared",
+    "gateway-all-shared",
+)
 DEFAULT_TARGETS = "floor,gateway-all,gateway-joints"
 ARMADA = Path(PYTHON).with_name("armada")
 #: ``--doc`` replaces what is between ``<!-- NAME:begin -->`` and ``<!-- NAME:end -->``,
@@ -184,7 +196,9 @@ class Case:
         self.arms = arms
         self.args = args
         self.workdir = workdir
-        self.udp_ports = free_ports(socket.SOCK_DGRAM, arms)
+        #: every arm on one port for the ``-shared`` targets
+        self.shared = target.endswith("-shared")
+        self.udp_ports = free_ports(socket.SOCK_DGRAM, 1 if self.shared else arms)
         self.zenoh = tcp_endpoint(free_ports(socket.SOCK_STREAM, 1)[0])
         self.sim: Sim | None = None
         self.children: list[Child] = []
@@ -198,7 +212,10 @@ class Case:
     def start(self) -> None:
         self.sim = Sim(self.arms, self.args.model, self._log("sender"), self.args.phases)
         ports = ["--tcp-ports", ",".join(map(str, self.sim.tcp_ports))]
-        ports += ["--udp-ports", ",".join(map(str, self.udp_ports))]
+        udp_ports = self.udp_ports * self.arms if self.shared else self.udp_ports
+        ports += ["--udp-ports", ",".join(map(str, udp_ports))]
+        if self.shared:
+            ports += ["--source-ports", ",".join(map(str, self.sim.udp_source_ports))]
         routed = self.zenoh_mode == "router"
         if routed:
             self.router = start_router(self.zenoh, self._log("router"))
@@ -220,7 +237,7 @@ class Case:
             )
         self.children.append(target)
         self.metrics_port = target.reply(STARTUP_TIMEOUT_S).get("metrics_port")
-        which = "all" if self.target == "gateway-all" else "joints"
+        which = "all" if self.target.startswith("gateway-all") else "joints"
         subscriber = Child.role(
             "subscriber",
             "--connect",

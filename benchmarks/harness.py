@@ -537,6 +537,8 @@ class Sim:
         )
         ready = self._child.reply(STARTUP_TIMEOUT_S)
         self.tcp_ports: list[int] = list(ready["tcp_ports"])
+        #: the UDP port each arm pushes from (all on ``HOST``)
+        self.udp_source_ports: list[int] = list(ready["udp_source_ports"])
         self._control = socket.create_connection((HOST, int(ready["control_port"])), timeout=10)
         self._reader = self._control.makefile("rb")
 

@@ -4,9 +4,10 @@
 
 Each controller answers TCP commands on an ephemeral port of 127.0.0.1 and pushes nothing
 until a ``set_realtime_push`` names a target. Prints one JSON line once listening,
-``{"tcp_ports": [...], "control_port": P}``, then runs until stdin closes, ``quit`` or
-SIGTERM. The control channel (``simulator.control``) gives exact per-arm send counters
-and stops the push.
+``{"tcp_ports": [...], "udp_source_ports": [...], "control_port": P}`` (the UDP port each
+arm pushes from: a gateway whose arms share one port tells them apart by it), then runs
+until stdin closes, ``quit`` or SIGTERM. The control channel (``simulator.control``)
+gives exact per-arm send counters and stops the push.
 
 Every arm records the wall-clock time of each datagram it sends
 (``ArmController.send_times``): the send time of the datagram a target numbered ``seq``
@@ -44,9 +45,19 @@ async def serve(arms: int, model: str, phases: int) -> None:
             arm.send_times = array("d")
         loop.add_reader(sys.stdin.fileno(), lambda: _on_stdin(stopping, sim.arms))
         print_json(
-            {"tcp_ports": [arm.tcp_port for arm in sim.arms], "control_port": sim.control.port}
+            {
+                "tcp_ports": [arm.tcp_port for arm in sim.arms],
+                "udp_source_ports": [_source_port(arm) for arm in sim.arms],
+                "control_port": sim.control.port,
+            }
         )
         await stopping.wait()
+
+
+def _source_port(arm: ArmController) -> int:
+    assert arm.udp is not None  # bound while the simulator runs
+    port: int = arm.udp.getsockname()[1]
+    return port
 
 
 def _on_stdin(stopping: asyncio.Event, arms: list[ArmController]) -> None:
