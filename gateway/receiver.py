@@ -29,8 +29,11 @@ loop callback once the receive is done.
 The socket is non-blocking and registered with the event loop's selector; each time it
 is readable the port drains up to ``MAX_BATCH`` datagrams (asyncio's datagram
 transport reads one per wake-up, which costs a selector round per datagram). With many
-arms on one port a wake-up reads the datagrams of many arms: one selector round per
-batch, where one socket per arm costs one per datagram when the arms push in phase. The
+arms on one port a wake-up reads the datagrams of many arms, up to ``MAX_BATCH`` per
+arm (at most ``MAX_SHARED_BATCH`` datagrams, ``MAX_SHARED_BATCH_BYTES`` held): one
+selector round per batch, where one socket per arm costs one per datagram when the arms
+push in phase. Past one datagram per arm (the loop fell behind) a shared port hands each
+arm its datagrams in a run, as separate sockets do (``UdpPort._read_shared``). The
 path stays thin: no awaits, no logging per datagram, no tasks. A refused datagram is
 counted (per reason) and kept in a small ring for ``--debug`` dumps.
 """
@@ -63,6 +66,12 @@ MAX_RECEIVE_BUFFER_BYTES = 64 * RECEIVE_BUFFER_BYTES
 #: Datagrams read per wake-up at most, so one busy socket cannot starve the others nor
 #: the loop's other work (push owners, the freshness and periodic loops).
 MAX_BATCH = 64
+#: A shared port reads up to ``MAX_BATCH`` per arm a wake-up (what as many sockets of one
+#: arm each would), at most this many datagrams ...
+MAX_SHARED_BATCH = 4096
+#: ... and, of those it holds to hand on in runs (``UdpPort._read_shared``), at most this
+#: many bytes (4096 datagrams of 1.7 KB are 7 MB; of 64 KB, a flood's, 256 MB).
+MAX_SHARED_BATCH_BYTES = 8 * 1024 * 1024
 _MAX_DATAGRAM = 65536
 #: Linux's SO_RCVBUFFORCE (asm-generic/socket.h), which Python's socket module lacks.
 _SO_RCVBUFFORCE: int | None = 33 if sys.platform == "linux" else None
@@ -185,8 +194,9 @@ class UdpPort:
         self.receive_buffer = 0
         self._sock: socket.socket | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
-        #: datagrams to read at the next wake-up (adapts to how many are queued)
+        #: datagrams to read at the next wake-up (adapts to how many are queued), at most
         self._batch = 1
+        self._max_batch = min(MAX_BATCH * len(self.receivers), MAX_SHARED_BATCH)
         #: every read lands here and is copied out at its own size: ``recvfrom(65536)``
         #: allocates 64 KiB per datagram and shrinks it in place, and the history keeps a
         #: second of them alive per arm, pinning the rest of each block in the heap
@@ -299,10 +309,12 @@ class UdpPort:
         us again if more came."""
         sock = self._sock
         assert sock is not None
-        buffer = self._buffer
         limit = self._batch
-        shared = self.shared
-        only = self.receivers[0]
+        if self.shared:
+            self._read_shared(sock, limit)
+            return
+        buffer = self._buffer
+        receiver = self.receivers[0]
         for count in range(limit):
             try:
                 size, addr = sock.recvfrom_into(buffer)
@@ -313,16 +325,57 @@ class UdpPort:
             except OSError:  # ICMP errors of relay sends surface here (ECONNREFUSED)
                 self._relay_error()
                 continue
-            ts = time.time()
-            if not shared:
-                only.datagram_received(data, addr, ts)
+            receiver.datagram_received(data, addr, time.time())
+        self._batch = min(2 * limit, MAX_BATCH)
+
+    def _read_shared(self, sock: socket.socket, limit: int) -> None:
+        """As ``_on_readable``, each datagram to the arm it comes from, up to
+        ``MAX_BATCH`` per arm. The first datagram per arm's worth of a wake-up is handed on
+        as it is read; past that the loop fell behind, and the rest are handed on after the
+        read, each arm's in a row, in their order. A socket per arm that fell behind gives
+        each arm a run of datagrams at a time, and a run costs less a datagram than the
+        arms interleaved (each arm's objects stay in the CPU's caches): without the runs, a
+        shared port that fell behind stayed behind at a load that separate sockets caught
+        up from (docs/benchmarks.md, "One socket for many arms")."""
+        buffer = self._buffer
+        route = self._route
+        arms = len(self.receivers)
+        runs: dict[ArmReceiver, list[tuple[bytes, tuple[str, int], float]]] | None = None
+        held = 0
+        for count in range(limit):
+            try:
+                size, addr = sock.recvfrom_into(buffer)
+            except (BlockingIOError, InterruptedError):
+                self._batch = max(1, count)
+                break
+            except OSError:  # ICMP errors of relay sends surface here (ECONNREFUSED)
+                self._relay_error()
                 continue
-            receiver = self._route(addr)
+            ts = time.time()
+            receiver = route(addr)
             if receiver is None:
                 self.rejected += 1
-            else:
+                continue
+            data = buffer[:size].tobytes()
+            if count < arms:
                 receiver.datagram_received(data, addr, ts)
-        self._batch = min(2 * limit, MAX_BATCH)
+                continue
+            if runs is None:
+                runs = {}
+            run = runs.get(receiver)
+            if run is None:
+                runs[receiver] = [(data, addr, ts)]
+            else:
+                run.append((data, addr, ts))
+            held += size
+            if held >= MAX_SHARED_BATCH_BYTES:  # the rest stays queued for the next wake-up
+                break
+        else:
+            self._batch = min(2 * limit, self._max_batch)
+        if runs is not None:
+            for receiver, run in runs.items():
+                for data, addr, ts in run:
+                    receiver.datagram_received(data, addr, ts)
 
     def _relay_error(self) -> None:
         """An ICMP error of a relay send: the socket does not say whose, so the first arm

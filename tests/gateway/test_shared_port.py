@@ -4,6 +4,8 @@ address). Real sockets, simulated controllers and Zenoh sessions on 127.0.0.1/8.
 
 from __future__ import annotations
 
+import asyncio
+import itertools
 import socket
 import time
 import urllib.request
@@ -13,12 +15,15 @@ from typing import Any
 
 import pytest
 
-from armada.contract.protocol import decode_datagram
+from armada.contract.protocol import ArmState, decode_datagram
 from gateway.app import Gateway, GatewayThread
 from gateway.errors import GatewayError
+from gateway.monitor import ArmMonitor
 from gateway.push import PushPolicy
+from gateway.receiver import ArmReceiver, UdpPort
 from simulator import ArmSpec, SimulatorThread
 from simulator.controller import ArmController
+from tests.support.datagrams import fixture_bytes
 from tests.support.gateway import Collector, free_tcp_port, gateway_config, zenoh_client
 from tests.support.waiting import wait_until
 
@@ -207,3 +212,64 @@ def test_two_arms_that_resolve_to_one_address_on_a_port_are_refused_at_start() -
     thread = GatewayThread(config, policy=FAST)
     with pytest.raises(GatewayError, match=r"a1, a2 .* 127\.0\.0\.1.* source_port"):
         thread.__enter__()
+
+
+class Handed:
+    """Where a receiver hands its arm's datagrams on (the publisher's place): each one's
+    ``(arm, seq)``, in the order handed, into a log shared by the arms."""
+
+    def __init__(self, arm_id: str, log: list[tuple[str, int]]) -> None:
+        self.arm_id, self.log = arm_id, log
+
+    def publish_datagram(self, state: ArmState, ts: float, seq: int) -> None:
+        self.log.append((self.arm_id, seq))
+
+
+async def drain_a_deep_queue(arms: int, each: int) -> list[tuple[str, int]]:
+    """``each`` datagrams per arm queued on a shared port, the arms interleaved, before the
+    loop reads any (a loop that fell behind); what the receivers handed on."""
+    log: list[tuple[str, int]] = []
+    senders = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(arms)]
+    for sender in senders:
+        sender.bind(("127.0.0.1", 0))
+    receivers = [
+        ArmReceiver(
+            monitor=ArmMonitor(
+                arm_id=f"a{i + 1}",
+                host="127.0.0.1",
+                stale_after_s=0.5,
+                push_period_s=0.005,
+                sources={"127.0.0.1"},
+                source_port=sender.getsockname()[1],
+            ),
+            sink=Handed(f"a{i + 1}", log),
+            relays=[],
+        )
+        for i, sender in enumerate(senders)
+    ]
+    port = UdpPort(receivers)
+    bound = port.open(bind_host="127.0.0.1", port=0)
+    datagram = fixture_bytes("legacy-7dof.json")
+    try:
+        for _ in range(each):
+            for sender in senders:
+                sender.sendto(datagram, ("127.0.0.1", bound))
+        deadline = time.monotonic() + 10
+        while len(log) < arms * each and time.monotonic() < deadline:
+            await asyncio.sleep(0.01)
+    finally:
+        port.close()
+        for sender in senders:
+            sender.close()
+    return log
+
+
+def test_a_shared_port_behind_hands_each_arm_its_datagrams_in_order_in_runs() -> None:
+    arms, each = 3, 100
+    log = asyncio.run(drain_a_deep_queue(arms, each))
+    assert len(log) == arms * each
+    for i in range(arms):  # every datagram, each arm's in its order
+        assert [seq for arm, seq in log if arm == f"a{i + 1}"] == list(range(1, each + 1))
+    # read interleaved, handed on in runs: an arm after another 299 times read as queued
+    changes = sum(a != b for (a, _), (b, _) in itertools.pairwise(log))
+    assert changes < 60, changes
