@@ -358,7 +358,10 @@ class UdpPort:
                 continue
             data = buffer[:size].tobytes()
             if count < arms:
-                receiver.datagram_received(data, addr, ts)
+                try:
+                    receiver.datagram_received(data, addr, ts)
+                except Exception as exc:  # a fault of one arm's path: the others' go on
+                    self._run_failed(receiver, exc)
                 continue
             if runs is None:
                 runs = {}
@@ -374,8 +377,22 @@ class UdpPort:
             self._batch = min(2 * limit, self._max_batch)
         if runs is not None:
             for receiver, run in runs.items():
-                for data, addr, ts in run:
-                    receiver.datagram_received(data, addr, ts)
+                try:
+                    for data, addr, ts in run:
+                        receiver.datagram_received(data, addr, ts)
+                except Exception as exc:  # a fault of one arm's path: the others' runs go on
+                    self._run_failed(receiver, exc)
+
+    def _run_failed(self, receiver: ArmReceiver, exc: Exception) -> None:
+        """What the loop does with an exception out of a reader (logged by its handler),
+        without ending the batch of the other arms on the port."""
+        assert self._loop is not None
+        self._loop.call_exception_handler(
+            {
+                "message": f"arm {receiver.monitor.arm_id}: handing on a datagram",
+                "exception": exc,
+            }
+        )
 
     def _relay_error(self) -> None:
         """An ICMP error of a relay send: the socket does not say whose, so the first arm

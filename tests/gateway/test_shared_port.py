@@ -225,10 +225,22 @@ class Handed:
         self.log.append((self.arm_id, seq))
 
 
-async def drain_a_deep_queue(arms: int, each: int) -> list[tuple[str, int]]:
+class BrokenHistory:
+    """A history whose append fails: a fault in one arm's path that no datagram can make."""
+
+    def append(self, ts: float, data: bytes, seq: int) -> None:
+        raise RuntimeError("broken history")
+
+
+async def drain_a_deep_queue(
+    arms: int, each: int, broken: int | None = None
+) -> list[tuple[str, int]]:
     """``each`` datagrams per arm queued on a shared port, the arms interleaved, before the
-    loop reads any (a loop that fell behind); what the receivers handed on."""
+    loop reads any (a loop that fell behind); what the receivers handed on. Arm index
+    ``broken`` (if any) fails in its history append after its state is accepted."""
     log: list[tuple[str, int]] = []
+    errors: list[dict[str, Any]] = []
+    asyncio.get_running_loop().set_exception_handler(lambda _loop, context: errors.append(context))
     senders = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(arms)]
     for sender in senders:
         sender.bind(("127.0.0.1", 0))
@@ -244,6 +256,7 @@ async def drain_a_deep_queue(arms: int, each: int) -> list[tuple[str, int]]:
             ),
             sink=Handed(f"a{i + 1}", log),
             relays=[],
+            history=BrokenHistory() if i == broken else None,
         )
         for i, sender in enumerate(senders)
     ]
@@ -254,9 +267,13 @@ async def drain_a_deep_queue(arms: int, each: int) -> list[tuple[str, int]]:
         for _ in range(each):
             for sender in senders:
                 sender.sendto(datagram, ("127.0.0.1", bound))
+        wanted = arms * each if broken is None else (arms - 1) * each
         deadline = time.monotonic() + 10
-        while len(log) < arms * each and time.monotonic() < deadline:
+        while len(log) < wanted and time.monotonic() < deadline:
             await asyncio.sleep(0.01)
+        await asyncio.sleep(0.1 if broken is not None else 0)
+        if broken is not None:
+            assert errors and all("broken history" in str(e["exception"]) for e in errors)
     finally:
         port.close()
         for sender in senders:
@@ -273,3 +290,10 @@ def test_a_shared_port_behind_hands_each_arm_its_datagrams_in_order_in_runs() ->
     # read interleaved, handed on in runs: an arm after another 299 times read as queued
     changes = sum(a != b for (a, _), (b, _) in itertools.pairwise(log))
     assert changes < 60, changes
+
+
+def test_a_fault_in_one_arms_path_leaves_the_other_arms_runs_whole() -> None:
+    log = asyncio.run(drain_a_deep_queue(3, 100, broken=0))
+    for arm in ("a2", "a3"):  # every datagram of the others, in order
+        assert [seq for a, seq in log if a == arm] == list(range(1, 101))
+    assert not any(a == "a1" for a, _ in log)  # a1 failed before its publish each time
