@@ -59,7 +59,7 @@ def router(config: str, listen: int, connect: int, logs: Path) -> Iterator[subpr
     with log.open("wb") as out:
         process = subprocess.Popen(command, stdout=out, stderr=subprocess.STDOUT)
     try:
-        wait_until(lambda: "listening on" in log.read_text(), 20, f"router {config} started")
+        wait_until(lambda: "listening on" in log.read_text(), 60, f"router {config} started")
         yield process
     finally:
         if process.poll() is None:

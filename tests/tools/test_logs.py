@@ -81,5 +81,8 @@ def test_a_stderr_that_does_not_drain_never_blocks_the_caller_and_the_loss_is_sa
     text = stream.getvalue()
     kept = re.findall(r"record (\d+)", text)
     assert len(kept) == 100 - dropped and kept == sorted(kept, key=int)
-    assert f"WARNING armada.runtime.logs: {dropped} log record(s) dropped" in text
+    # said once per return of room: once, or twice when the log thread took its first
+    # record only after the queue had filled (room for one more, then full again)
+    said = re.findall(r"WARNING armada\.runtime\.logs: (\d+) log record\(s\) dropped", text)
+    assert 1 <= len(said) <= 2 and sum(map(int, said)) == dropped
     assert "armada.test: after" in text

@@ -74,13 +74,14 @@ def test_watch_shows_a_running_gateway_and_published_alarms(tmp_path: Path) -> N
             wait_until(lambda: gateway.arms["a1"].monitor.push_state == "streaming", what="a1")
             sim.inject(0, "arm_err", code=0x100D)
             proc = subprocess.Popen(
-                [*ARMADA, "watch", "--connect", f"tcp/127.0.0.1:{zenoh_port}", "--duration", "4"],
+                [*ARMADA, "watch", "--connect", f"tcp/127.0.0.1:{zenoh_port}", "--duration", "6"],
                 stdout=subprocess.PIPE,
                 stderr=subprocess.PIPE,
                 text=True,
             )
             publisher = session.declare_publisher(keys.fleet_alarm_key("a1", "arm_error"))
-            time.sleep(2.0)  # the view is subscribed by now (it starts in well under 2 s)
+            # the view subscribed (a sleep of 2 s was too short beside the parallel suite)
+            wait_until(lambda: publisher.matching_status.matching, 8, "watch subscribed")
             publisher.put(alarm().encode())
             out, err = proc.communicate(timeout=20)
             publisher.undeclare()
