@@ -20,6 +20,11 @@ a receiver that notifies no one), so that its CPU is that of a complete service
 
 Latency of one new error code, from the datagram that carries it:
 
+* **t_send** (the first column): the simulator's send time of that datagram (its send log,
+  ``harness.SendTimes``), found by the errors sample's ``seq`` (the gateway's count of the
+  arm's datagrams) on the arms whose every datagram the gateway accepted (checked at the
+  end of the case against ``armada_udp_datagrams_total``, the push stopped): what an
+  operator waits for, from the controller's send to the event, socket queues included.
 * **t0**: the gateway's receive stamp (``ts``) of the first ``arm/<id>/errors`` sample that
   carries the code (``errors`` is published at once on a change, so that sample comes from
   the first datagram with the code). Loopback transit and kernel-queue time before the
@@ -77,9 +82,11 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import math
 import os
 import queue
 import random
+import re
 import shutil
 import socket
 import subprocess
@@ -87,6 +94,7 @@ import sys
 import tempfile
 import threading
 import time
+import urllib.request
 from collections.abc import Iterator, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -97,8 +105,11 @@ from harness import (
     STARTUP_TIMEOUT_S,
     Proc,
     Prometheus,
+    SendTimes,
     Sim,
     alertmanager_command,
+    arm_id,
+    arm_index,
     cpu_seconds,
     free_ports,
     machine_pct,
@@ -188,6 +199,9 @@ class Seen:
     """First sightings, keyed by (arm, code); callbacks only queue, one thread files them."""
 
     first_errors_ts: dict[tuple[str, int], float] = field(default_factory=dict)
+    #: that sample's ``seq``: the gateway's count of the arm's datagrams, which pairs with
+    #: the simulator's send log where the gateway read every datagram sent
+    first_errors_seq: dict[tuple[str, int], int] = field(default_factory=dict)
     #: when this script received that first errors sample
     first_errors_rx: dict[tuple[str, int], float] = field(default_factory=dict)
     raised_at_rx: dict[tuple[str, int], float] = field(default_factory=dict)
@@ -257,6 +271,7 @@ class Watcher:
                             key = (errors.arm, entry.code)
                             if key not in self.seen.first_errors_ts:
                                 self.seen.first_errors_ts[key] = errors.ts
+                                self.seen.first_errors_seq[key] = errors.seq
                                 self.seen.first_errors_rx[key] = rx
                     continue
                 event = payloads.AlarmEvent.decode(body)
@@ -293,6 +308,24 @@ class Watcher:
     def raised_rx(self, key: tuple[str, int]) -> float | None:
         with self.lock:
             return self.seen.raised_at_rx.get(key)
+
+    def from_send_s(
+        self, key: tuple[str, int], send_times: SendTimes, paired: set[int]
+    ) -> float | None:
+        """From the controller's send of the first datagram with the code to the raised
+        event here (None: the arm is not paired, or the send is not in the log)."""
+        with self.lock:
+            seq = self.seen.first_errors_seq.get(key)
+            rx = self.seen.raised_at_rx.get(key)
+        arm = arm_index(key[0])
+        if (
+            seq is None
+            or rx is None
+            or arm not in paired
+            or not 0 < seq <= len(send_times.arms[arm])
+        ):
+            return None
+        return rx - send_times.arms[arm][seq - 1]
 
     def t0(self, key: tuple[str, int]) -> float | None:
         with self.lock:
@@ -336,12 +369,17 @@ class FleetPhase:
     missing: int
     #: codes replaced by the next one before a datagram carried them (a starved simulator)
     never_on_stream: int
+    keys: list[tuple[str, int]] = field(default_factory=list)
 
 
 @dataclass
 class Result:
     arms: int
     fleet_ms: list[float]
+    #: the fleet phase from the controller's send (the simulator's log, paired by seq)
+    fleet_from_send_ms: list[float]
+    #: arms whose every datagram the gateway read (their seq pairs with the send log)
+    arms_paired: int
     fleet_from_inject_ms: list[float]
     #: the gateway's errors sample as this script (a peer of the fleet service) gets it
     fleet_errors_ms: list[float]
@@ -387,6 +425,7 @@ class Case:
     def start(self) -> tuple[str, Prometheus]:
         udp_ports = free_ports(socket.SOCK_DGRAM, self.arms)
         router_port, gateway_metrics, fleet_metrics, am_port = free_ports(socket.SOCK_STREAM, 4)
+        self.gateway_metrics = gateway_metrics
         router = f"tcp/{_HOST}:{router_port}"
         alertmanager = None
         if self.args.alertmanager:
@@ -483,9 +522,13 @@ class Case:
         rule_ms, rule_fleet_ms, rule_missing = self._rule_phase(watcher, prometheus)
         for proc in self.procs:
             proc.check_alive()
+        send_times, paired = self._send_log()
+        from_send = [watcher.from_send_s(key, send_times, paired) for key in fleet.keys]
         return Result(
             arms=self.arms,
             fleet_ms=fleet.ms,
+            fleet_from_send_ms=[v * 1e3 for v in from_send if v is not None],
+            arms_paired=len(paired),
             fleet_from_inject_ms=fleet.from_inject_ms,
             fleet_errors_ms=fleet.errors_ms,
             fleet_in_ms=fleet.in_ms,
@@ -504,6 +547,25 @@ class Case:
             fleet_rss_mb=rss_mb(fleet_pid),
             clients_busy_pct=alarming.pct(quiet, "clients_s"),
         )
+
+    def _send_log(self) -> tuple[SendTimes, set[int]]:
+        """The simulator's send times, and the arms whose every datagram the gateway
+        accepted (``armada_udp_datagrams_total`` equal to the sends, once the push is
+        stopped): on those, the gateway's ``seq`` n is the n-th datagram sent. Last in a
+        case: the arms go silent."""
+        assert self.sim is not None
+        self.sim.stop_push()
+        time.sleep(0.5)  # the last datagrams read
+        sent = self.sim.sent()
+        url = f"http://{_HOST}:{self.gateway_metrics}/metrics"
+        with urllib.request.urlopen(url, timeout=10) as reply:
+            text = reply.read().decode()
+        accepted = {
+            m[1]: float(m[2])
+            for m in re.finditer(r'^armada_udp_datagrams_total\{arm="([^"]+)"\} (\S+)$', text, re.M)
+        }
+        paired = {i for i, n in enumerate(sent) if accepted.get(arm_id(i)) == n}
+        return self.sim.send_times(self.workdir / "send-times.bin"), paired
 
     def _fleet_phase(self, watcher: Watcher) -> FleetPhase:
         """``--samples`` new codes at ``--rate`` per second on random arms."""
@@ -536,6 +598,7 @@ class Case:
                 1 for key, _ in injected if watcher.t0(key) and watcher.raised_rx(key) is None
             ),
             never_on_stream=sum(1 for key, _ in injected if watcher.t0(key) is None),
+            keys=[key for key, _ in injected],
         )
 
     def _rule_phase(
@@ -589,6 +652,7 @@ class Case:
 BURST_CLEAR_AFTER_S = 0.2
 #: How often the synthetic gateway publishes every arm's keys (as the gateway: once a second).
 BURST_HEARTBEAT_S = 1.0
+BURST_HEARTBEAT_SLICES = 10
 BURST_FIRST_CODE = 0x7101
 
 
@@ -601,6 +665,15 @@ class BurstVariant:
     procs: list[Proc]
     ms: dict[int, list[float]] = field(default_factory=dict)
     missing: dict[int, int] = field(default_factory=dict)
+    #: the fleet process's CPU (user + system) per burst, from its send to its clears
+    cpu_ms: dict[int, list[float]] = field(default_factory=dict)
+    #: the fleet process's CPU over the counted rounds (heartbeats, captures and all)
+    cpu_s: float = 0.0
+    wall_s: float = 0.0
+
+    @property
+    def fleet_pid(self) -> int:
+        return self.procs[1].pid
 
 
 def _cli_module(src: Path) -> str:
@@ -725,10 +798,16 @@ class BurstGateway:
     def _heartbeat(self) -> None:
         from armada.contract import keys
 
-        while not self._stop.wait(BURST_HEARTBEAT_S):
-            for arm in self.arms:
+        # as the gateway does (gateway/app.py PERIODIC_SLICES): each arm once a second, a
+        # tenth of the arms every 0.1 s. All 200 arms' 800 samples at once (an earlier
+        # version) made a wave that a burst met or missed depending on its phase: the two
+        # trees of an A/A run differed by 60 ms at the median.
+        tick = 0
+        while not self._stop.wait(BURST_HEARTBEAT_S / BURST_HEARTBEAT_SLICES):
+            for arm in self.arms[tick % BURST_HEARTBEAT_SLICES :: BURST_HEARTBEAT_SLICES]:
                 for name in keys.EVENT_KEYS:
                     self.put(arm, name)
+            tick += 1
 
     def burst(self, arms: list[str], code: int) -> list[tuple[str, int]]:
         """These arms report ``code`` now, back to back (one datagram cycle)."""
@@ -852,6 +931,7 @@ def _burst_rounds(variants: list[BurstVariant], sizes: list[int], args: argparse
             )
             variant.missing.clear()
             time.sleep(1.0)
+        started = {v.name: (cpu_seconds(v.fleet_pid), time.monotonic()) for v in variants}
         for size in sizes:
             for round_ in range(args.burst_rounds):
                 order = variants if round_ % 2 == 0 else variants[::-1]
@@ -864,9 +944,14 @@ def _burst_rounds(variants: list[BurstVariant], sizes: list[int], args: argparse
                         flush=True,
                     )
                     time.sleep(1.0)  # the clears' commits done: the next burst from quiet
+        for variant in variants:
+            cpu_start, wall_start = started[variant.name]
+            variant.cpu_s = cpu_seconds(variant.fleet_pid) - cpu_start
+            variant.wall_s = time.monotonic() - wall_start
 
 
 def _one_burst(variant: BurstVariant, gateway: BurstGateway, arms: list[str], code: int) -> None:
+    cpu_before = cpu_seconds(variant.fleet_pid)
     sent = gateway.burst(arms, code)
     _wait(lambda: all(gateway.latency_ms(k) is not None for k in sent), 30, variant.procs)
     found = [ms for k in sent if (ms := gateway.latency_ms(k)) is not None]
@@ -874,6 +959,8 @@ def _one_burst(variant: BurstVariant, gateway: BurstGateway, arms: list[str], co
     variant.missing[len(arms)] = variant.missing.get(len(arms), 0) + len(sent) - len(found)
     gateway.clear(arms)
     _wait(lambda: all(k in gateway.cleared for k in sent), 30, variant.procs)
+    cpu_ms = (cpu_seconds(variant.fleet_pid) - cpu_before) * 1e3
+    variant.cpu_ms.setdefault(len(arms), []).append(cpu_ms)
 
 
 def _stats_text(values: list[float]) -> str:
@@ -883,20 +970,27 @@ def _stats_text(values: list[float]) -> str:
 
 def burst_markdown(variants: list[BurstVariant], sizes: list[int], args: argparse.Namespace) -> str:
     out = [
-        "| burst (arms raising at once) | code | alarms | p50 | p99 | max | missing |",
-        "|---:|---|---:|---:|---:|---:|---:|",
+        "| burst (arms raising at once) | code | alarms | p50 | p99 | max | missing "
+        "| fleet CPU per burst (median) |",
+        "|---:|---|---:|---:|---:|---:|---:|---:|",
     ]
     for size in sizes:
         for variant in variants:
             values = variant.ms.get(size, [])
             p50, p99, top = stats(values)
+            cpu = sorted(variant.cpu_ms.get(size, [])) or [math.nan]
             out.append(
                 f"| {size} | {variant.name} | {len(values)} | {p50:.1f} ms | {p99:.1f} ms "
-                f"| {top:.1f} ms | {variant.missing.get(size, 0)} |"
+                f"| {top:.1f} ms | {variant.missing.get(size, 0)} | {cpu[len(cpu) // 2]:.0f} ms |"
             )
     out.append(
         f"\n{args.burst_rounds} bursts per size and code, alternated; errors sample ts to "
-        f"the raised event; {os.cpu_count()} CPUs; Python {sys.version.split()[0]}"
+        f"the raised event; {os.cpu_count()} CPUs; Python {sys.version.split()[0]}. Fleet CPU: "
+        "the service's user + system time from a burst's send to its clears (the heartbeats "
+        "of every arm in that time included). Over the counted rounds: "
+        + "; ".join(
+            f"{v.name} {100 * v.cpu_s / v.wall_s:.1f} % of a core" for v in variants if v.wall_s
+        )
     )
     return "\n".join(out) + "\n"
 
@@ -910,7 +1004,11 @@ def lines(result: Result) -> list[str]:
     in50, in99, _ = stats(result.fleet_in_ms)
     out50, out99, _ = stats(result.fleet_out_ms)
     r50, r99, rmax = stats(result.rule_ms)
+    s50, s99, smax = stats(result.fleet_from_send_ms)
     return [
+        f"arms {result.arms:3d}  from the controller's send: n {len(result.fleet_from_send_ms)}"
+        f" ({result.arms_paired} of {result.arms} arms paired)  p50 {s50:6.1f} ms  p99 "
+        f"{s99:6.1f} ms  max {smax:6.1f} ms",
         f"arms {result.arms:3d}  fleet path: n {len(result.fleet_ms)} (missing "
         f"{result.fleet_missing}; {result.fleet_never_on_stream} codes never on the stream)  "
         f"p50 {f50:6.1f} ms  "
@@ -946,6 +1044,13 @@ def markdown(results: list[Result], args: argparse.Namespace) -> str:
     interval = f"{args.prom_interval:g}"
     for r in results:
         out += [
+            row(
+                f"fleet service: controller's send to alarm event ({r.arms_paired} arms paired)",
+                r.arms,
+                r.fleet_from_send_ms,
+                1,
+                "ms",
+            ),
             row("fleet service: datagram to alarm event", r.arms, r.fleet_ms, 1, "ms"),
             row("... datagram to the engine's raised_at", r.arms, r.fleet_in_ms, 1, "ms"),
             row(

@@ -220,6 +220,9 @@ class FleetService:
             )
             self.ready.set()
             await self._serve()
+            # stopping: nothing more is taken in (the drain waits up to MARK_AFTER_S for the
+            # marks, and a clear_after that ran out meanwhile was a next run's transition)
+            self._serving = False
             await self._outbox.drain()  # what the engine made is published before we go
         _logger.info("fleet %s stopped", cfg.fleet.id)
 
@@ -526,9 +529,9 @@ class FleetService:
         """An incident was written (or failed): Alertmanager's annotations say so."""
         if self._notifier is None or self._engine is None or self._incidents is None:
             return
-        for alarm in self._engine.active():
-            if alarm.id == alarm_id:
-                self._notifier.update(self._incidents.decorate(alarm))
+        alarm = self._engine.alarm(alarm_id)  # (a storm of 200 captures ending together
+        if alarm is not None:  # looked each up in all 200 active: 40,000 views on the loop)
+            self._notifier.update(self._incidents.decorate(alarm))
 
     def _journal_failed(self, exc: JournalError) -> None:
         self._health.journal_write_errors += 1

@@ -16,6 +16,7 @@ from collections.abc import Sequence
 from typing import Any
 
 from armada import __version__
+from armada.runtime import logs, zclient
 
 #: subcommand -> (module with add_arguments/run, one-line help)
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
@@ -47,6 +48,10 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     ),
 }
 
+#: The services: their Zenoh session comes from their --config file's [zenoh] table, and
+#: the client options every tool takes (--connect, --zenoh-config, --key-prefix) go over it.
+SERVICES: frozenset[str] = frozenset({"gateway", "fleet"})
+
 
 def _program(target: str) -> Any:
     """The module (or ``module:name`` object) with ``add_arguments`` and ``run``."""
@@ -72,20 +77,21 @@ def build_parser() -> argparse.ArgumentParser:
         sub = commands.add_parser(name, help=summary, description=summary)
         sub.set_defaults(_module=module_name)
         _program(module_name).add_arguments(sub)
+        if name in SERVICES:
+            zclient.add_service_arguments(sub)
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    logging.basicConfig(
-        level=args.log_level,
-        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
-        stream=sys.stderr,
-    )
+    logs.start(args.log_level)  # written on a thread of its own (armada.runtime.logs)
     # httpx logs every request at INFO: one line per Alertmanager POST and status probe
     logging.getLogger("httpx").setLevel(max(logging.WARNING, logging.getLogger().level))
-    code: int = _program(args._module).run(args)
+    try:
+        code: int = _program(args._module).run(args)
+    finally:
+        logs.stop()
     return code
 
 

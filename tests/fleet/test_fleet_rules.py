@@ -11,6 +11,7 @@ from __future__ import annotations
 import copy
 import json
 import math
+import random
 import time
 from collections.abc import Callable, Iterable
 from typing import Any
@@ -31,9 +32,9 @@ from fleet.conditions import HELD_KINDS
 from fleet.config import RulesConfig, parse_fleet_config
 from fleet.errors import UnknownAlarmError, UnknownArmError
 from fleet.rules import MAX_ALARMS_PER_ARM, MAX_ARMS, AlarmEngine
-from fleet.trend import MAX_SAMPLES, ThermalTrend
+from fleet.trend import MAX_SAMPLES, RECENT_S, ThermalTrend
 from gateway.monitor import ArmMonitor, link_body
-from tests.support.paths import DATA
+from testbed.paths import DATA
 
 START = 1_800_000_000.0
 TICK_S = 0.1
@@ -558,6 +559,13 @@ def test_data_while_the_token_is_withdrawn_changes_no_held_alarm() -> None:
     site.arm().set(arm_err=0, arm_current_status="idle")
     assert site.run(10) == []
     assert {e.id for e in site.engine.active() if e.held} == {e.id for e in raised}
+    # one alarm looked up by id is the view active() gives (held too)
+    assert all(site.engine.alarm(e.id) == e for e in site.engine.active())
+    site.engine.on_alive("arm1", True)
+    site.run(10)
+    cleared = [e for e in site.drain() + site.events if e.state == "cleared"]
+    assert cleared and all(site.engine.alarm(e.id) is None for e in cleared)
+    assert site.engine.alarm("no-such-alarm") is None
 
 
 def test_an_offline_arm_whose_conditions_remain_raises_nothing_again() -> None:
@@ -1039,6 +1047,55 @@ def test_the_fit_waits_for_a_few_seconds_of_samples_and_thins_a_fast_feed() -> N
     fit = trend.fit(1)
     assert fit is not None and fit.samples <= MAX_SAMPLES
     assert fit.rate_c_per_s == pytest.approx(0.1)
+
+
+def test_the_kept_sums_fit_what_a_fresh_fit_of_the_samples_gives() -> None:
+    """The sums are kept as samples come and go (and re-anchored): after hours of a noisy,
+    gappy feed at changing rates, every fit is the one computed afresh from the samples."""
+    rng = random.Random(7)
+    trend = ThermalTrend(window_s=60.0)
+    ts, checked = 1.7e9, 0
+    for step in range(20_000):
+        ts += rng.choice([0.05, 0.5, 1.0, 3.0])  # faster than window / MAX_SAMPLES, too
+        values = [40 + 10 * math.sin(step / 500 + j) + rng.gauss(0, 0.3) for j in range(3)]
+        if rng.random() < 0.05:
+            values[1] = math.nan  # a gap in joint 2
+        trend.add(ts, values)
+        if step % 97:
+            continue
+        for joint in (1, 2, 3):
+            fit = trend.fit(joint)
+            series = list(trend._joints[joint - 1].samples)
+            line = _least_squares(series) if len(series) >= 2 else None
+            if fit is None:
+                continue
+            assert line is not None
+            rate, at_first = line
+            assert fit.rate_c_per_s == pytest.approx(rate, rel=1e-6, abs=1e-9)
+            at_last = at_first + rate * (series[-1][0] - series[0][0])
+            assert fit.fitted_c == pytest.approx(at_last, rel=1e-9, abs=1e-6)
+            recent = [(t, y) for t, y in series if t >= series[-1][0] - RECENT_S]
+            recent_line = _least_squares(recent) if len(recent) >= 3 else None
+            if recent_line is None:
+                assert fit.recent_rate_c_per_s is None
+            else:
+                assert fit.recent_rate_c_per_s == pytest.approx(recent_line[0], abs=1e-6)
+            checked += 1
+    assert checked > 300
+
+
+def _least_squares(series: list[tuple[float, float]]) -> tuple[float, float] | None:
+    """(rate, value at the first sample): the line computed afresh, as a reference."""
+    n, t0 = len(series), series[0][0]
+    sum_t = sum(t - t0 for t, _ in series)
+    sum_y = sum(y for _, y in series)
+    sum_tt = sum((t - t0) ** 2 for t, _ in series)
+    sum_ty = sum((t - t0) * y for t, y in series)
+    denominator = n * sum_tt - sum_t * sum_t
+    if denominator <= 0:
+        return None
+    rate = (n * sum_ty - sum_t * sum_y) / denominator
+    return rate, (sum_y - rate * sum_t) / n
 
 
 def test_a_trend_starts_afresh_when_the_gateways_time_steps_back() -> None:
