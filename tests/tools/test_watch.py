@@ -10,6 +10,7 @@ import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from typing import Any, cast
 
 import pytest
 import zenoh
@@ -81,7 +82,8 @@ def test_watch_shows_a_running_gateway_and_published_alarms(tmp_path: Path) -> N
             )
             publisher = session.declare_publisher(keys.fleet_alarm_key("a1", "arm_error"))
             # the view subscribed (a sleep of 2 s was too short beside the parallel suite)
-            wait_until(lambda: publisher.matching_status.matching, 8, "watch subscribed")
+            # (zenoh's stub says bool; it is a MatchingStatus, always truthy: read .matching)
+            wait_until(lambda: cast(Any, publisher.matching_status).matching, 8, "watch subscribed")
             publisher.put(alarm().encode())
             out, err = proc.communicate(timeout=20)
             publisher.undeclare()
