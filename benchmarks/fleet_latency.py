@@ -648,6 +648,8 @@ class BurstVariant:
     missing: dict[int, int] = field(default_factory=dict)
     #: the fleet process's CPU (user + system) per burst, from its send to its clears
     cpu_ms: dict[int, list[float]] = field(default_factory=dict)
+    #: ``ts`` to the engine's raised_at, per size (the rest is journal + publish + here)
+    in_ms: dict[int, list[float]] = field(default_factory=dict)
     #: the fleet process's CPU over the counted rounds (heartbeats, captures and all)
     cpu_s: float = 0.0
     wall_s: float = 0.0
@@ -702,6 +704,8 @@ class BurstGateway:
         self.errors: dict[str, list[int]] = {arm: [] for arm in arms}
         self.sent_ts: dict[tuple[str, int], float] = {}
         self.raised_rx: dict[tuple[str, int], float] = {}
+        #: the engine's raised_at: when the service's rules saw the sample (the way in ends)
+        self.raised_at: dict[tuple[str, int], float] = {}
         self.cleared: set[tuple[str, int]] = set()
         self._seq = 0
         self._stop = threading.Event()
@@ -741,6 +745,7 @@ class BurstGateway:
             key = (event.arm, event.code)
             if event.state == "raised":
                 self.raised_rx.setdefault(key, rx)
+                self.raised_at.setdefault(key, event.raised_at)
             elif event.state == "cleared":
                 self.cleared.add(key)
 
@@ -810,6 +815,12 @@ class BurstGateway:
         with self.lock:
             rx = self.raised_rx.get(key)
             return None if rx is None else (rx - self.sent_ts[key]) * 1e3
+
+    def way_in_ms(self, key: tuple[str, int]) -> float | None:
+        """``ts`` to the engine's ``raised_at`` (the samples' way in and the rules)."""
+        with self.lock:
+            at = self.raised_at.get(key)
+            return None if at is None else (at - self.sent_ts[key]) * 1e3
 
 
 def _burst_link(arm: str, ts: float, seq: int) -> Any:
@@ -932,6 +943,8 @@ def _one_burst(variant: BurstVariant, gateway: BurstGateway, arms: list[str], co
     sent = gateway.burst(arms, code)
     _wait(lambda: all(gateway.latency_ms(k) is not None for k in sent), 30, variant.procs)
     found = [ms for k in sent if (ms := gateway.latency_ms(k)) is not None]
+    way_in = [ms for k in sent if (ms := gateway.way_in_ms(k)) is not None]
+    variant.in_ms.setdefault(len(arms), []).extend(way_in)
     variant.ms.setdefault(len(arms), []).extend(found)
     variant.missing[len(arms)] = variant.missing.get(len(arms), 0) + len(sent) - len(found)
     gateway.clear(arms)
@@ -948,21 +961,25 @@ def _stats_text(values: list[float]) -> str:
 def burst_markdown(variants: list[BurstVariant], sizes: list[int], args: argparse.Namespace) -> str:
     out = [
         "| burst (arms raising at once) | code | alarms | p50 | p99 | max | missing "
-        "| fleet CPU per burst (median) |",
-        "|---:|---|---:|---:|---:|---:|---:|---:|",
+        "| way in p50 / p99 | fleet CPU per burst (median) |",
+        "|---:|---|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for size in sizes:
         for variant in variants:
             values = variant.ms.get(size, [])
             p50, p99, top = stats(values)
             cpu = sorted(variant.cpu_ms.get(size, [])) or [math.nan]
+            in50, in99, _ = stats(variant.in_ms.get(size, []))
             out.append(
                 f"| {size} | {variant.name} | {len(values)} | {p50:.1f} ms | {p99:.1f} ms "
-                f"| {top:.1f} ms | {variant.missing.get(size, 0)} | {cpu[len(cpu) // 2]:.0f} ms |"
+                f"| {top:.1f} ms | {variant.missing.get(size, 0)} | {in50:.1f} / {in99:.1f} ms "
+                f"| {cpu[len(cpu) // 2]:.0f} ms |"
             )
     out.append(
         f"\n{args.burst_rounds} bursts per size and code, alternated; errors sample ts to "
-        f"the raised event; {os.cpu_count()} CPUs; Python {sys.version.split()[0]}. Fleet CPU: "
+        "the raised event (way in: to the engine's raised_at, the samples' way to the rules; "
+        f"the rest is the journal's commit and the publication); {os.cpu_count()} CPUs; Python "
+        f"{sys.version.split()[0]}. Fleet CPU: "
         "the service's user + system time from a burst's send to its clears (the heartbeats "
         "of every arm in that time included). Over the counted rounds: "
         + "; ".join(
