@@ -12,22 +12,38 @@
 
 Every parameter is checked (unknown, repeated, too long or malformed: 400 and nothing
 done); an unknown arm or alarm is 404. Pages render from a snapshot taken on the loop
-(a few list copies) on a worker thread; journal reads run on the reader's own thread.
+(a few list copies) on the console's one render thread; journal reads run on the reader's
+own thread.
+
+Why one render thread, and one render per page and change: a render holds the GIL, and a
+thread that holds it keeps the loop (the alarm path) waiting up to the interpreter's
+switch interval (5 ms) each time the loop wants it back. Screens told of the same change
+ask for the same page at about the same time; those that came while the first render ran
+missed the page cache and rendered it again, on the default executor's threads side by
+side (a profile of the service with 10 consoles saw renders on six of them). Now requests
+for a page (identity and URL) that is being rendered for the same state wait for that
+render, and renders run one at a time on a thread of their own, so the loop waits for at
+most one (docs/benchmarks.md, "Where the time goes with consoles open": the renders were
+about 2 a second for 10 screens before, 15-20 % fewer now; what 10 screens cost the loop is
+mostly serving their requests).
 """
 
 from __future__ import annotations
 
 import asyncio
+import concurrent.futures
 import contextlib
+import functools
 import logging
 import math
 import time
 from collections import OrderedDict
-from collections.abc import Awaitable, Callable, Mapping
+from collections.abc import Awaitable, Callable, Coroutine, Mapping
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any, Final
+from typing import Any, Final, TypeVar
 
 import jinja2
 import orjson
@@ -44,7 +60,7 @@ from fleet.console.journal_reader import (
     JournalReader,
 )
 from fleet.console.live import COALESCE_S, MIN_NOTICE_INTERVAL_S, LiveState
-from fleet.errors import JournalReadError
+from fleet.errors import JournalReadError, LoginsRefusedError
 
 _logger = logging.getLogger(__name__)
 
@@ -69,7 +85,12 @@ PUSH_STATES: Final = frozenset(payloads.PushState.__args__)  # type: ignore[attr
 FLEET_STATES: Final = frozenset({"online", "offline", "alarmed", "quiet", *PUSH_STATES})
 SEVERITY_RANK: Final = {"critical": 2, "warning": 1}
 
-Command = Callable[[str, dict[str, str]], Awaitable[bytes]]
+#: (alarm id, by, note) -> the reply, as fleet/ack; ValueError when an argument is refused
+Ack = Callable[[str, str, str], Coroutine[Any, Any, payloads.AckReply]]
+#: (arm, by, reason) -> the reply, as fleet/forget?arm=; ValueError likewise
+Forget = Callable[[str, str, str], Coroutine[Any, Any, payloads.ForgetReply]]
+_PageKey = tuple[str | None, bool, str]
+_Reply = TypeVar("_Reply", payloads.AckReply, payloads.ForgetReply)
 Joints = Callable[[str], Awaitable[payloads.Joints | None]]
 
 
@@ -82,10 +103,28 @@ class Sources:
     #: the engine's arms and active alarms, as now (called on the loop)
     arms: Callable[[], list[ArmSummary]]
     active: Callable[[], list[AlarmEvent]]
-    #: ack / forget through the service's own handlers (as fleet/ack, fleet/forget)
-    command: Command
+    #: ack / forget through the service's own handlers (FleetQueries.ack, .forget: the
+    #: checks and steps of fleet/ack, fleet/forget)
+    ack: Ack
+    forget: Forget
     #: the arm's latest joints sample from its gateway, or None
     joints: Joints
+
+
+@dataclass(frozen=True)
+class _AlarmsQuery:
+    """The alarms page's parameters, checked."""
+
+    arm: str | None
+    kind: str | None
+    sort: str
+    site: str | None
+    since: float | None
+    until: float | None
+    before: int | None
+    limit: int
+    shown_since: str
+    shown_until: str
 
 
 class _BadParameterError(web.HTTPBadRequest):
@@ -93,11 +132,8 @@ class _BadParameterError(web.HTTPBadRequest):
         super().__init__(text=f"400 bad request: {message}\n")
 
 
-def build_app(
-    sources: Sources, live: LiveState, guard: Guard, reader: JournalReader
-) -> web.Application:
+def build_app(pages: Pages) -> web.Application:
     app = web.Application(client_max_size=MAX_BODY_BYTES, middlewares=[_security_headers])
-    pages = Pages(sources, live, guard, reader)
     app.router.add_get("/", pages.fleet)
     app.router.add_get("/alarms", pages.alarms)
     app.router.add_get("/alarms/{arm}/{alarm_id}", pages.alarm)
@@ -140,33 +176,48 @@ class Pages:
             undefined=jinja2.StrictUndefined,
             trim_blocks=True,
             lstrip_blocks=True,
+            auto_reload=False,  # shipped files: no stat of each template per page
         )
         self._templates.filters["when"] = _when
         self._templates.filters["ago"] = _ago
         self._templates.filters["number"] = _number
         self._templates.globals["site"] = sources.key_prefix or "default"
         #: (identity, operator, URL) -> (live changes, monotonic time, page)
-        self._pages: OrderedDict[tuple[str | None, bool, str], tuple[int, float, str]] = (
-            OrderedDict()
-        )
+        self._pages: OrderedDict[_PageKey, tuple[int, float, str]] = OrderedDict()
+        #: pages being built: (identity, operator, URL) -> (live changes, the build); at most
+        #: one entry per request in progress (an entry goes when its build ends)
+        self._building: dict[_PageKey, tuple[int, asyncio.Future[str]]] = {}
+        #: the one thread pages render on (see the module's docstring)
+        self._render_thread = ThreadPoolExecutor(1, thread_name_prefix="armada-console-render")
+        #: pages rendered since the start
+        self.renders = 0
+        #: the service's loop, where its state is read and its commands run (None: this one)
+        self.service_loop: asyncio.AbstractEventLoop | None = None
+
+    def close(self) -> None:
+        self._render_thread.shutdown(wait=False, cancel_futures=True)
 
     # --- pages --------------------------------------------------------------------------
 
     async def fleet(self, request: web.Request) -> web.StreamResponse:
         identity = await self._who(request)
         query = _parameters(request, {"site", "state", "sort"})
-        if (cached := self._cached(request, identity)) is not None:
-            return cached
         state = _choice(query, "state", FLEET_STATES)
         sort = _choice(query, "sort", {"worst", "name", "seen"}) or "worst"
         site = query.get("site") or None
-        arms, active = self._sources.arms(), self._sources.active()
+        return await self._shared(
+            request, identity, lambda: self._fleet(identity, state, sort, site)
+        )
+
+    async def _fleet(
+        self, identity: Identity, state: str | None, sort: str, site: str | None
+    ) -> str:
+        arms, active = await self._state()
         rows = fleet_rows(arms, active, self._live, site=site, mine=self._site, state=state)
         rows = sort_rows(rows, sort)
         return await self._render(
             "fleet.html",
             identity,
-            cache=request.path_qs,
             rows=rows,
             total=len(arms),
             state=state or "",
@@ -181,18 +232,26 @@ class Pages:
         query = _parameters(
             request, {"arm", "kind", "site", "sort", "since", "until", "before", "limit"}
         )
-        if (cached := self._cached(request, identity)) is not None:
-            return cached
-        arm = _arm_parameter(query)
-        kind = _choice(query, "kind", ALARM_KINDS)
-        sort = _choice(query, "sort", {"severity", "time"}) or "severity"
-        site = query.get("site") or None
-        since, until = _time(query, "since"), _time(query, "until")
-        before = _whole(query, "before", 1, 2**62)
-        limit = _whole(query, "limit", 1, MAX_PAGE_ROWS) or 50
+        asked = _AlarmsQuery(
+            arm=_arm_parameter(query),
+            kind=_choice(query, "kind", ALARM_KINDS),
+            sort=_choice(query, "sort", {"severity", "time"}) or "severity",
+            site=query.get("site") or None,
+            since=_time(query, "since"),
+            until=_time(query, "until"),
+            before=_whole(query, "before", 1, 2**62),
+            limit=_whole(query, "limit", 1, MAX_PAGE_ROWS) or 50,
+            shown_since=query.get("since", ""),
+            shown_until=query.get("until", ""),
+        )
+        return await self._shared(request, identity, lambda: self._alarms(identity, asked))
+
+    async def _alarms(self, identity: Identity, asked: _AlarmsQuery) -> str:
+        arm, kind, sort, site = asked.arm, asked.kind, asked.sort, asked.site
+        since, until, before, limit = asked.since, asked.until, asked.before, asked.limit
         active = [
             a
-            for a in self._sources.active()
+            for a in (await self._state())[1]
             if (arm is None or a.arm == arm)
             and (kind is None or a.kind == kind)
             and (site is None or site == self._site)
@@ -211,13 +270,12 @@ class Pages:
         return await self._render(
             "alarms.html",
             identity,
-            cache=request.path_qs,
             active=active,
             history=history,
             history_error=history_error,
             more=more,
             filters={"arm": arm or "", "kind": kind or "", "site": site or "", "sort": sort},
-            range={"since": query.get("since", ""), "until": query.get("until", "")},
+            range={"since": asked.shown_since, "until": asked.shown_until},
             limit=limit,
             kinds=sorted(ALARM_KINDS),
             live_key="alarms",
@@ -228,7 +286,7 @@ class Pages:
         _parameters(request, {"done"})
         arm, alarm_id = _arm_path(request), _alarm_path(request)
         current = next(
-            (a for a in self._sources.active() if a.id == alarm_id and a.arm == arm), None
+            (a for a in (await self._state())[1] if a.id == alarm_id and a.arm == arm), None
         )
         try:
             timeline = await self._reader.timeline(arm, alarm_id)
@@ -241,7 +299,7 @@ class Pages:
         means = (
             meaning(source, latest.code) if latest.kind in ("arm_error", "joint_error") else None
         )
-        return await self._render(
+        page = await self._render(
             "alarm.html",
             identity,
             alarm=latest,
@@ -252,15 +310,17 @@ class Pages:
             done=request.query.get("done", ""),
             live_key=f"arm:{arm}",
         )
+        return _page(page)
 
     async def arm(self, request: web.Request) -> web.StreamResponse:
         identity = await self._who(request)
         _parameters(request, {"done"})
         arm = _arm_path(request)
-        summary = next((a for a in self._sources.arms() if a.arm == arm), None)
+        arms, everything = await self._state()
+        summary = next((a for a in arms if a.arm == arm), None)
         if summary is None:
             raise web.HTTPNotFound(text=f"404: no arm {arm} is watched\n")
-        active = sort_alarms([a for a in self._sources.active() if a.arm == arm], "severity")
+        active = sort_alarms([a for a in everything if a.arm == arm], "severity")
         live = self._live.arm(arm)
         joints = await self._sources.joints(arm)
         try:
@@ -268,7 +328,7 @@ class Pages:
         except JournalReadError:
             recent = []
         trend = live.trend if live is not None else ()
-        return await self._render(
+        page = await self._render(
             "arm.html",
             identity,
             arm=summary,
@@ -279,18 +339,19 @@ class Pages:
             done=request.query.get("done", ""),
             live_key=f"arm:{arm}",
         )
+        return _page(page)
 
     # --- actions ------------------------------------------------------------------------
 
     async def ack(self, request: web.Request) -> web.StreamResponse:
         arm, alarm_id = _arm_path(request), _alarm_path(request)
         identity, form = await self._action(request, {"csrf", "note"})
-        if not any(a.id == alarm_id and a.arm == arm for a in self._sources.active()):
+        if not any(a.id == alarm_id and a.arm == arm for a in (await self._state())[1]):
             raise web.HTTPNotFound(text=f"404: arm {arm} has no active alarm {alarm_id}\n")
-        parameters = {"id": alarm_id, "by": identity.shown}
-        if note := form.get("note", "").strip():
-            parameters["note"] = note
-        reply = payloads.AckReply.decode(await self._command("ack", parameters))
+        note = form.get("note", "").strip()
+        reply = await _refused_as_400(
+            self._on_service(self._sources.ack(alarm_id, identity.shown, note))
+        )
         if not reply.ok:
             raise web.HTTPConflict(text=f"409: {reply.error}\n")
         raise web.HTTPSeeOther(f"/alarms/{arm}/{alarm_id}?done=acknowledged")
@@ -298,12 +359,12 @@ class Pages:
     async def forget(self, request: web.Request) -> web.StreamResponse:
         arm = _arm_path(request)
         identity, form = await self._action(request, {"csrf", "reason"})
-        if not any(a.arm == arm for a in self._sources.arms()):
+        if not any(a.arm == arm for a in (await self._state())[0]):
             raise web.HTTPNotFound(text=f"404: no arm {arm} is watched\n")
-        parameters = {"arm": arm, "by": identity.shown}
-        if reason := form.get("reason", "").strip():
-            parameters["reason"] = reason
-        reply = payloads.ForgetReply.decode(await self._command("forget", parameters))
+        reason = form.get("reason", "").strip()
+        reply = await _refused_as_400(
+            self._on_service(self._sources.forget(arm, identity.shown, reason))
+        )
         if not reply.ok:
             raise web.HTTPConflict(text=f"409: {reply.error}\n")
         self._live.forget(arm)
@@ -321,12 +382,6 @@ class Pages:
         if not self._guard.allowed(request, identity, form.get("csrf", "")):
             raise web.HTTPForbidden(text="403: only an operator may, from the console's page\n")
         return identity, form
-
-    async def _command(self, name: str, parameters: dict[str, str]) -> bytes:
-        try:
-            return await self._sources.command(name, parameters)
-        except ValueError as exc:  # the service's own check of the parameters
-            raise _BadParameterError(str(exc)) from exc
 
     # --- live ---------------------------------------------------------------------------
 
@@ -372,12 +427,42 @@ class Pages:
 
     # --- inside -------------------------------------------------------------------------
 
+    async def _state(self) -> tuple[list[ArmSummary], list[AlarmEvent]]:
+        """The engine's arms and active alarms as now, taken on the service's loop."""
+        loop = self.service_loop
+        if loop is None or loop is asyncio.get_running_loop():
+            return self._sources.arms(), self._sources.active()
+        taken: concurrent.futures.Future[tuple[list[ArmSummary], list[AlarmEvent]]] = (
+            concurrent.futures.Future()
+        )
+
+        def take() -> None:
+            try:
+                taken.set_result((self._sources.arms(), self._sources.active()))
+            except Exception as exc:
+                taken.set_exception(exc)
+
+        loop.call_soon_threadsafe(take)
+        return await asyncio.wrap_future(taken)
+
+    async def _on_service(self, step: Coroutine[Any, Any, _Reply]) -> _Reply:
+        """An ack or forget, run on the service's loop (its engine and outbox live there)."""
+        loop = self.service_loop
+        if loop is None or loop is asyncio.get_running_loop():
+            return await step
+        return await asyncio.wrap_future(asyncio.run_coroutine_threadsafe(step, loop))
+
     @property
     def _site(self) -> str:
         return self._sources.key_prefix or "default"
 
     async def _who(self, request: web.Request) -> Identity:
-        identity = await self._guard.identify(request)
+        try:
+            identity = await self._guard.identify(request)
+        except LoginsRefusedError as exc:
+            raise web.HTTPTooManyRequests(
+                text=f"429: {exc}\n", headers={"Retry-After": str(exc.retry_after_s)}
+            ) from None
         if identity is None:
             raise web.HTTPUnauthorized(
                 text="401: log in (basic auth)\n",
@@ -385,19 +470,46 @@ class Pages:
             )
         return identity
 
-    def _cached(self, request: web.Request, identity: Identity) -> web.Response | None:
-        found = self._pages.get((identity.name, identity.operator, request.path_qs))
-        if found is None:
-            return None
-        changes, made, body = found
-        if changes != self._live.changes or time.monotonic() - made > PAGE_CACHE_S:
-            return None
-        return _page(body)
-
-    async def _render(
-        self, name: str, identity: Identity, *, cache: str | None = None, **context: Any
+    async def _shared(
+        self, request: web.Request, identity: Identity, build: Callable[[], Awaitable[str]]
     ) -> web.Response:
+        """The page of this identity and URL for the state as now: the one rendered less
+        than PAGE_CACHE_S ago if nothing changed since, else the one being built for this
+        state (ten screens told of the same change wait for one render), else a new one.
+
+        ``build`` is called with the parameters already checked: it raises no HTTP error
+        (aiohttp answers a raised HTTPException by sending that very object, which one
+        build shared by several requests must not be)."""
+        key = (identity.name, identity.operator, request.path_qs)
         changes = self._live.changes
+        found = self._pages.get(key)
+        if (
+            found is not None
+            and found[0] == changes
+            and time.monotonic() - found[1] <= PAGE_CACHE_S
+        ):
+            return _page(found[2])
+        building = self._building.get(key)
+        if building is None or building[0] != changes:
+            future = asyncio.ensure_future(build())
+            building = self._building[key] = (changes, future)
+            future.add_done_callback(functools.partial(self._built, key, changes))
+        # shielded: a browser that goes away does not cancel the render the others wait for
+        return _page(await asyncio.shield(building[1]))
+
+    def _built(self, key: _PageKey, changes: int, future: asyncio.Future[str]) -> None:
+        building = self._building.get(key)
+        if building is not None and building[1] is future:
+            del self._building[key]
+        if future.cancelled() or future.exception() is not None:
+            return  # (each waiter got the error; nothing kept)
+        self._pages[key] = (changes, time.monotonic(), future.result())
+        self._pages.move_to_end(key)
+        while len(self._pages) > PAGE_CACHE_ENTRIES:
+            self._pages.popitem(last=False)
+
+    async def _render(self, name: str, identity: Identity, **context: Any) -> str:
+        """The page, rendered on the render thread."""
         template = self._templates.get_template(name)
         context.update(
             me=identity,
@@ -406,16 +518,17 @@ class Pages:
             now=time.time(),
             live_clients=self._live.clients,
         )
-        body = await asyncio.to_thread(template.render, **context)
-        if cache is not None:
-            self._pages[(identity.name, identity.operator, cache)] = (
-                changes,
-                time.monotonic(),
-                body,
-            )
-            while len(self._pages) > PAGE_CACHE_ENTRIES:
-                self._pages.popitem(last=False)
-        return _page(body)
+        loop = asyncio.get_running_loop()
+        render = functools.partial(template.render, **context)
+        self.renders += 1
+        return await loop.run_in_executor(self._render_thread, render)
+
+
+async def _refused_as_400(reply: Awaitable[_Reply]) -> _Reply:
+    try:
+        return await reply
+    except ValueError as exc:  # the service's own check of the arguments
+        raise _BadParameterError(str(exc)) from exc
 
 
 def _page(body: str) -> web.Response:

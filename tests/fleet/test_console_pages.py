@@ -11,9 +11,13 @@ path through the service is tests/test_console_browser.py's.
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import hashlib
+import logging
 import re
+import socket
 import statistics
+import threading
 import time
 from collections.abc import AsyncIterator, Callable
 from contextlib import asynccontextmanager
@@ -28,6 +32,13 @@ from armada.contract.payloads import AlarmEvent, ArmSummary
 from fleet.config import parse_fleet_config
 from fleet.console import Console, Sources
 from fleet.console.app import HERE, MAX_BODY_BYTES
+from fleet.console.auth import (
+    LOGIN_LOCKOUT_S,
+    LOGIN_WINDOW_S,
+    MAX_FAILED_LOGINS,
+    LoginLimiter,
+)
+from fleet.errors import ConsoleError, LoginsRefusedError
 from fleet.journal import Journal
 from tests.support.console import OPERATOR, READER, web_config
 
@@ -69,12 +80,16 @@ class FakeFleet:
             for i in range(1, arms + 1)
             if i % 4 == 0
         ]
-        self.commands: list[tuple[str, dict[str, str]]] = []
+        self.commands: list[tuple[str, str, str, str]] = []
 
-    async def command(self, name: str, parameters: dict[str, str]) -> bytes:
-        self.commands.append((name, parameters))
-        alarm = next(a for a in self.active if a.id == parameters.get("id"))
-        return payloads.AckReply(ok=True, alarm=alarm).encode()
+    async def ack(self, alarm_id: str, by: str, note: str) -> payloads.AckReply:
+        self.commands.append(("ack", alarm_id, by, note))
+        alarm = next(a for a in self.active if a.id == alarm_id)
+        return payloads.AckReply(ok=True, alarm=alarm)
+
+    async def forget(self, arm: str, by: str, reason: str) -> payloads.ForgetReply:
+        self.commands.append(("forget", arm, by, reason))
+        return payloads.ForgetReply(ok=True, arm=arm, arms=[arm])
 
     def sources(self) -> Sources:
         async def joints(arm: str) -> payloads.Joints | None:
@@ -85,13 +100,20 @@ class FakeFleet:
             key_prefix="",
             arms=lambda: self.arms,
             active=lambda: self.active,
-            command=self.command,
+            ack=self.ack,
+            forget=self.forget,
             joints=joints,
         )
 
 
 @asynccontextmanager
-async def console(tmp_path: Path, fleet: FakeFleet, **section: Any) -> AsyncIterator[Console]:
+async def console(
+    tmp_path: Path,
+    fleet: FakeFleet,
+    clock: Callable[[], float] = time.monotonic,
+    sources: Sources | None = None,
+    **section: Any,
+) -> AsyncIterator[Console]:
     journal = Journal.open(tmp_path / "journal.sqlite3")
     raw = {
         "journal": {"path": str(tmp_path / "journal.sqlite3")},
@@ -104,7 +126,12 @@ async def console(tmp_path: Path, fleet: FakeFleet, **section: Any) -> AsyncIter
         },
     }
     config = parse_fleet_config(raw, "<test>")
-    served = Console(config.console, journal_path=journal.path, sources=fleet.sources())
+    served = Console(
+        config.console,
+        journal_path=journal.path,
+        sources=sources or fleet.sources(),
+        clock=clock,
+    )
     await served.start()
     try:
         yield served
@@ -216,7 +243,7 @@ def test_an_ack_needs_an_operator_a_token_and_the_console_origin(tmp_path: Path)
                 assert done.status_code == 303
             async with client(served, None) as anonymous:
                 assert (await anonymous.post(path + "/ack", data={"csrf": csrf})).status_code == 401
-        assert fleet.commands == [("ack", {"id": alarm.id, "by": "alice", "note": "on it"})]
+        assert fleet.commands == [("ack", alarm.id, "alice", "on it")]
 
     run(test)
 
@@ -255,6 +282,153 @@ def test_a_fleet_page_of_100_arms_renders_within_200_ms(tmp_path: Path) -> None:
             assert statistics.median(times) < RENDER_BOUND_S, times
 
     run(test)
+
+
+def test_screens_told_of_one_change_share_one_render_on_one_thread(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Ten wall screens that refresh on the same notice cost one render, and renders never
+    run on more than one thread at a time (each would keep the alarm loop off the GIL)."""
+    # the ten answers may take over a second on a loaded machine: the cache outlives them
+    monkeypatch.setattr("fleet.console.app.PAGE_CACHE_S", 60.0)
+
+    async def test() -> None:
+        fleet = FakeFleet(100)
+        async with console(tmp_path, fleet) as served, client(served) as http:
+            await http.get("/")
+            for _ in range(3):
+                served.transition(fleet.active[0])  # a change: every screen asks again
+                before = served.renders
+                answers = await asyncio.gather(*(http.get("/") for _ in range(10)))
+                assert [a.status_code for a in answers] == [200] * 10
+                assert len({a.text for a in answers}) == 1
+                assert served.renders == before + 1
+            before = served.renders  # ten different pages at once: ten renders, one thread
+            paths = ["/?sort=name", "/alarms", *(f"/arms/arm{i}" for i in range(1, 9))]
+            answers = await asyncio.gather(*(http.get(path) for path in paths))
+            assert [a.status_code for a in answers] == [200] * 10
+            assert served.renders == before + 10
+            renderers = [t for t in threading.enumerate() if "console-render" in t.name]
+            assert len(renderers) == 1, renderers
+            bad = await asyncio.gather(*(http.get("/?state=exploded") for _ in range(3)))
+            assert [a.status_code for a in bad] == [400] * 3  # a shared build's 400, each
+
+    run(test)
+
+
+def test_repeated_failed_logins_get_429_until_the_lockout_ends(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """From one client (every client here is 127.0.0.1): requests without credentials are
+    no failure; MAX_FAILED_LOGINS wrong passwords, then every request is 429 with
+    Retry-After, a right password too, and counted; after the lockout a right login works
+    and a wrong one counts anew. The refusal and its end are logged once each."""
+    now = [1000.0]
+    caplog.set_level(logging.INFO, logger="fleet.console.auth")
+
+    async def test() -> None:
+        async with (
+            console(tmp_path, FakeFleet(), clock=lambda: now[0]) as served,
+            client(served, None) as anonymous,
+            client(served, ("alice", "not-her-password")) as wrong,
+            client(served, ("mallory", "guess")) as unknown,
+            client(served) as right,
+        ):
+            for _ in range(2 * MAX_FAILED_LOGINS):  # a browser's first requests
+                assert (await anonymous.get("/")).status_code == 401
+            for attempt in range(MAX_FAILED_LOGINS):
+                assert (await (wrong if attempt % 2 else unknown).get("/")).status_code == 401
+            for who in (wrong, right, anonymous):  # the right password too: nothing checked
+                refused = await who.get("/events")
+                assert refused.status_code == 429, refused.text
+                assert refused.headers["Retry-After"] == str(int(LOGIN_LOCKOUT_S))
+            assert served.logins_refused == 3
+            now[0] += LOGIN_LOCKOUT_S - 0.5
+            refused = await right.get("/")
+            assert (refused.status_code, refused.headers["Retry-After"]) == (429, "1")
+            now[0] += 1.0
+            assert (await right.get("/")).status_code == 200
+            for _ in range(MAX_FAILED_LOGINS - 1):  # counted anew: not refused yet
+                assert (await wrong.get("/")).status_code == 401
+            assert (await right.get("/")).status_code == 200  # and a good login clears them
+            for _ in range(MAX_FAILED_LOGINS - 1):
+                assert (await wrong.get("/")).status_code == 401
+            assert served.logins_refused == 4
+
+    run(test)
+    said = [r.getMessage() for r in caplog.records if r.name == "fleet.console.auth"]
+    assert len([m for m in said if "refusing it" in m]) == 1, said
+    assert len([m for m in said if "may log in again" in m]) == 1, said
+
+
+def test_the_failed_login_table_is_bounded() -> None:
+    now = [0.0]
+    limiter = LoginLimiter(max_failures=2, max_clients=3, clock=lambda: now[0])
+    for index in range(10):
+        limiter.failed(f"10.0.0.{index}")
+        limiter.failed(f"10.0.0.{index}")  # each refused, the oldest forgotten beyond 3
+        assert limiter.clients == min(index + 1, 3)
+    with pytest.raises(LoginsRefusedError):
+        limiter.check("10.0.0.9")
+    limiter.check("10.0.0.0")  # forgotten: may try again
+    now[0] = LOGIN_LOCKOUT_S + LOGIN_WINDOW_S  # every window and refusal over: all go
+    limiter.check("10.0.0.9")
+    assert limiter.clients == 0
+
+
+def test_the_console_serves_off_the_service_loop(tmp_path: Path) -> None:
+    """While the service's loop (the alarm path) is busy, the console still answers what
+    needs nothing of the service; the service's state is read on the service's loop."""
+    fleet = FakeFleet()
+    service_thread = threading.current_thread()
+    seen: list[threading.Thread] = []
+
+    def fleet_arms() -> list[ArmSummary]:
+        seen.append(threading.current_thread())
+        return fleet.arms
+
+    sources = dataclasses.replace(fleet.sources(), arms=fleet_arms)
+
+    async def test() -> None:
+        async with console(tmp_path, fleet, sources=sources) as served:
+            answered: list[float] = []
+
+            def fetch() -> None:
+                got = httpx.get(served.url + "static/console.css", timeout=5.0)
+                assert got.status_code == 200
+                answered.append(time.monotonic())
+
+            fetcher = threading.Thread(target=fetch)
+            blocked_until = time.monotonic() + 1.0
+            fetcher.start()
+            time.sleep(1.0)  # the service's loop does nothing else for a second
+            fetcher.join(5.0)
+            assert answered and answered[0] < blocked_until, "served only once the loop was free"
+            async with client(served) as http:
+                assert (await http.get("/")).status_code == 200
+            assert seen and all(t is service_thread for t in seen)
+            assert any(t.name == "armada-console" for t in threading.enumerate())
+        assert not any(t.name == "armada-console" for t in threading.enumerate())
+
+    run(test)
+
+
+def test_a_console_that_cannot_listen_says_so_and_leaves_no_thread(tmp_path: Path) -> None:
+    taken = socket.socket()
+    taken.bind(("127.0.0.1", 0))
+    taken.listen()
+    port = taken.getsockname()[1]
+
+    async def test() -> None:
+        with pytest.raises(ConsoleError, match=f"cannot listen on 127.0.0.1:{port}"):
+            async with console(tmp_path, FakeFleet(), listen=f"127.0.0.1:{port}"):
+                pass
+        assert not any(t.name == "armada-console" for t in threading.enumerate())
+
+    try:
+        run(test)
+    finally:
+        taken.close()
 
 
 def test_the_vendored_htmx_is_the_pinned_one() -> None:
