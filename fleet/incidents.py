@@ -9,8 +9,7 @@ before (and after) it, in an MCAP file named by the alarm id.
     the capture task: journal "pending" (a thread) --> sleep until raise + after + margin
         --> on one of MAX_CONCURRENT_CAPTURES threads: query the arm's gateway
             ``arm/<id>/history?since=raise-before;until=raise+after`` (armada.contract.keys),
-            then in a writer process (``write_answer``, off this process's GIL, at
-            ``WRITER_NICE`` below the service's priority) decode it
+            then in a writer process (``write_answer``, off this process's GIL) decode it
             and write ``<dir>/<alarm id>.mcap`` (as ``<id>.mcap.part``, renamed once
             complete); evict the oldest files beyond ``max_files`` / ``max_bytes``
         --> journal "written", "partial" (the gaps said) or "failed: reason"
@@ -28,10 +27,8 @@ from __future__ import annotations
 import asyncio
 import collections
 import concurrent.futures
-import contextlib
 import logging
 import multiprocessing
-import os
 import re
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, replace
@@ -78,7 +75,6 @@ __all__ = [
     "QUERY_TIMEOUT_S",
     "RAW_SCHEMA",
     "RAW_TOPIC_PREFIX",
-    "WRITER_NICE",
     "WRITER_PROCESSES",
     "IncidentFiles",
     "IncidentStats",
@@ -103,9 +99,6 @@ MAX_CONCURRENT_CAPTURES: Final = 4
 MAX_QUEUED_CAPTURES: Final = 256
 #: Processes that decode the answers and write the files (one at a time each).
 WRITER_PROCESSES: Final = 1
-#: The writer processes' niceness above the service's: a storm of captures (a site-wide
-#: e-stop: 50 files, about 0.3 s of CPU each) runs in the time the alarm path leaves.
-WRITER_NICE: Final = 10
 #: Answers of one query tried at most (one gateway owns an arm; others are refused).
 MAX_ANSWERS_TRIED: Final = 4
 #: Waited after ``raise + after`` before the query: the gateway's last datagrams of the
@@ -174,7 +167,6 @@ class Incidents:
         self._writers = concurrent.futures.ProcessPoolExecutor(
             WRITER_PROCESSES,
             mp_context=multiprocessing.get_context("spawn"),
-            initializer=_lower_priority,
         )
         #: alarm id -> its incident now (bounded; the journal keeps every one)
         self._rows: collections.OrderedDict[str, IncidentRow] = collections.OrderedDict()
@@ -473,12 +465,6 @@ class Incidents:
         except JournalError as exc:
             _logger.error("%s", exc)
             return []
-
-
-def _lower_priority() -> None:
-    """In a writer process, first: below the service (``WRITER_NICE``)."""
-    with contextlib.suppress(OSError):  # (a niceness that cannot go higher stays)
-        os.nice(WRITER_NICE)
 
 
 def _skipped(row: IncidentRow) -> bool:

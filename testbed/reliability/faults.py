@@ -1150,11 +1150,13 @@ def journal_failures(stack: Stack) -> Result:
                 f"{label}: journaled again afterwards (seq {found['seq_after']}, journal_up 1)",
                 all(s > 0 for s in found["seq_after"]) and found["journal_up_after"] == 1,
             )
-        # a refused write is one group commit: one or more transitions (fleet/outbox.py)
+        # a refused write is a group's commit (one or more transitions) or the commit of
+        # earlier groups' marks, made MARK_AFTER_S later when no group carries them
+        # (fleet/outbox.py): at most two per transition published without a seq
         result.check(
             f"every write it could not make counted ({refused:g} write errors, "
             f"{len(unjournaled)} events published without a seq)",
-            len(figures) <= refused <= len(unjournaled) and len(unjournaled) >= 4,
+            len(figures) <= refused <= 2 * len(unjournaled) and len(unjournaled) >= 4,
         )
         written = {(e.id, e.state, e.seq) for e in events if e.seq > 0}
         result.check(

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import asyncio
 import json
-import os
 import sqlite3
 import threading
 import time
@@ -34,7 +33,6 @@ from fleet.config import parse_fleet_config
 from fleet.errors import ConfigError, IncidentsDirError, UnreachableError
 from fleet.incidents import (
     MAX_QUEUED_CAPTURES,
-    WRITER_NICE,
     IncidentFiles,
     read_channels,
     read_incident,
@@ -424,16 +422,6 @@ def test_a_burst_of_50_alarms_captures_50_incidents(site: Site) -> None:
         snapshot = fleet.snapshot()
         assert snapshot is not None and snapshot.incidents is not None
         assert (snapshot.incidents.written, snapshot.incidents.skipped) == (50, 0)
-
-
-def test_the_files_are_written_below_the_alarm_paths_priority(site: Site) -> None:
-    """The writer processes run at WRITER_NICE above the service: a storm of captures
-    takes the CPU the alarm path leaves, not the alarm path's."""
-    with watched_fleet(site, incident_config(site), []) as (fleet, _, _):
-        incidents = fleet._incidents
-        assert incidents is not None
-        niceness = incidents._writers.submit(os.nice, 0).result(timeout=30)
-    assert niceness == min(19, os.nice(0) + WRITER_NICE)
 
 
 def test_a_warning_alarm_gets_no_incident_by_default(site: Site) -> None:
