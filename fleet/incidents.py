@@ -29,7 +29,10 @@ import collections
 import concurrent.futures
 import logging
 import multiprocessing
+import os
 import re
+import threading
+import time
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -71,6 +74,7 @@ __all__ = [
     "MAX_REASON_CHARS",
     "MAX_TRACKED_INCIDENTS",
     "METADATA_NAME",
+    "PARENT_CHECK_S",
     "PART_SUFFIX",
     "QUERY_TIMEOUT_S",
     "RAW_SCHEMA",
@@ -86,6 +90,7 @@ __all__ = [
     "raw_topic",
     "read_channels",
     "read_incident",
+    "watch_parent",
     "write_answer",
     "write_incident",
 ]
@@ -99,6 +104,8 @@ MAX_CONCURRENT_CAPTURES: Final = 4
 MAX_QUEUED_CAPTURES: Final = 256
 #: Processes that decode the answers and write the files (one at a time each).
 WRITER_PROCESSES: Final = 1
+#: How often a writer process checks that the service that started it still runs.
+PARENT_CHECK_S: Final = 1.0
 #: Answers of one query tried at most (one gateway owns an arm; others are refused).
 MAX_ANSWERS_TRIED: Final = 4
 #: Waited after ``raise + after`` before the query: the gateway's last datagrams of the
@@ -167,6 +174,8 @@ class Incidents:
         self._writers = concurrent.futures.ProcessPoolExecutor(
             WRITER_PROCESSES,
             mp_context=multiprocessing.get_context("spawn"),
+            initializer=watch_parent,
+            initargs=(os.getpid(),),
         )
         #: alarm id -> its incident now (bounded; the journal keeps every one)
         self._rows: collections.OrderedDict[str, IncidentRow] = collections.OrderedDict()
@@ -465,6 +474,22 @@ class Incidents:
         except JournalError as exc:
             _logger.error("%s", exc)
             return []
+
+
+def watch_parent(parent: int, period_s: float = PARENT_CHECK_S) -> None:
+    """In a writer process, first: exit once the service that started it is gone.
+
+    A pool's worker holds both ends of its own call queue's pipe, so the service's death
+    (SIGKILL, OOM) never reaches it as an end of file: without this, every killed service
+    left its writer process behind for good (found orphaned after the reliability runs).
+    """
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(period_s)
+        os._exit(0)  # a file half-written stays a .part, removed at the next start
+
+    threading.Thread(target=watch, name="armada-incident-parent", daemon=True).start()
 
 
 def _skipped(row: IncidentRow) -> bool:

@@ -13,6 +13,8 @@ from __future__ import annotations
 import asyncio
 import json
 import sqlite3
+import subprocess
+import sys
 import threading
 import time
 from collections.abc import Iterator
@@ -55,6 +57,7 @@ from testbed.fleet import (
     zenoh_clients,
 )
 from testbed.gateway import free_tcp_port
+from testbed.paths import REPO
 from testbed.processes import RouterProcess, router_process, run_armada
 from testbed.waiting import wait_until
 
@@ -422,6 +425,45 @@ def test_a_burst_of_50_alarms_captures_50_incidents(site: Site) -> None:
         snapshot = fleet.snapshot()
         assert snapshot is not None and snapshot.incidents is not None
         assert (snapshot.incidents.written, snapshot.incidents.skipped) == (50, 0)
+
+
+_POOL_PARENT = """
+import concurrent.futures, multiprocessing, os, sys, time
+from fleet.incidents import watch_parent
+pool = concurrent.futures.ProcessPoolExecutor(
+    1, mp_context=multiprocessing.get_context("spawn"), initializer=watch_parent,
+    initargs=(os.getpid(), 0.1),
+)
+print(pool.submit(os.getpid).result(timeout=60), flush=True)
+time.sleep(60)
+"""
+
+
+def test_a_writer_process_exits_when_the_service_that_started_it_is_killed() -> None:
+    """A pool worker holds both ends of its call queue's pipe: a SIGKILLed service's
+    writer never saw an end of file and stayed for good (found orphaned after the
+    reliability runs). Its watch of the parent ends it."""
+    parent = subprocess.Popen(
+        [sys.executable, "-c", _POOL_PARENT], stdout=subprocess.PIPE, text=True, cwd=REPO
+    )
+    try:
+        assert parent.stdout is not None
+        worker = int(parent.stdout.readline())
+        assert _alive(worker)
+        parent.kill()
+        parent.wait(10)
+        wait_until(lambda: not _alive(worker), 10, f"writer process {worker} gone")
+    finally:
+        parent.kill()
+        parent.wait(10)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as stat:
+            return stat.read().rsplit(")", 1)[1].split()[0] != "Z"  # (a zombie is gone)
+    except FileNotFoundError:
+        return False
 
 
 def test_a_warning_alarm_gets_no_incident_by_default(site: Site) -> None:
