@@ -47,6 +47,7 @@ from typing import Any
 
 import jinja2
 import psutil
+from harness import streaming_link
 
 PROBE_PERIOD_S = 0.002
 WARMUP_S = 3.0
@@ -161,23 +162,7 @@ async def one_case(arms: int, clients: int, seconds: float, rate: float) -> dict
             console.transition(active[count % len(active)])
             for summary in summaries[count % 10 :: 10]:  # each arm once a second
                 stamp = time.time()
-                link = payloads.Link(
-                    arm=summary.arm,
-                    ts=stamp,
-                    seq=count,
-                    push_state="streaming",
-                    controller_connected=True,
-                    push_target="127.0.0.1:8089",
-                    last_datagram_ts=stamp,
-                    rate_hz=200.0,
-                    datagrams=count,
-                    decode_errors=0,
-                    decode_errors_by_reason={},
-                    rejected=0,
-                    reassertions=0,
-                    reassertions_by_reason={},
-                    takeovers=0,
-                )
+                link = streaming_link(payloads, summary.arm, stamp, count)
                 console.sample("link", link)
                 thermal = payloads.Thermal(
                     arm=summary.arm, ts=stamp, seq=count, temperature_c=[40.0] * 6

@@ -117,6 +117,7 @@ from harness import (
     percentile,
     prometheus_time,
     rss_mb,
+    streaming_link,
 )
 
 _ARMADA = Path(sys.executable).with_name("armada")
@@ -796,7 +797,7 @@ class BurstGateway:
         elif name == "thermal":
             body = payloads.Thermal(arm=arm, ts=ts, seq=seq, temperature_c=[35.0] * 6)
         else:
-            body = _burst_link(arm, ts, seq)
+            body = streaming_link(payloads, arm, ts, seq)
         self._publishers[(arm, name)].put(body.encode())
         return ts
 
@@ -844,28 +845,6 @@ class BurstGateway:
         with self.lock:
             at = self.raised_at.get(key)
             return None if at is None else (at - self.sent_ts[key]) * 1e3
-
-
-def _burst_link(arm: str, ts: float, seq: int) -> Any:
-    from armada.contract import payloads
-
-    return payloads.Link(
-        arm=arm,
-        ts=ts,
-        seq=seq,
-        push_state="streaming",
-        controller_connected=True,
-        push_target=f"{_HOST}:8089",
-        last_datagram_ts=ts,
-        rate_hz=200.0,
-        datagrams=seq,
-        decode_errors=0,
-        decode_errors_by_reason={},
-        rejected=0,
-        reassertions=0,
-        reassertions_by_reason={},
-        takeovers=0,
-    )
 
 
 def _wait(done: Any, timeout_s: float, procs: list[Proc]) -> bool:

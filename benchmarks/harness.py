@@ -140,6 +140,28 @@ def zenoh_client_config(router: str) -> zenoh.Config:
     return conf
 
 
+def streaming_link(payloads: Any, arm: str, ts: float, seq: int) -> Any:
+    """The ``link`` payload of an arm streaming at 200 Hz with nothing wrong, built with
+    ``payloads`` (``armada.contract.payloads`` of the tree under test)."""
+    return payloads.Link(
+        arm=arm,
+        ts=ts,
+        seq=seq,
+        push_state="streaming",
+        controller_connected=True,
+        push_target=f"{HOST}:8089",
+        last_datagram_ts=ts,
+        rate_hz=200.0,
+        datagrams=seq,
+        decode_errors=0,
+        decode_errors_by_reason={},
+        rejected=0,
+        reassertions=0,
+        reassertions_by_reason={},
+        takeovers=0,
+    )
+
+
 def open_session(conf: zenoh.Config, timeout_s: float = STARTUP_TIMEOUT_S) -> zenoh.Session:
     """``zenoh.open``, retried until a router being started answers."""
     import zenoh
