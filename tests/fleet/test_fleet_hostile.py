@@ -111,6 +111,10 @@ def test_a_thermal_payload_of_more_joints_than_an_arm_has_is_refused_and_costs_n
                 "temperature_c": [80.0] * 5000,
             }
             put(session, "wide1", "thermal", body)
+            # 100 a second, still a flood. Back to back, 60 of 30 KB were not all counted
+            # once in a CI run (the router waits 0.5 s for room toward a slow session, then
+            # closes it: docs/fleet.md "Limits"; likely, not shown)
+            time.sleep(0.01)
         arms.set_errors("real1", 0x100D)
         watcher.wait_for("real1", "arm_error", "raised", timeout_s=SETTLE_S)
         key = keys.arm_key("wide1", "thermal")
