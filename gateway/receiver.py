@@ -127,10 +127,15 @@ class ArmReceiver:
 
     def datagram_received(self, data: bytes, addr: tuple[str, int], ts: float) -> None:
         """One datagram, ``ts`` the wall-clock time it was read from the socket."""
-        monitor = self.monitor
-        if not monitor.accepts(addr[0], addr[1]):
-            monitor.counters.rejected += 1
+        if not self.monitor.accepts(addr[0], addr[1]):
+            self.monitor.counters.rejected += 1
             return
+        self.handle(data, ts)
+
+    def handle(self, data: bytes, ts: float) -> None:
+        """A datagram from one of the arm's sources (a shared port's route already chose
+        the arm by them: the check is not made twice)."""
+        monitor = self.monitor
         if self.relays:
             self._relay(data)
         if self._raw is not None:  # before decoding: undecodable datagrams are kept too
@@ -340,7 +345,7 @@ class UdpPort:
         buffer = self._buffer
         route = self._route
         arms = len(self.receivers)
-        runs: dict[ArmReceiver, list[tuple[bytes, tuple[str, int], float]]] | None = None
+        runs: dict[ArmReceiver, list[tuple[bytes, float]]] | None = None
         held = 0
         for count in range(limit):
             try:
@@ -359,7 +364,7 @@ class UdpPort:
             data = buffer[:size].tobytes()
             if count < arms:
                 try:
-                    receiver.datagram_received(data, addr, ts)
+                    receiver.handle(data, ts)  # (the route is the arm's source check)
                 except Exception as exc:  # a fault of one arm's path: the others' go on
                     self._run_failed(receiver, exc)
                 continue
@@ -367,9 +372,9 @@ class UdpPort:
                 runs = {}
             run = runs.get(receiver)
             if run is None:
-                runs[receiver] = [(data, addr, ts)]
+                runs[receiver] = [(data, ts)]
             else:
-                run.append((data, addr, ts))
+                run.append((data, ts))
             held += size
             if held >= MAX_SHARED_BATCH_BYTES:  # the rest stays queued for the next wake-up
                 break
@@ -378,8 +383,8 @@ class UdpPort:
         if runs is not None:
             for receiver, run in runs.items():
                 try:
-                    for data, addr, ts in run:
-                        receiver.datagram_received(data, addr, ts)
+                    for data, ts in run:
+                        receiver.handle(data, ts)
                 except Exception as exc:  # a fault of one arm's path: the others' runs go on
                     self._run_failed(receiver, exc)
 
